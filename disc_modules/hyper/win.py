@@ -1,0 +1,129 @@
+"""Weight Initialization Network (WIN): task tokens -> first parameters theta^(0)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from disc_modules.hyper.layers import CrossAttention, RowDecoder
+from disc_modules.keys import PARAMS_KEY, TASK_EMBED_KEY, TASK_MASK_KEY
+from disc_modules.target import TargetSpec
+
+__all__ = ["WeightInitNetwork"]
+
+
+class WeightInitNetwork(TensorDictModuleBase):
+    """Generates the initial target parameters from the task tokens.
+
+    One learned query token per parameter row (per layer, with a layer
+    embedding) goes through a ``num_layers`` transformer decoder whose
+    cross-attention reads the task tokens; each row token is decoded to its
+    row values ``delta``. The parameters are a learned base modulated
+    element-wise: ``theta0 = base * (1 + delta)`` (the authors multiply the
+    generated weights by a learned base; the ``1 +`` keeps the first
+    generations at the target's default initialisation).
+
+    Args:
+        spec: the target layout.
+        d_model: token width d.
+        num_heads: attention heads.
+        num_layers: decoder layers (paper: 4).
+        ffn_mult: feed-forward width in multiples of d.
+        self_attention: let row queries attend to each other (a full
+            transformer decoder). ``False`` keeps only cross-attention, which
+            is cheaper for targets with thousands of rows.
+        dropout: dropout inside the decoder.
+
+    Keyword Args:
+        task_embed_key: input ``(B, L, d)`` task embedding.
+        task_mask_key: input ``(B, L)`` bool mask.
+        params_key: output parameter TensorDict, batch ``[B]``.
+    """
+
+    def __init__(
+        self,
+        spec: TargetSpec,
+        d_model: int,
+        num_heads: int,
+        num_layers: int = 4,
+        ffn_mult: int = 2,
+        self_attention: bool = True,
+        dropout: float = 0.0,
+        *,
+        task_embed_key: NestedKey = TASK_EMBED_KEY,
+        task_mask_key: NestedKey = TASK_MASK_KEY,
+        params_key: NestedKey = PARAMS_KEY,
+    ):
+        super().__init__()
+        self.spec = spec
+        self.in_keys = [task_embed_key, task_mask_key]
+        self.out_keys = [params_key]
+        self.row_queries = nn.ParameterList(
+            [nn.Parameter(torch.randn(lay.out_features, d_model) * 0.02) for lay in spec.layers]
+        )
+        self.layer_embed = nn.Parameter(torch.randn(len(spec.layers), d_model) * 0.02)
+        if self_attention:
+            layer = nn.TransformerDecoderLayer(
+                d_model,
+                num_heads,
+                ffn_mult * d_model,
+                dropout,
+                batch_first=True,
+                norm_first=True,
+                activation="gelu",
+            )
+            self.decoder = nn.TransformerDecoder(layer, num_layers)
+            self.cross = None
+        else:
+            self.decoder = None
+            self.cross = nn.ModuleList(
+                [
+                    CrossAttention(d_model, num_heads, ffn_mult, dropout=dropout)
+                    for _ in range(num_layers)
+                ]
+            )
+        self.out_norm = nn.LayerNorm(d_model)
+        self.decoders = nn.ModuleList(
+            [RowDecoder(lay, d_model, init_scale=0.1) for lay in spec.layers]
+        )
+        base = spec.init_params(1)[0]
+        self.base = nn.ParameterList(
+            [nn.Parameter(base.get(k).clone()) for k in self._param_keys()]
+        )
+
+    def _param_keys(self) -> list[tuple[str, ...]]:
+        keys = []
+        for lay in self.spec.layers:
+            keys.append((*lay.key, "weight"))
+            if lay.bias:
+                keys.append((*lay.key, "bias"))
+        return keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        embed = tensordict.get(self.in_keys[0])  # (B, L, d)
+        mask = tensordict.get(self.in_keys[1])  # (B, L)
+        batch = embed.shape[0]
+        queries = torch.cat(
+            [q + self.layer_embed[i] for i, q in enumerate(self.row_queries)], 0
+        )  # (N_rows, d)
+        x = queries.unsqueeze(0).expand(batch, -1, -1)  # (B, N_rows, d)
+        if self.decoder is not None:
+            x = self.decoder(x, embed, memory_key_padding_mask=~mask)
+        else:
+            for block in self.cross:
+                x = block(x, embed, key_mask=mask)
+        x = self.out_norm(x)
+        rows = [
+            dec(t)
+            for dec, t in zip(
+                self.decoders, x.split([lay.out_features for lay in self.spec.layers], 1)
+            )
+        ]
+        delta = self.spec.from_rows(rows)  # TensorDict [B]
+        for key, base in zip(self._param_keys(), self.base):
+            delta.set(key, base * (1.0 + delta.get(key)))
+        tensordict.set(self.out_keys[0], delta)
+        return tensordict

@@ -1,0 +1,114 @@
+"""Named configurations: ``paper`` (the authors' sizes, for a GPU) and ``cpu`` (a laptop)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from disc_modules.hyper.policy import HyperConfig
+from disc_modules.keys import IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
+from disc_modules.language import FrozenTextEncoder
+from disc_modules.policy import DISCPolicy, TargetMLPConfig
+from disc_modules.vision import ObsEncoderConfig
+
+__all__ = ["Preset", "PRESETS", "build_disc_policy", "libero_obs_config", "metaworld_obs_config"]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Sizes of the hypernetwork and of the generated target.
+
+    Attributes:
+        hyper: hypernetwork settings (``task_dim`` is taken from the text encoder).
+        target: generated MLP settings.
+    """
+
+    hyper: HyperConfig
+    target: TargetMLPConfig
+
+
+PRESETS: dict[str, Preset] = {
+    # The authors' released configuration: d = 128, 4 heads, WIN = 4-layer
+    # transformer decoder, T = 1, target 5 x Linear with hidden 320.
+    "paper": Preset(
+        HyperConfig(d_model=128, num_heads=4, win_layers=4, num_steps=1), TargetMLPConfig(320, 5)
+    ),
+    # Runs BC on Meta-World states on 2 CPU cores: narrower tokens, a 2-layer
+    # cross-attention-only WIN (no self-attention over the ~800 row queries).
+    "cpu": Preset(
+        HyperConfig(d_model=64, num_heads=4, win_layers=2, num_steps=1, win_self_attention=False),
+        TargetMLPConfig(256, 4),
+    ),
+}
+
+
+def libero_obs_config(pretrained_weights: str | None = None) -> ObsEncoderConfig:
+    """Agentview + eye-in-hand ResNet-18 (512 each) + proprio 8 -> 256: 1280 features."""
+    return ObsEncoderConfig(
+        image_keys=(IMAGE_KEY, WRIST_IMAGE_KEY),
+        state_key=STATE_KEY,
+        state_dim=8,
+        state_proj_dim=256,
+        pretrained_weights=pretrained_weights,
+    )
+
+
+def metaworld_obs_config(
+    pixels: bool = False, pretrained_weights: str | None = None
+) -> ObsEncoderConfig:
+    """Meta-World: the 39-dim state (normalised, passed through), or one camera + the state."""
+    if pixels:
+        return ObsEncoderConfig(
+            image_keys=(IMAGE_KEY,),
+            state_key=STATE_KEY,
+            state_dim=39,
+            state_proj_dim=256,
+            pretrained_weights=pretrained_weights,
+        )
+    return ObsEncoderConfig(image_keys=(), state_key=STATE_KEY, state_dim=39)
+
+
+def build_disc_policy(
+    preset: str | Preset,
+    text_encoder: FrozenTextEncoder,
+    obs_config: ObsEncoderConfig,
+    action_dim: int,
+    horizon: int = 8,
+    **hyper_overrides,
+) -> DISCPolicy:
+    """A :class:`DISCPolicy` of the named preset.
+
+    Args:
+        preset: ``"paper"``, ``"cpu"`` or a :class:`Preset`.
+        text_encoder: the frozen text encoder.
+        obs_config: the observation encoder settings.
+        action_dim, horizon: the action chunk shape.
+        **hyper_overrides: :class:`HyperConfig` fields to change (e.g. ``num_steps=3``).
+    """
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}.")
+        preset = PRESETS[preset]
+    hyper = HyperConfig(**{**preset.hyper.__dict__, **hyper_overrides})
+    return DISCPolicy.build(text_encoder, obs_config, action_dim, horizon, preset.target, hyper)
+
+
+def _print_sizes() -> None:  # pragma: no cover - documentation helper
+    import warnings
+
+    from disc_modules.language import FrozenTextEncoder
+
+    text = FrozenTextEncoder.from_config()
+    rows = [("paper", libero_obs_config(), 7), ("cpu", metaworld_obs_config(), 4)]
+    print("| preset | target | generated params / task | hypernetwork params | obs encoder params |")
+    print("|---|---|---|---|---|")
+    for name, obs, action_dim in rows:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            policy = build_disc_policy(name, text, obs, action_dim)
+        hyper = sum(p.numel() for p in policy.hyper.parameters())
+        enc = sum(p.numel() for p in policy.obs_encoder.parameters())
+        print(f"| `{name}` | {policy.spec!r} | {policy.spec.num_params:,} | {hyper:,} | {enc:,} |")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _print_sizes()

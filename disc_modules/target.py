@@ -1,0 +1,372 @@
+"""Target-network description and functional application of generated parameters.
+
+A :class:`TargetSpec` describes any ``nn.Module`` whose parameters all belong to
+``nn.Linear`` layers (activations, reshapes and other parameter-free code may
+sit anywhere). It knows
+
+* the layers in registration order, with their shapes;
+* the row-wise token layout used by the hypernetwork: one token per output row
+  (the weight row plus its bias), a row longer than ``max_row_chunk`` values
+  split into several equal chunks;
+* how to run a *batch of per-task parameters* on a batch of observations, each
+  observation picking its task's parameters through ``task_index``.
+
+Application never gathers a full parameter set per sample. Observations are
+grouped by task into a padded ``(K, M, D)`` block; plain MLPs (``nn.Sequential``
+of ``Linear`` and element-wise activations) then run as one ``torch.baddbmm``
+per layer, any other module through ``torch.func.functional_call`` under
+``torch.func.vmap`` over tasks.
+
+Example:
+    >>> target = nn.Sequential(nn.Linear(39, 64), nn.ReLU(), nn.Linear(64, 4))
+    >>> spec = TargetSpec.from_module(target)
+    >>> params = spec.init_params(batch_size=3)          # TensorDict, batch [3]
+    >>> spec.apply(params, torch.randn(5, 39), torch.tensor([0, 1, 1, 2, 0])).shape
+    torch.Size([5, 4])
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+__all__ = ["LinearLayout", "TargetSpec", "UnsupportedTargetError", "group_by_task"]
+
+# Parameter-free modules that act element-wise (or as identity): an
+# ``nn.Sequential`` made only of these and ``nn.Linear`` takes the bmm fast path.
+_ELEMENTWISE = (
+    nn.ReLU,
+    nn.GELU,
+    nn.SiLU,
+    nn.Tanh,
+    nn.Sigmoid,
+    nn.ELU,
+    nn.LeakyReLU,
+    nn.Mish,
+    nn.Softplus,
+    nn.Identity,
+)
+
+
+class UnsupportedTargetError(TypeError):
+    """The target module holds parameters outside ``nn.Linear`` layers."""
+
+
+@dataclass(frozen=True)
+class LinearLayout:
+    """Shape and token layout of one ``nn.Linear`` layer of the target.
+
+    Attributes:
+        name: dotted module path inside the target (``"0"``, ``"head.fc"``).
+        in_features: input width of the layer.
+        out_features: output width = number of rows = number of row tokens.
+        bias: whether the layer has a bias (appended to each row).
+        num_chunks: tokens per row (``ceil(row_len / max_row_chunk)``).
+        chunk_size: values per token; ``num_chunks * chunk_size >= row_len``.
+    """
+
+    name: str
+    in_features: int
+    out_features: int
+    bias: bool
+    num_chunks: int
+    chunk_size: int
+
+    @property
+    def row_len(self) -> int:
+        """Values in one row: ``in_features`` weights plus the bias if any."""
+        return self.in_features + int(self.bias)
+
+    @property
+    def num_tokens(self) -> int:
+        """Parameter tokens of this layer: ``out_features * num_chunks``."""
+        return self.out_features * self.num_chunks
+
+    @property
+    def num_params(self) -> int:
+        return self.out_features * self.row_len
+
+    @property
+    def key(self) -> tuple[str, ...]:
+        """Nested TensorDict key prefix of this layer (``("head", "fc")``)."""
+        return tuple(self.name.split("."))
+
+
+def group_by_task(
+    task_index: torch.Tensor, num_tasks: int
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Slot positions that pack rows into a padded per-task block.
+
+    Args:
+        task_index: ``(N,)`` int64, task of each row, values in ``[0, num_tasks)``.
+        num_tasks: K, the number of parameter sets.
+
+    Returns:
+        ``(task, slot, max_rows)``: row ``n`` goes to ``block[task[n], slot[n]]``
+        of a ``(K, max_rows, ...)`` block (``task`` is ``task_index`` itself).
+    """
+    counts = torch.bincount(task_index, minlength=num_tasks)  # (K,)
+    order = torch.argsort(task_index, stable=True)  # (N,)
+    starts = torch.cumsum(counts, 0) - counts  # (K,)
+    slot_sorted = (
+        torch.arange(task_index.numel(), device=task_index.device) - starts[task_index[order]]
+    )
+    slot = torch.empty_like(slot_sorted)
+    slot[order] = slot_sorted
+    return task_index, slot, int(counts.max().item()) if task_index.numel() else 0
+
+
+class TargetSpec:
+    """Parameter layout of a target network and its functional application.
+
+    Build it with :meth:`from_module`. The spec keeps a private copy of the
+    module (used only as the function to call; its own parameters are never
+    trained through the spec).
+
+    Args:
+        module: the target network.
+        layers: its ``nn.Linear`` layouts in registration order.
+        max_row_chunk: longest row a single token holds.
+    """
+
+    def __init__(self, module: nn.Module, layers: tuple[LinearLayout, ...], max_row_chunk: int):
+        self.module = module
+        self.layers = layers
+        self.max_row_chunk = max_row_chunk
+        self._mlp_plan = _mlp_plan(module)
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def from_module(cls, module: nn.Module, max_row_chunk: int = 512) -> TargetSpec:
+        """Describe ``module``; every parameter must belong to an ``nn.Linear``.
+
+        Args:
+            module: the target network (e.g. an ``nn.Sequential`` MLP).
+            max_row_chunk: rows longer than this are split into
+                ``ceil(row_len / max_row_chunk)`` equal tokens (default 512,
+                as the authors' code).
+
+        Raises:
+            UnsupportedTargetError: a parameter belongs to another layer type
+                (the error names it) or the module has no Linear layer.
+        """
+        if max_row_chunk < 1:
+            raise ValueError(f"max_row_chunk must be >= 1, got {max_row_chunk}.")
+        linear_names = {name for name, m in module.named_modules() if isinstance(m, nn.Linear)}
+        for pname, _ in module.named_parameters():
+            owner = pname.rsplit(".", 1)[0] if "." in pname else ""
+            if owner not in linear_names:
+                owner_mod = module.get_submodule(owner) if owner else module
+                raise UnsupportedTargetError(
+                    f"Target parameter {pname!r} belongs to {type(owner_mod).__name__} "
+                    f"({owner or '<root>'!r}); TargetSpec supports targets whose parameters all "
+                    "live in nn.Linear layers. Move that layer out of the target (e.g. into the "
+                    "shared observation encoder) or replace it with nn.Linear."
+                )
+        if any(True for _ in module.buffers()):
+            names = [n for n, _ in module.named_buffers()]
+            raise UnsupportedTargetError(
+                f"Target has buffers {names}; generated targets must be stateless (no BatchNorm)."
+            )
+        layers = []
+        for name, m in module.named_modules():
+            if isinstance(m, nn.Linear):
+                row_len = m.in_features + int(m.bias is not None)
+                chunks = math.ceil(row_len / max_row_chunk)
+                layers.append(
+                    LinearLayout(
+                        name=name,
+                        in_features=m.in_features,
+                        out_features=m.out_features,
+                        bias=m.bias is not None,
+                        num_chunks=chunks,
+                        chunk_size=math.ceil(row_len / chunks),
+                    )
+                )
+        if not layers:
+            raise UnsupportedTargetError(
+                f"{type(module).__name__} has no nn.Linear layer to generate."
+            )
+        return cls(copy.deepcopy(module).requires_grad_(False), tuple(layers), max_row_chunk)
+
+    # ------------------------------------------------------------ properties
+    @property
+    def in_features(self) -> int:
+        return self.layers[0].in_features
+
+    @property
+    def out_features(self) -> int:
+        return self.layers[-1].out_features
+
+    @property
+    def num_params(self) -> int:
+        """Parameters generated per task."""
+        return sum(layer.num_params for layer in self.layers)
+
+    @property
+    def num_tokens(self) -> int:
+        """Parameter tokens per task over all layers."""
+        return sum(layer.num_tokens for layer in self.layers)
+
+    def __repr__(self) -> str:
+        shapes = ", ".join(
+            f"{lay.name}:{lay.in_features}->{lay.out_features}" for lay in self.layers
+        )
+        return f"TargetSpec([{shapes}], params={self.num_params}, tokens={self.num_tokens})"
+
+    # --------------------------------------------------------- param helpers
+    def init_params(self, batch_size: int = 1) -> TensorDict:
+        """The module's own initial parameters, repeated ``batch_size`` times."""
+        td = TensorDict.from_module(self.module).detach().clone()
+        return td.unsqueeze(0).expand(batch_size).clone()
+
+    def to_rows(self, params: TensorDictBase) -> list[torch.Tensor]:
+        """Per-layer rows, zero-padded and chunked.
+
+        Args:
+            params: TensorDict with batch ``[K]``, layout of ``TensorDict.from_module``.
+
+        Returns:
+            One ``(K, out_i, num_chunks_i, chunk_size_i)`` tensor per layer.
+        """
+        rows = []
+        for lay in self.layers:
+            w = params.get((*lay.key, "weight"))  # (K, out, in)
+            row = (
+                torch.cat([w, params.get((*lay.key, "bias")).unsqueeze(-1)], -1) if lay.bias else w
+            )
+            pad = lay.num_chunks * lay.chunk_size - lay.row_len
+            if pad:
+                row = nn.functional.pad(row, (0, pad))
+            rows.append(row.unflatten(-1, (lay.num_chunks, lay.chunk_size)))
+        return rows
+
+    def from_rows(self, rows: list[torch.Tensor]) -> TensorDict:
+        """Inverse of :meth:`to_rows`: chunked rows back to a parameter TensorDict."""
+        if len(rows) != len(self.layers):
+            raise ValueError(f"Expected {len(self.layers)} row tensors, got {len(rows)}.")
+        batch = rows[0].shape[:-3]
+        out = TensorDict({}, batch_size=batch, device=rows[0].device)
+        for lay, row in zip(self.layers, rows):
+            flat = row.flatten(-2)[..., : lay.row_len]  # (K, out, row_len)
+            out.set((*lay.key, "weight"), flat[..., : lay.in_features])
+            if lay.bias:
+                out.set((*lay.key, "bias"), flat[..., lay.in_features])
+        return out
+
+    # ------------------------------------------------------------ apply
+    def apply(
+        self,
+        params: TensorDictBase,
+        obs: torch.Tensor,
+        task_index: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Run the target with per-task parameters.
+
+        Args:
+            params: generated parameters, TensorDict with batch ``[K]``.
+            obs: ``(N, in_features)`` observation features.
+            task_index: ``(N,)`` int, row ``n`` uses ``params[task_index[n]]``.
+                ``None`` means one row per task (``N == K``) or, when ``K == 1``,
+                the same parameters for every row.
+
+        Returns:
+            ``(N, out_features)``.
+        """
+        num_tasks = params.batch_size[0] if params.batch_dims else 0
+        if params.batch_dims != 1:
+            raise ValueError(
+                f"params must have one batch dim [K], got batch_size={params.batch_size}."
+            )
+        self._check_obs(obs)
+        n = obs.shape[0]
+        if task_index is None:
+            if n == num_tasks:
+                return self.apply_grouped(params, obs.unsqueeze(1)).squeeze(1)
+            if num_tasks == 1:
+                return self.apply_grouped(params, obs.unsqueeze(0)).squeeze(0)
+            raise ValueError(
+                f"task_index is required when obs has {n} rows and params hold {num_tasks} tasks."
+            )
+        task_index = task_index.to(device=obs.device, dtype=torch.long).reshape(-1)
+        if task_index.numel() != n:
+            raise ValueError(
+                f"task_index has {task_index.numel()} entries for {n} observation rows."
+            )
+        if n and (int(task_index.min()) < 0 or int(task_index.max()) >= num_tasks):
+            raise IndexError(
+                f"task_index values must lie in [0, {num_tasks}), got {task_index.tolist()[:8]}..."
+            )
+        task, slot, max_rows = group_by_task(task_index, num_tasks)
+        block = obs.new_zeros(num_tasks, max_rows, obs.shape[-1])  # (K, M, D)
+        block[task, slot] = obs
+        out = self.apply_grouped(params, block)  # (K, M, out)
+        return out[task, slot]
+
+    def apply_grouped(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
+        """Run task ``k``'s parameters on ``obs[k]``.
+
+        Args:
+            params: TensorDict with batch ``[K]``.
+            obs: ``(K, M, in_features)``.
+
+        Returns:
+            ``(K, M, out_features)``.
+        """
+        self._check_obs(obs)
+        if obs.shape[0] != params.batch_size[0]:
+            raise ValueError(f"obs has {obs.shape[0]} task groups, params {params.batch_size[0]}.")
+        if self._mlp_plan is not None:
+            return self._apply_mlp(params, obs)
+        flat = dict(params.flatten_keys(".").items())
+
+        def call(p: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+            return torch.func.functional_call(self.module, p, (x,))
+
+        return torch.func.vmap(call)(flat, obs)
+
+    def _apply_mlp(self, params: TensorDictBase, h: torch.Tensor) -> torch.Tensor:
+        for step in self._mlp_plan:
+            if isinstance(step, LinearLayout):
+                w = params.get((*step.key, "weight")).to(h.dtype)  # (K, out, in)
+                if step.bias:
+                    b = params.get((*step.key, "bias")).to(h.dtype).unsqueeze(1)  # (K, 1, out)
+                    h = torch.baddbmm(b, h, w.transpose(1, 2))  # (K, M, out)
+                else:
+                    h = torch.bmm(h, w.transpose(1, 2))
+            else:
+                h = step(h)
+        return h
+
+    def _check_obs(self, obs: torch.Tensor) -> None:
+        if obs.shape[-1] != self.in_features:
+            raise ValueError(
+                f"Target expects {self.in_features} input features, got obs of shape "
+                f"{tuple(obs.shape)}; check the observation encoder's output size."
+            )
+
+
+def _mlp_plan(module: nn.Module) -> list[LinearLayout | Callable] | None:
+    """Steps for the bmm fast path, or None when ``module`` is not a plain MLP."""
+    if not isinstance(module, nn.Sequential):
+        return None
+    plan: list[LinearLayout | Callable] = []
+    for name, child in module.named_children():
+        if isinstance(child, nn.Linear):
+            row_len = child.in_features + int(child.bias is not None)
+            plan.append(
+                LinearLayout(
+                    name, child.in_features, child.out_features, child.bias is not None, 1, row_len
+                )
+            )
+        elif isinstance(child, _ELEMENTWISE):
+            plan.append(child)
+        else:
+            return None
+    return plan

@@ -1,0 +1,160 @@
+"""Shared observation encoder: ResNet-18 (GroupNorm) per camera + proprio / state features."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from disc_modules.keys import STATE_KEY
+
+__all__ = ["ObsEncoderConfig", "ObservationEncoder", "resnet18_groupnorm"]
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class ObsEncoderConfig:
+    """Observation encoder settings.
+
+    Attributes:
+        image_keys: camera entries to encode, each with its own ResNet-18
+            (the authors use agentview + wrist on LIBERO, one camera on
+            Meta-World). Empty = state observations only.
+        state_key: proprio / low-dimensional state entry (``None`` to ignore).
+        state_dim: width of that entry (39 on Meta-World, 8 on LIBERO proprio).
+        state_proj_dim: project the state with a shared Linear to this width
+            (authors: 8 -> 256 on LIBERO). ``None`` passes the normalised state
+            through unchanged, so that only generated weights see it.
+        pretrained_weights: path of ImageNet ResNet-18 weights (torchvision
+            state dict, ``.pth`` or ``.safetensors``) to start each camera's
+            backbone from; BatchNorm affine weights map onto GroupNorm. ``None``
+            = random init (a warning says so when cameras are used).
+        groups: GroupNorm groups replacing each BatchNorm.
+    """
+
+    image_keys: tuple[NestedKey, ...] = ()
+    state_key: NestedKey | None = STATE_KEY
+    state_dim: int = 39
+    state_proj_dim: int | None = None
+    pretrained_weights: str | None = None
+    groups: int = 16
+
+
+def resnet18_groupnorm(groups: int = 16, weights_path: str | None = None) -> nn.Module:
+    """torchvision ResNet-18 with GroupNorm, the classifier removed (512-dim output).
+
+    Args:
+        groups: GroupNorm groups.
+        weights_path: optional ImageNet weights file; loaded without executing
+            code (``weights_only`` / safetensors), running statistics dropped.
+    """
+    from torchvision.models import resnet18
+
+    net = resnet18(weights=None, norm_layer=lambda c: nn.GroupNorm(groups, c))
+    net.fc = nn.Identity()
+    if weights_path is not None:
+        if weights_path.endswith(".safetensors"):
+            from safetensors.torch import load_file
+
+            state = load_file(weights_path)
+        else:
+            state = torch.load(weights_path, map_location="cpu", weights_only=True)
+        state = {
+            k: v
+            for k, v in state.items()
+            if not k.startswith("fc.") and "running_" not in k and "num_batches_tracked" not in k
+        }
+        missing, unexpected = net.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"{weights_path} is not a ResNet-18 state dict: missing {missing[:4]}, unexpected {unexpected[:4]}."
+            )
+    return net
+
+
+class ObservationEncoder(nn.Module):
+    """Encodes observations into the target policy's input features.
+
+    ``[ResNet18(cam_1) (512), ..., state (state_dim or state_proj_dim)] -> (N, feature_dim)``.
+    Images are uint8 ``(N, H, W, 3)`` or ``(N, 3, H, W)``; states are normalised
+    with statistics set by :meth:`set_state_stats` (identity until then).
+
+    Args:
+        config: :class:`ObsEncoderConfig`.
+    """
+
+    def __init__(self, config: ObsEncoderConfig | None = None):
+        super().__init__()
+        self.config = config = config or ObsEncoderConfig()
+        if config.image_keys and config.pretrained_weights is None:
+            warnings.warn(
+                "ObservationEncoder: no pretrained_weights given, the ResNet-18 backbones start from "
+                "random init (the paper fine-tunes ImageNet weights).",
+                stacklevel=2,
+            )
+        self.backbones = nn.ModuleList(
+            [
+                resnet18_groupnorm(config.groups, config.pretrained_weights)
+                for _ in config.image_keys
+            ]
+        )
+        self.register_buffer(
+            "image_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "image_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer("state_mean", torch.zeros(config.state_dim))
+        self.register_buffer("state_std", torch.ones(config.state_dim))
+        use_state = config.state_key is not None
+        self.state_proj = (
+            nn.Linear(config.state_dim, config.state_proj_dim)
+            if use_state and config.state_proj_dim
+            else None
+        )
+        state_out = (config.state_proj_dim or config.state_dim) if use_state else 0
+        self.feature_dim = 512 * len(config.image_keys) + state_out
+        if self.feature_dim == 0:
+            raise ValueError(
+                "ObsEncoderConfig selects no input: give image_keys and/or a state_key."
+            )
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = list(self.config.image_keys)
+        return keys + ([self.config.state_key] if self.config.state_key is not None else [])
+
+    @torch.no_grad()
+    def set_state_stats(self, mean: torch.Tensor, std: torch.Tensor, eps: float = 1e-3) -> None:
+        """Normalise states as ``(s - mean) / max(std, eps)`` (statistics of the training data)."""
+        self.state_mean.copy_(mean.to(self.state_mean))
+        self.state_std.copy_(std.to(self.state_std).clamp_min(eps))
+
+    def encode_image(self, index: int, image: torch.Tensor) -> torch.Tensor:
+        """``(N, H, W, 3)`` / ``(N, 3, H, W)`` uint8 or float in [0, 1] -> ``(N, 512)``."""
+        if image.shape[-1] == 3 and image.shape[-3] != 3:
+            image = image.movedim(-1, -3)
+        image = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        return self.backbones[index]((image - self.image_mean) / self.image_std)
+
+    def forward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Features of a flat ``[N]`` TensorDict -> ``(N, feature_dim)``."""
+        feats = [
+            self.encode_image(i, tensordict.get(k)) for i, k in enumerate(self.config.image_keys)
+        ]
+        if self.config.state_key is not None:
+            state = tensordict.get(self.config.state_key).float()
+            if state.shape[-1] != self.config.state_dim:
+                raise ValueError(
+                    f"{self.config.state_key} has width {state.shape[-1]}, the encoder expects "
+                    f"state_dim={self.config.state_dim}."
+                )
+            state = (state - self.state_mean) / self.state_std
+            feats.append(self.state_proj(state) if self.state_proj is not None else state)
+        return torch.cat(feats, -1)

@@ -1,0 +1,34 @@
+import os
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from disc_modules.keys import TASK_MASK_KEY, TASK_TOKENS_KEY
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+def task_batch(batch: int = 3, length: int = 6, dim: int = 16, valid=None) -> TensorDict:
+    """Random task tokens with a mask (``valid[i]`` real tokens in row i)."""
+    mask = torch.ones(batch, length, dtype=torch.bool)
+    if valid is not None:
+        for i, v in enumerate(valid):
+            mask[i, v:] = False
+    return TensorDict(
+        {TASK_TOKENS_KEY: torch.randn(batch, length, dim), TASK_MASK_KEY: mask}, batch_size=[batch]
+    )
+
+
+@pytest.fixture(scope="session")
+def text_encoder():
+    from disc_modules.language import FrozenTextEncoder
+
+    return FrozenTextEncoder.from_config()

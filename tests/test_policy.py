@@ -1,0 +1,146 @@
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
+from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
+from disc_modules.presets import build_disc_policy, libero_obs_config, metaworld_obs_config
+
+
+def state_batch(instructions, dim=39):
+    return TensorDict(
+        {INSTRUCTION_KEY: list(instructions), STATE_KEY: torch.randn(len(instructions), dim)},
+        batch_size=[len(instructions)],
+    )
+
+
+@pytest.fixture()
+def cpu_policy(text_encoder):
+    return build_disc_policy("cpu", text_encoder, metaworld_obs_config(), action_dim=4)
+
+
+def test_generates_once_per_distinct_instruction(cpu_policy):
+    sizes = []
+    cpu_policy.hyper.register_forward_hook(lambda m, args, out: sizes.append(out.batch_size[0]))
+    td = state_batch(["open the drawer", "push the puck", "open the drawer", "open the drawer"])
+    out = cpu_policy(td)
+    assert sizes == [2]
+    assert out[ACTION_CHUNK_KEY].shape == (4, 8, 4)
+    torch.testing.assert_close(out[ACTION_KEY], out[ACTION_CHUNK_KEY][:, 0])
+
+
+def test_eval_cache_reused_and_invalidated(cpu_policy):
+    calls = []
+    cpu_policy.hyper.register_forward_hook(lambda m, args, out: calls.append(1))
+    cpu_policy.eval()
+    with torch.no_grad():
+        cpu_policy(state_batch(["open the drawer"] * 3))
+        cpu_policy(state_batch(["open the drawer"] * 3))
+        assert len(calls) == 1
+        cpu_policy(state_batch(["close the drawer"] * 3))
+        assert len(calls) == 2
+    cpu_policy.train()
+    cpu_policy(state_batch(["close the drawer"] * 3))
+    cpu_policy(state_batch(["close the drawer"] * 3))
+    assert len(calls) == 4
+
+
+def test_rows_follow_their_own_instruction(cpu_policy):
+    cpu_policy.eval()
+    td = state_batch(["open the drawer", "push the puck"])
+    with torch.no_grad():
+        both = cpu_policy(td.clone())[ACTION_CHUNK_KEY]
+        alone = cpu_policy(td[1:].clone())[ACTION_CHUNK_KEY]
+    torch.testing.assert_close(both[1:], alone, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(both[0], both[1])
+
+
+def test_nested_batch_and_single_string(cpu_policy):
+    td = TensorDict(
+        {INSTRUCTION_KEY: "reach the goal", STATE_KEY: torch.randn(2, 3, 39)}, batch_size=[2, 3]
+    )
+    assert cpu_policy(td)[ACTION_CHUNK_KEY].shape == (2, 3, 8, 4)
+
+
+def test_empty_instruction_and_wrong_state(cpu_policy):
+    with pytest.raises(ValueError, match="Empty instruction"):
+        cpu_policy(state_batch(["open the drawer", "  "]))
+    with pytest.raises(ValueError, match="state_dim=39"):
+        cpu_policy(state_batch(["open the drawer"], dim=12))
+
+
+def test_paper_preset_one_forward_on_cpu(text_encoder):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        policy = build_disc_policy("paper", text_encoder, libero_obs_config(), action_dim=7)
+    assert policy.spec.num_params == 736_056
+    cfg = libero_obs_config()
+    td = TensorDict(
+        {
+            INSTRUCTION_KEY: ["turn on the stove", "open the microwave"],
+            cfg.image_keys[0]: torch.randint(0, 255, (2, 128, 128, 3), dtype=torch.uint8),
+            cfg.image_keys[1]: torch.randint(0, 255, (2, 128, 128, 3), dtype=torch.uint8),
+            STATE_KEY: torch.randn(2, 8),
+        },
+        batch_size=[2],
+    )
+    with torch.no_grad():
+        out = policy(td)
+    assert out[ACTION_CHUNK_KEY].shape == (2, 8, 7)
+    assert torch.isfinite(out[ACTION_CHUNK_KEY]).all()
+
+
+def test_text_encoder_cache_and_mask(text_encoder):
+    tokens, mask = text_encoder.encode(
+        ["open the drawer", "pick up the red mug and put it on the plate"]
+    )
+    assert tokens.shape == (2, 32, 384) and mask.dtype == torch.bool
+    assert mask[0].sum() < mask[1].sum()
+    again, _ = text_encoder.encode(["open the drawer"])
+    assert torch.equal(again[0], tokens[0])
+
+
+def test_text_encoder_loads_a_local_t5_directory(tmp_path, text_encoder):
+    from transformers import T5Config, T5EncoderModel
+
+    cfg = T5Config(
+        vocab_size=text_encoder.tokenizer.vocab_size,
+        d_model=32,
+        d_kv=8,
+        d_ff=64,
+        num_layers=1,
+        num_heads=4,
+    )
+    T5EncoderModel(cfg).save_pretrained(tmp_path)
+    text_encoder.tokenizer.save_pretrained(tmp_path)
+    enc = FrozenTextEncoder.from_config(TextEncoderConfig(model=str(tmp_path), max_length=16))
+    tokens, mask = enc.encode(["turn on the stove"])
+    assert enc.feature_dim == 32 and tokens.shape == (1, 16, 32)
+
+
+def test_text_encoder_missing_model_message(tmp_path):
+    with pytest.raises(OSError, match="local directory"):
+        FrozenTextEncoder.from_config(TextEncoderConfig(model=str(tmp_path / "nope")))
+
+
+def test_resnet_weights_file_loads_without_pickle(tmp_path):
+    from safetensors.torch import save_file
+    from torchvision.models import resnet18
+
+    from disc_modules.vision import resnet18_groupnorm
+
+    reference = resnet18(weights=None)
+    torch.save(reference.state_dict(), tmp_path / "r18.pth")
+    save_file(
+        {k: v.contiguous() for k, v in reference.state_dict().items()},
+        str(tmp_path / "r18.safetensors"),
+    )
+    for name in ("r18.pth", "r18.safetensors"):
+        net = resnet18_groupnorm(weights_path=str(tmp_path / name))
+        torch.testing.assert_close(net.conv1.weight, reference.conv1.weight)
+        torch.testing.assert_close(net.layer1[0].bn1.weight, reference.layer1[0].bn1.weight)
+    torch.save({"foo": torch.zeros(1)}, tmp_path / "bad.pth")
+    with pytest.raises(ValueError, match="not a ResNet-18"):
+        resnet18_groupnorm(weights_path=str(tmp_path / "bad.pth"))
