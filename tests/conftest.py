@@ -9,6 +9,8 @@ from disc_modules.keys import TASK_MASK_KEY, TASK_TOKENS_KEY
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Tiny models: one thread is faster than two fighting over the cores with other work.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)

@@ -1,0 +1,51 @@
+"""Command-line parsing from a dataclass: one flag per field, help from the field's metadata."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from collections.abc import Sequence
+
+__all__ = ["parse_dataclass", "arg"]
+
+
+def arg(default, help: str, **kwargs):  # noqa: A002 - mirrors argparse
+    """A dataclass field with a help string (``default`` may be a factory for lists)."""
+    if callable(default):
+        return dataclasses.field(default_factory=default, metadata={"help": help, **kwargs})
+    return dataclasses.field(default=default, metadata={"help": help, **kwargs})
+
+
+def parse_dataclass(cls, argv: Sequence[str] | None = None, description: str | None = None):
+    """Parse ``--field-name value`` flags into an instance of the dataclass ``cls``."""
+    parser = argparse.ArgumentParser(description=description or cls.__doc__,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        kind = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        help_text = f.metadata.get("help", "")
+        origin, targs = typing.get_origin(kind), typing.get_args(kind)
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
+            continue
+        if origin in (list, tuple):
+            parser.add_argument(flag, nargs="*", type=targs[0], default=default, help=help_text)
+            continue
+        if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+            inner = [t for t in targs if t is not type(None)][0]
+            parser.add_argument(flag, type=_none_or(inner), default=default, help=help_text)
+            continue
+        choices = f.metadata.get("choices")
+        parser.add_argument(flag, type=kind, default=default, choices=choices, help=help_text)
+    return cls(**{k.replace("-", "_"): v for k, v in vars(parser.parse_args(argv)).items()})
+
+
+def _none_or(kind):
+    def convert(text: str):
+        return None if text.lower() == "none" else kind(text)
+
+    convert.__name__ = kind.__name__
+    return convert

@@ -1,0 +1,1 @@
+"""Demonstration data: collection, import, action chunks and task-grouped sampling."""

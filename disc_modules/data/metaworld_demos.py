@@ -1,0 +1,243 @@
+"""Scripted-expert demonstrations for Meta-World, stored as memmap TensorDicts.
+
+Layout of a demo directory ``root``::
+
+    root/manifest.json          settings + per-task entries (written last, atomically)
+    root/tasks/<task>/          one memmap TensorDict per finished task
+    root/tasks/.<task>.partial/ a task being written (ignored, removed on resume)
+
+A task directory appears only through an atomic rename once all its demos are
+on disk, and the manifest entry is written after it, so a killed collection
+never leaves a half-written task that :func:`load_demos` would read. Rerunning
+:func:`collect_demos` keeps finished tasks and redoes the rest.
+
+Each transition holds the TorchRL VLA keys ``("observation","state")`` (39,
+float32), ``("observation","image")`` in pixel mode (S, S, 3 uint8),
+``"action"`` (4, clipped to [-1, 1]), plus ``"task_id"``, ``"episode"`` (unique
+over the storage) and ``"step"``. Episodes end at the expert's first success.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+from dataclasses import asdict, dataclass, field
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from disc_modules.envs.metaworld import (
+    MetaWorldConfig,
+    config_seed,
+    expert_policy,
+    make_gym_env,
+    metaworld_tasks,
+    render_image,
+    task_instruction,
+)
+from disc_modules.keys import ACTION_KEY, EPISODE_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, TASK_ID_KEY
+
+__all__ = ["DemoConfig", "collect_demos", "collect_task", "load_demos", "DemoSet"]
+
+_MANIFEST = "manifest.json"
+
+
+@dataclass
+class DemoConfig:
+    """What to collect.
+
+    Attributes:
+        tasks: Meta-World task names (default: the 45 ML45 train tasks).
+        demos_per_task: successful demonstrations per task (paper setting: 100).
+        max_attempts_per_task: give up on a task after this many episodes.
+        env: observation settings (state or pixels, camera, size, step limit).
+        workers: processes collecting tasks in parallel.
+    """
+
+    tasks: list[str] = field(default_factory=lambda: metaworld_tasks("ml45_train"))
+    demos_per_task: int = 100
+    max_attempts_per_task: int = 1000
+    env: MetaWorldConfig = field(default_factory=MetaWorldConfig)
+    workers: int = 2
+
+
+def collect_task(task: str, task_id: int, num_demos: int, max_attempts: int, env_config: MetaWorldConfig) -> tuple[TensorDict, dict]:
+    """Roll out the scripted expert on seeded configurations until ``num_demos`` succeed.
+
+    Returns:
+        ``(transitions, info)``: a TensorDict ``[N]`` and a dict with the seeds
+        of the kept demos, the failed seeds, and the number of attempts.
+    """
+    env = make_gym_env(task, env_config)
+    policy = expert_policy(task)
+    pixels = env_config.obs_mode == "pixels"
+    episodes, kept_seeds, failed_seeds = [], [], []
+    attempt = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the experts warn that their gains exceed [-1, 1]
+        while len(episodes) < num_demos and attempt < max_attempts:
+            seed = config_seed(task, attempt, "demo")
+            attempt += 1
+            env.seed(seed)
+            state, _ = env.reset()
+            states, actions, images = [], [], []
+            success = False
+            for _ in range(env_config.max_steps):
+                action = np.clip(policy.get_action(state), -1.0, 1.0).astype(np.float32)
+                states.append(state.astype(np.float32))
+                actions.append(action)
+                if pixels:
+                    images.append(render_image(env))
+                state, _, _, _, info = env.step(action)
+                if info["success"]:
+                    success = True
+                    break
+            if success:
+                episodes.append((states, actions, images))
+                kept_seeds.append(seed)
+            else:
+                failed_seeds.append(seed)
+    env.close()
+    if len(episodes) < num_demos:
+        raise RuntimeError(
+            f"{task}: only {len(episodes)}/{num_demos} expert demos succeeded in {max_attempts} attempts; "
+            "raise max_attempts_per_task."
+        )
+    lengths = [len(a) for _, a, _ in episodes]
+    data = {
+        STATE_KEY: torch.from_numpy(np.concatenate([np.stack(s) for s, _, _ in episodes])),
+        ACTION_KEY: torch.from_numpy(np.concatenate([np.stack(a) for _, a, _ in episodes])),
+        TASK_ID_KEY: torch.full((sum(lengths),), task_id, dtype=torch.long),
+        EPISODE_KEY: torch.repeat_interleave(torch.arange(len(episodes)), torch.tensor(lengths)),
+        STEP_KEY: torch.cat([torch.arange(n) for n in lengths]),
+    }
+    if pixels:
+        data[IMAGE_KEY] = torch.from_numpy(np.concatenate([np.stack(i) for _, _, i in episodes]))
+    td = TensorDict(data, batch_size=[sum(lengths)])
+    info = {"demo_seeds": kept_seeds, "failed_seeds": failed_seeds, "attempts": attempt, "transitions": sum(lengths)}
+    return td, info
+
+
+def _collect_to_disk(args: tuple) -> tuple[str, dict]:
+    root, task, task_id, num_demos, max_attempts, env_config = args
+    torch.set_num_threads(1)
+    td, info = collect_task(task, task_id, num_demos, max_attempts, env_config)
+    tasks_dir = Path(root) / "tasks"
+    partial = tasks_dir / f".{task}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    td.memmap(partial)
+    os.replace(partial, tasks_dir / task)  # atomic: the task becomes visible complete or not at all
+    return task, info
+
+
+def _read_manifest(root: Path) -> dict | None:
+    path = root / _MANIFEST
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _write_manifest(root: Path, manifest: dict) -> None:
+    tmp = root / f".{_MANIFEST}.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, root / _MANIFEST)
+
+
+def collect_demos(root: str | Path, config: DemoConfig | None = None, progress: bool = True) -> dict:
+    """Collect (or finish collecting) expert demos into ``root``.
+
+    Tasks already complete in ``root`` with the same settings are kept; the
+    others are (re)collected. Raises if ``root`` holds demos made with other
+    settings (pass another directory).
+
+    Returns:
+        The manifest dict.
+    """
+    from tqdm.auto import tqdm
+
+    config = config or DemoConfig()
+    root = Path(root)
+    (root / "tasks").mkdir(parents=True, exist_ok=True)
+    settings = {"demos_per_task": config.demos_per_task, "env": asdict(config.env)}
+    manifest = _read_manifest(root) or {"settings": settings, "tasks": {}}
+    if manifest["settings"] != settings:
+        raise ValueError(
+            f"{root} holds demos collected with {manifest['settings']}, not {settings}; "
+            "use another directory or delete it."
+        )
+    for stale in (root / "tasks").glob(".*.partial"):
+        shutil.rmtree(stale, ignore_errors=True)
+    todo = [t for t in config.tasks if not (t in manifest["tasks"] and (root / "tasks" / t).is_dir())]
+    jobs = [
+        (str(root), t, metaworld_tasks("all").index(t), config.demos_per_task, config.max_attempts_per_task, config.env)
+        for t in todo
+    ]
+    bar = tqdm(total=len(config.tasks), initial=len(config.tasks) - len(todo), desc="demos", unit="task",
+               disable=not progress)
+    results = map(_collect_to_disk, jobs)
+    pool = None
+    if config.workers > 1 and len(jobs) > 1:
+        # A dead worker raises BrokenProcessPool here instead of hanging the collection.
+        pool = ProcessPoolExecutor(config.workers, mp_context=get_context("spawn"))
+        results = (f.result() for f in as_completed([pool.submit(_collect_to_disk, j) for j in jobs]))
+    try:
+        for task, info in results:
+            manifest["tasks"][task] = {"instruction": task_instruction(task), **info}
+            _write_manifest(root, manifest)
+            bar.set_postfix(task=task, failed=len(info["failed_seeds"]))
+            bar.update()
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    return manifest
+
+
+@dataclass
+class DemoSet:
+    """Demonstrations loaded for training.
+
+    Attributes:
+        data: all transitions, TensorDict ``[N]`` (``task_id`` remapped to ``tasks`` order,
+            ``episode`` made unique over tasks).
+        tasks: task names; ``task_id`` indexes this list.
+        instructions: one instruction per task.
+        manifest: the collection manifest.
+    """
+
+    data: TensorDict
+    tasks: list[str]
+    instructions: list[str]
+    manifest: dict
+
+
+def load_demos(root: str | Path, tasks: list[str] | None = None, instruction_style: str = "natural") -> DemoSet:
+    """Read finished tasks from a demo directory (unfinished ones are never read).
+
+    Args:
+        root: the directory given to :func:`collect_demos`.
+        tasks: which tasks (default: all finished ones, in manifest order).
+        instruction_style: ``"natural"`` or ``"name"``.
+    """
+    root = Path(root)
+    manifest = _read_manifest(root)
+    if manifest is None:
+        raise FileNotFoundError(f"No {_MANIFEST} in {root}: collect demos first (collect_demos / the recipe).")
+    finished = [t for t in manifest["tasks"] if (root / "tasks" / t).is_dir()]
+    tasks = list(tasks) if tasks is not None else finished
+    missing = [t for t in tasks if t not in finished]
+    if missing:
+        raise FileNotFoundError(f"{root} has no finished demos for {missing}; rerun the collection.")
+    parts, offset = [], 0
+    for i, task in enumerate(tasks):
+        td = TensorDict.load_memmap(root / "tasks" / task).clone()  # into RAM, detached from the files
+        td[TASK_ID_KEY] = torch.full_like(td[TASK_ID_KEY], i)
+        td[EPISODE_KEY] = td[EPISODE_KEY] + offset
+        offset = int(td[EPISODE_KEY].max()) + 1
+        parts.append(td)
+    instructions = [task_instruction(t, instruction_style) for t in tasks]
+    return DemoSet(torch.cat(parts), tasks, instructions, manifest)

@@ -1,0 +1,1 @@
+"""Environment factories for TorchRL (Meta-World, LIBERO)."""

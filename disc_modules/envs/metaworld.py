@@ -1,0 +1,184 @@
+"""Meta-World v3 tasks: instructions, seeded configurations, gym and TorchRL envs."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+
+import numpy as np
+import torch
+
+__all__ = [
+    "MetaWorldConfig",
+    "metaworld_tasks",
+    "task_instruction",
+    "task_category",
+    "ML45_CATEGORIES",
+    "config_seed",
+    "make_gym_env",
+    "make_torchrl_env",
+    "expert_policy",
+    "DEMO_SEED_BASE",
+    "EVAL_SEED_BASE",
+]
+
+#: Demo episode ``e`` of task ``t`` (index in the 50-task list) uses seed
+#: ``DEMO_SEED_BASE + 10_000 * t + attempt``; evaluation uses ``EVAL_SEED_BASE + ...``.
+#: Both ranges hold 10,000 seeds per task, so demo and evaluation configurations
+#: never share a seed.
+DEMO_SEED_BASE = 0
+EVAL_SEED_BASE = 1_000_000
+_SEEDS_PER_TASK = 10_000
+
+#: The paper's four ML45 categories (appendix table minus the 5 test tasks).
+ML45_CATEGORIES = ("open&close", "pick&place", "press&pull", "others")
+
+
+@lru_cache(maxsize=1)
+def _task_table() -> dict:
+    text = resources.files("disc_modules.data").joinpath("metaworld_tasks.json").read_text()
+    return json.loads(text)
+
+
+def metaworld_tasks(split: str = "ml45_train") -> list[str]:
+    """Task names (without ``-v3``) of ``"ml45_train"`` (45), ``"ml45_test"`` (5) or ``"all"`` (50)."""
+    table = _task_table()
+    if split == "all":
+        return table["ml45_train"] + table["ml45_test"]
+    if split not in ("ml45_train", "ml45_test"):
+        raise ValueError(f"split must be 'ml45_train', 'ml45_test' or 'all', got {split!r}.")
+    return list(table[split])
+
+
+def _check_task(task: str) -> str:
+    task = task.removesuffix("-v3")
+    if task not in _task_table()["tasks"]:
+        raise ValueError(f"Unknown Meta-World task {task!r}; known: {', '.join(metaworld_tasks('all'))}.")
+    return task
+
+
+def task_instruction(task: str, style: str = "natural") -> str:
+    """The instruction of ``task``: ``"natural"`` (written for this project) or ``"name"`` (e.g. "pick place")."""
+    task = _check_task(task)
+    if style == "name":
+        return task.replace("-", " ")
+    if style != "natural":
+        raise ValueError(f"instruction style must be 'natural' or 'name', got {style!r}.")
+    return _task_table()["tasks"][task]["instruction"]
+
+
+def task_category(task: str) -> str:
+    """The paper's category of ``task`` (one of :data:`ML45_CATEGORIES`)."""
+    return _task_table()["tasks"][_check_task(task)]["category"]
+
+
+def config_seed(task: str, attempt: int, purpose: str = "demo") -> int:
+    """Seed of the ``attempt``-th initial configuration of ``task`` for ``"demo"`` or ``"eval"``."""
+    if not 0 <= attempt < _SEEDS_PER_TASK:
+        raise ValueError(f"attempt must lie in [0, {_SEEDS_PER_TASK}), got {attempt}.")
+    base = {"demo": DEMO_SEED_BASE, "eval": EVAL_SEED_BASE}[purpose]
+    return base + _SEEDS_PER_TASK * metaworld_tasks("all").index(_check_task(task)) + attempt
+
+
+@dataclass
+class MetaWorldConfig:
+    """Observation settings of a Meta-World env.
+
+    Attributes:
+        obs_mode: ``"state"`` (39-dim) or ``"pixels"`` (camera image + the state).
+        camera: camera for pixels (``corner``/``corner2``/``corner3`` images are
+            turned upright, they come out upside down).
+        image_size: square image side in pixels.
+        max_steps: episode step limit (Meta-World: 500).
+    """
+
+    obs_mode: str = "state"
+    camera: str = "corner2"
+    image_size: int = 128
+    max_steps: int = 500
+
+
+def _fast_render(env) -> None:
+    """No shadows, reflections or multisampling: 65-110 ms -> 5-12 ms per frame on CPU."""
+    model = env.model
+    model.light_castshadow[:] = 0
+    model.mat_reflectance[:] = 0
+    model.vis.quality.offsamples = 0
+
+
+def make_gym_env(task: str, config: MetaWorldConfig | None = None):
+    """A goal-observable Meta-World env whose configuration is drawn from its seed.
+
+    Call ``env.seed(config_seed(...))`` before ``reset()`` to choose the
+    configuration (object and goal positions). With pixels, ``env.render()``
+    returns an upright ``(S, S, 3)`` uint8 image.
+    """
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+    config = config or MetaWorldConfig()
+    task = _check_task(task)
+    pixels = config.obs_mode == "pixels"
+    if config.obs_mode not in ("state", "pixels"):
+        raise ValueError(f"obs_mode must be 'state' or 'pixels', got {config.obs_mode!r}.")
+    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](
+        seed=0, render_mode="rgb_array" if pixels else None
+    )
+    env._freeze_rand_vec = False  # draw a new configuration at each reset ...
+    env.seeded_rand_vec = True  # ... from env.np_random, i.e. from env.seed(...)
+    env.max_path_length = config.max_steps
+    if pixels:
+        env.camera_name = config.camera
+        env.width = env.height = config.image_size
+        renderer = env.mujoco_renderer
+        renderer.camera_name, renderer.camera_id = config.camera, None
+        renderer.width = renderer.height = config.image_size
+        env.model.vis.global_.offwidth = max(env.model.vis.global_.offwidth, config.image_size)
+        env.model.vis.global_.offheight = max(env.model.vis.global_.offheight, config.image_size)
+        _fast_render(env)
+        env._flip_image = config.camera.startswith("corner")
+    return env
+
+
+def render_image(env) -> np.ndarray:
+    """The env's camera image, upright, ``(S, S, 3)`` uint8."""
+    frame = env.render()
+    if getattr(env, "_flip_image", False):
+        frame = frame[::-1, ::-1]
+    return np.ascontiguousarray(frame)
+
+
+def expert_policy(task: str):
+    """Meta-World's scripted expert for ``task`` (``get_action(obs) -> (4,)``)."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    return ENV_POLICY_MAP[f"{_check_task(task)}-v3"]()
+
+
+def make_torchrl_env(
+    task: str,
+    seeds: list[int],
+    config: MetaWorldConfig | None = None,
+    instruction_style: str = "natural",
+    device: str | torch.device = "cpu",
+):
+    """A TorchRL env of ``task`` that cycles through the given configuration seeds.
+
+    Observations: ``("observation","state")`` (39, float32), for pixels also
+    ``("observation","image")`` (S, S, 3 uint8); ``"language_instruction"``;
+    ``"success"`` (bool, from ``info["success"]``). Episodes stop at the step
+    limit or at the first success (success "at any step" is then the last step's).
+
+    Args:
+        task: Meta-World task name.
+        seeds: configuration seeds for successive resets (cycled).
+        config: observation settings.
+        instruction_style: ``"natural"`` or ``"name"``.
+        device: device of the env's tensors.
+    """
+    from disc_modules.envs.torchrl_metaworld import MetaWorldTorchRLEnv
+
+    return MetaWorldTorchRLEnv(
+        task, seeds, config or MetaWorldConfig(), task_instruction(task, instruction_style), device=device
+    )

@@ -1,0 +1,94 @@
+"""TorchRL wrapping of the seeded Meta-World envs."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import GymWrapper, TransformedEnv
+from torchrl.envs.gym_like import default_info_dict_reader
+from torchrl.envs.transforms import Compose, InitTracker, RenameTransform
+
+from disc_modules.envs.metaworld import MetaWorldConfig, make_gym_env, render_image
+from disc_modules.envs.transforms import InstructionTransform
+from disc_modules.keys import IMAGE_KEY, STATE_KEY
+
+__all__ = ["SeededMetaWorld", "MetaWorldTorchRLEnv"]
+
+
+class SeededMetaWorld(gym.Env):
+    """Gymnasium view of a Meta-World task for TorchRL's ``GymWrapper``.
+
+    * each reset seeds the next configuration from ``seeds`` (cycled);
+    * actions are clipped to [-1, 1] (as the env does internally);
+    * ``terminated`` at the first success, ``truncated`` at ``max_steps``;
+    * ``info["success"]`` is a float32 array; observations are float32 (and an
+      upright uint8 image in pixel mode).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: str, seeds: list[int], config: MetaWorldConfig):
+        if not seeds:
+            raise ValueError("SeededMetaWorld needs at least one configuration seed.")
+        self.env = make_gym_env(task, config)
+        self.seeds = list(seeds)
+        self.config = config
+        self._episode = 0
+        self._steps = 0
+        spaces = {"mw_state": gym.spaces.Box(-np.inf, np.inf, (39,), np.float32)}
+        if config.obs_mode == "pixels":
+            s = config.image_size
+            spaces["mw_image"] = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
+        self.observation_space = gym.spaces.Dict(spaces)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+
+    def _obs(self, state: np.ndarray) -> dict:
+        obs = {"mw_state": state.astype(np.float32)}
+        if self.config.obs_mode == "pixels":
+            obs["mw_image"] = render_image(self.env)
+        return obs
+
+    def reset(self, seed=None, options=None):
+        self.env.seed(self.seeds[self._episode % len(self.seeds)])
+        self._episode += 1
+        self._steps = 0
+        state, _ = self.env.reset()
+        return self._obs(state), {"success": np.zeros((), np.float32)}
+
+    def step(self, action):
+        state, reward, _, _, info = self.env.step(np.clip(action, -1.0, 1.0))
+        self._steps += 1
+        success = bool(info["success"])
+        truncated = self._steps >= self.config.max_steps
+        return self._obs(state), float(reward), success, truncated and not success, {
+            "success": np.asarray(success, np.float32)
+        }
+
+    def close(self):
+        self.env.close()
+
+
+def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
+    task: str, seeds: list[int], config: MetaWorldConfig, instruction: str, device: str | torch.device = "cpu"
+) -> TransformedEnv:
+    """``GymWrapper(SeededMetaWorld)`` with VLA keys, the success flag and the instruction."""
+    base = GymWrapper(SeededMetaWorld(task, seeds, config), device=device)
+    # reads info["success"]; the spec is given so that no dummy rollout (which
+    # would consume a configuration seed) is needed to discover it
+    base.set_info_dict_reader(
+        default_info_dict_reader(["success"], spec=Composite(success=Unbounded((), dtype=torch.float32)))
+    )
+    in_keys, out_keys = ["mw_state"], [STATE_KEY]
+    if config.obs_mode == "pixels":
+        in_keys.append("mw_image")
+        out_keys.append(IMAGE_KEY)
+    return TransformedEnv(
+        base,
+        Compose(
+            RenameTransform(in_keys=in_keys, out_keys=out_keys),
+            InstructionTransform(instruction),
+            InitTracker(),  # "is_init" marks episode starts (temporal ensembling resets on it)
+        ),
+    )

@@ -1,0 +1,298 @@
+"""Behaviour-cloning trainer for any policy of the library.
+
+* data: a TorchRL ``TensorDictReplayBuffer`` over the demo transitions, with
+  uniform transition sampling (the paper) or task-grouped batches
+  (:class:`~disc_modules.data.sampler.TaskGroupedSampler`);
+* loss: TorchRL's ``BCLoss`` (MSE on the action chunk, padded steps masked);
+* AdamW + linear warm-up + cosine decay, optional grad clipping, bf16
+  autocast on CUDA, optional ``torch.compile``;
+* checkpoints: ``torchrl.checkpoint.Checkpoint`` (tensor payloads as
+  TensorDict memmaps + JSON, no pickle), written atomically, resumed exactly
+  (model, optimizer, schedule, RNG, step);
+* TorchRL loggers (CSV by default), a tqdm bar with loss and samples/s;
+* multi-GPU / multi-process by ``torchrun`` (DDP; gloo on CPU, NCCL on CUDA).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.checkpoint import Checkpoint, GlobalRNGState
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.objectives import BCLoss
+
+from disc_modules.data.sampler import TaskGroupedSampler
+from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, TASK_ID_KEY
+
+__all__ = ["TrainConfig", "BCTrainer", "make_replay_buffer", "resolve_device"]
+
+
+@dataclass
+class TrainConfig:
+    """Trainer settings (defaults follow the paper where it gives one).
+
+    Attributes:
+        steps: optimisation steps.
+        batch_size: transitions per step per process (paper: 256).
+        lr: AdamW learning rate (paper: 1e-4).
+        weight_decay: AdamW weight decay on weight matrices (paper: 1e-4);
+            biases, norms and embeddings get none.
+        warmup_steps: linear warm-up before the cosine decay.
+        min_lr_ratio: the cosine ends at ``lr * min_lr_ratio``.
+        grad_clip: max global grad norm (``None`` = no clipping; the paper
+            clips only DiT).
+        sampling: ``"grouped"`` (K tasks x M transitions per batch: one weight
+            generation per task) or ``"uniform"`` (the paper's transition sampling).
+        tasks_per_batch: K for grouped sampling.
+        amp: bf16 autocast when training on CUDA.
+        compile: ``torch.compile`` the policy's modules.
+        log_every: steps between log lines.
+        checkpoint_every: steps between checkpoints (also saved at the end and on Ctrl-C).
+        seed: base seed (each DDP rank adds its rank).
+        device: ``"auto"`` (CUDA if available), ``"cpu"`` or ``"cuda[:i]"``.
+        logger: ``"csv"``, ``"tensorboard"``, ``"wandb"`` or ``"none"``.
+        progress: show a progress bar.
+    """
+
+    steps: int = 20_000
+    batch_size: int = 256
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.0
+    grad_clip: float | None = None
+    sampling: str = "grouped"
+    tasks_per_batch: int = 16
+    amp: bool = True
+    compile: bool = False
+    log_every: int = 100
+    checkpoint_every: int = 1000
+    seed: int = 0
+    device: str = "auto"
+    logger: str = "csv"
+    progress: bool = True
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU (under torchrun: this rank's GPU)."""
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        return torch.device("cpu")
+    return torch.device(name)
+
+
+def make_replay_buffer(
+    data: TensorDictBase,
+    batch_size: int,
+    sampling: str = "grouped",
+    tasks_per_batch: int = 16,
+    scratch_dir: str | Path | None = None,
+) -> TensorDictReplayBuffer:
+    """A replay buffer holding ``data`` (with chunks) and sampling BC batches.
+
+    Args:
+        data: transitions ``[N]`` with ``"task_id"``.
+        batch_size: transitions per sample.
+        sampling: ``"grouped"`` or ``"uniform"``.
+        tasks_per_batch: K for grouped sampling.
+        scratch_dir: memory-map the storage there (for image data larger than RAM);
+            ``None`` keeps it in memory.
+    """
+    n = data.batch_size[0]
+    storage = LazyMemmapStorage(n, scratch_dir=scratch_dir) if scratch_dir else LazyTensorStorage(n)
+    if sampling == "grouped":
+        sampler = TaskGroupedSampler(data.get(TASK_ID_KEY), tasks_per_batch)
+    elif sampling == "uniform":
+        sampler = RandomSampler()
+    else:
+        raise ValueError(f"sampling must be 'grouped' or 'uniform', got {sampling!r}.")
+    buffer = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size)
+    buffer.extend(data.exclude(INSTRUCTION_KEY))
+    return buffer
+
+
+class _Progress:
+    """Step counter checkpointed beside the model."""
+
+    def __init__(self) -> None:
+        self.step = 0
+
+    def state_dict(self) -> dict:
+        return {"step": self.step}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.step = int(state["step"])
+
+
+def _param_groups(module: nn.Module, weight_decay: float) -> list[dict]:
+    decay, no_decay = [], []
+    for name, p in module.named_parameters():
+        if not p.requires_grad:
+            continue
+        # matrices decay; biases, norm scales, embeddings / queries (1-D or named so) do not
+        (decay if p.dim() >= 2 and "embed" not in name and "queries" not in name else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+class BCTrainer:
+    """Trains ``policy`` by behaviour cloning on a replay buffer of demos.
+
+    Args:
+        policy: a TensorDict actor writing ``("vla_action","chunk")`` from the
+            VLA keys (any policy of the library).
+        buffer: from :func:`make_replay_buffer`.
+        instructions: instruction of each task id (attached to sampled batches).
+        config: :class:`TrainConfig`.
+        out_dir: where logs and checkpoints go.
+    """
+
+    def __init__(
+        self,
+        policy: nn.Module,
+        buffer: TensorDictReplayBuffer,
+        instructions: list[str],
+        config: TrainConfig,
+        out_dir: str | Path,
+    ):
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.device = resolve_device(config.device)
+        self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+        if self.distributed and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        self.rank = dist.get_rank() if self.distributed else 0
+        self.is_main = self.rank == 0
+        self.policy = policy.to(self.device)
+        if hasattr(policy, "text_encoder"):
+            policy.text_encoder.to(self.device)
+        self.buffer = buffer
+        self.instructions = list(instructions)
+        self.loss_module = BCLoss(self.policy, loss_function="l2")
+        self.loss_module.set_keys(action=ACTION_CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
+        if config.compile:
+            for child in self.policy.children():
+                child.compile()
+        self.model = self.loss_module
+        if self.distributed:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = nn.parallel.DistributedDataParallel(self.loss_module, device_ids=ids)
+        self.optimizer = torch.optim.AdamW(_param_groups(self.loss_module, config.weight_decay), lr=config.lr)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
+        self.progress = _Progress()
+        self.rng = GlobalRNGState()
+        self.checkpoint = Checkpoint(
+            policy=self.policy,
+            optimizer=self.optimizer,
+            scheduler=self.scheduler,
+            progress=self.progress,
+            rng=self.rng,
+        )
+        self.logger = self._make_logger() if self.is_main else None
+
+    # ----------------------------------------------------------- schedule
+    def _lr_factor(self, step: int) -> float:
+        c = self.config
+        if step < c.warmup_steps:
+            return (step + 1) / c.warmup_steps
+        span = max(1, c.steps - c.warmup_steps)
+        t = min(1.0, (step - c.warmup_steps) / span)
+        return c.min_lr_ratio + (1 - c.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+
+    def _make_logger(self):
+        if self.config.logger == "none":
+            return None
+        from torchrl.record.loggers import get_logger
+
+        return get_logger(self.config.logger, logger_name=str(self.out_dir), experiment_name="train")
+
+    # ---------------------------------------------------------- checkpoints
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out_dir / "checkpoints" / "last"
+
+    def save(self) -> Path:
+        """Write the checkpoint atomically (only on rank 0)."""
+        if self.is_main:
+            self.checkpoint.save(self.checkpoint_path, metadata={"config": asdict(self.config)})
+        return self.checkpoint_path
+
+    def maybe_resume(self) -> bool:
+        """Load the last checkpoint of ``out_dir`` if there is one."""
+        if not self.checkpoint_path.exists():
+            return False
+        self.checkpoint.load(self.checkpoint_path, map_location=self.device)
+        return True
+
+    # ---------------------------------------------------------------- step
+    def sample(self) -> TensorDictBase:
+        batch = self.buffer.sample()
+        task_ids = batch.get(TASK_ID_KEY).tolist()
+        # Instructions are strings: kept out of the tensor storage, attached per batch.
+        batch.set(INSTRUCTION_KEY, [self.instructions[i] for i in task_ids])
+        return batch.to(self.device)
+
+    def train_step(self, batch: TensorDictBase) -> float:
+        autocast = self.config.amp and self.device.type == "cuda"
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=autocast):
+            loss = self.model(batch)["loss_bc"]
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.grad_clip is not None:
+            nn.utils.clip_grad_norm_(self.loss_module.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        return loss.detach()
+
+    def train(self) -> dict:
+        """Run until ``config.steps``; Ctrl-C saves a checkpoint, then re-raises.
+
+        Returns:
+            ``{"step", "loss", "samples_per_s"}`` of the last logging window.
+        """
+        from tqdm.auto import tqdm
+
+        c = self.config
+        torch.manual_seed(c.seed + self.rank)
+        resumed = self.maybe_resume()
+        self.policy.train()
+        bar = tqdm(total=c.steps, initial=self.progress.step, desc="train", disable=not (c.progress and self.is_main))
+        window_loss, window_n, t0 = 0.0, 0, time.perf_counter()
+        stats = {"step": self.progress.step, "loss": float("nan"), "samples_per_s": 0.0, "resumed": resumed}
+        try:
+            while self.progress.step < c.steps:
+                loss = self.train_step(self.sample())
+                self.progress.step += 1
+                window_loss += float(loss)
+                window_n += 1
+                step = self.progress.step
+                if step % c.log_every == 0 or step == c.steps:
+                    dt = time.perf_counter() - t0
+                    stats.update(step=step, loss=window_loss / window_n,
+                                 samples_per_s=window_n * c.batch_size / max(dt, 1e-9))
+                    if self.logger is not None:
+                        self.logger.log_scalar("loss_bc", stats["loss"], step=step)
+                        self.logger.log_scalar("lr", self.scheduler.get_last_lr()[0], step=step)
+                        self.logger.log_scalar("samples_per_s", stats["samples_per_s"], step=step)
+                    bar.set_postfix(loss=f"{stats['loss']:.4f}", sps=f"{stats['samples_per_s']:.0f}")
+                    window_loss, window_n, t0 = 0.0, 0, time.perf_counter()
+                if step % c.checkpoint_every == 0 and step < c.steps:
+                    self.save()
+                bar.update()
+        except KeyboardInterrupt:
+            self.save()
+            bar.close()
+            print(f"\nInterrupted at step {self.progress.step}: checkpoint saved to {self.checkpoint_path}; "
+                  "rerun the same command to resume.")
+            raise
+        bar.close()
+        self.save()
+        return stats

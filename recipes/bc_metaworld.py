@@ -1,0 +1,220 @@
+"""Meta-World ML45 end to end: expert demos -> BC training -> evaluation -> results table.
+
+    python recipes/bc_metaworld.py                       # 45 tasks, state obs, CPU preset
+    python recipes/bc_metaworld.py --preset paper --device cuda --obs pixels
+    python recipes/bc_metaworld.py --eval-only --checkpoint results/metaworld_ml45_state.safetensors \
+        --eval-seed-offset 20 --results results/reeval.json
+
+Every stage resumes: finished demo tasks are kept, training restarts from the
+last checkpoint in ``--out-dir`` (Ctrl-C writes one), evaluation reruns.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+from disc_modules.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.data.chunks import add_action_chunks  # noqa: E402
+from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
+from disc_modules.envs.metaworld import (  # noqa: E402
+    ML45_CATEGORIES,
+    MetaWorldConfig,
+    config_seed,
+    make_torchrl_env,
+    metaworld_tasks,
+    task_category,
+)
+from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
+from disc_modules.io import load_policy, save_policy  # noqa: E402
+from disc_modules.keys import STATE_KEY  # noqa: E402
+from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
+from disc_modules.presets import build_disc_policy, metaworld_obs_config  # noqa: E402
+from disc_modules.provenance import provenance  # noqa: E402
+from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer, resolve_device  # noqa: E402
+
+
+@dataclass
+class Args:
+    """Meta-World behaviour cloning with DISC (collect, train, evaluate, report)."""
+
+    tasks: list[str] = arg(lambda: metaworld_tasks("ml45_train"), "Meta-World tasks (default: the 45 ML45 train tasks)")
+    demos: int = arg(100, "successful expert demos per task")
+    obs: str = arg("state", "observation mode", choices=["state", "pixels"])
+    camera: str = arg("corner2", "camera for --obs pixels")
+    preset: str = arg("auto", "model size: cpu, paper, or auto (paper on CUDA, cpu otherwise)")
+    num_steps: int | None = arg(None, "refinement steps T (default: the preset's)")
+    instruction_style: str = arg("natural", "natural instructions or plain task names", choices=["natural", "name"])
+    text_model: str | None = arg(None, "text encoder directory (default: packaged all-MiniLM-L6-v2)")
+    steps: int = arg(10_000, "training steps")
+    batch_size: int = arg(256, "transitions per step")
+    lr: float = arg(5e-4, "AdamW learning rate (paper: 1e-4 over 50 epochs on 4 GPUs; higher for short CPU runs)")
+    warmup_steps: int = arg(500, "linear warm-up steps")
+    grad_clip: float | None = arg(1.0, "max grad norm (none = no clipping)")
+    sampling: str = arg("grouped", "batch sampling", choices=["grouped", "uniform"])
+    tasks_per_batch: int = arg(8, "K tasks per grouped batch")
+    horizon: int = arg(8, "action chunk length H")
+    chunk_mode: str = arg("ensemble", "chunk execution at evaluation", choices=["ensemble", "first"])
+    eval_episodes: int = arg(20, "evaluation episodes per task")
+    eval_seed_offset: int = arg(0, "first evaluation configuration index (use another to re-evaluate on new seeds)")
+    eval_workers: int = arg(1, "1 = all envs in this process; >1 = one process per task")
+    seed: int = arg(0, "training seed")
+    device: str = arg("auto", "auto, cpu or cuda")
+    threads: int | None = arg(None, "torch CPU threads (default: all cores)")
+    data_dir: str | None = arg(None, "demo directory (default: data/metaworld/<obs>_d<demos>)")
+    out_dir: str = arg("runs/bc_metaworld", "logs and checkpoints")
+    results: str | None = arg(None, "results JSON (default: results/metaworld_ml45_<obs>.json); a .md is written beside")
+    eval_only: bool = arg(False, "skip collection and training; evaluate --checkpoint")
+    checkpoint: str | None = arg(None, "policy .safetensors to evaluate with --eval-only")
+    logger: str = arg("csv", "csv, tensorboard, wandb or none")
+    progress: bool = arg(True, "progress bars")
+
+
+def build_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
+    preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
+    overrides = {} if args.num_steps is None else {"num_steps": args.num_steps}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pixel mode without ImageNet weights warns once below
+        policy = build_disc_policy(preset, text, metaworld_obs_config(args.obs == "pixels"), 4, args.horizon, **overrides)
+    build = {"preset": preset, "hyper_overrides": overrides, "action_dim": 4, "horizon": args.horizon,
+             "text_model": args.text_model}
+    return policy, build
+
+
+def train(args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, device: torch.device) -> Path:
+    data_dir = args.data_dir or f"data/metaworld/{args.obs}_d{args.demos}"
+    collect_demos(data_dir, DemoConfig(tasks=args.tasks, demos_per_task=args.demos, env=env_config),
+                  progress=args.progress)
+    demos = load_demos(data_dir, args.tasks, args.instruction_style)
+    data = add_action_chunks(demos.data, args.horizon)
+    policy, build = build_policy(args, text, device)
+    states = data.get(STATE_KEY)
+    policy.obs_encoder.set_state_stats(states.mean(0), states.std(0))
+    scratch = Path(args.out_dir) / "buffer" if args.obs == "pixels" else None
+    buffer = make_replay_buffer(data, args.batch_size, args.sampling, args.tasks_per_batch, scratch)
+    config = TrainConfig(
+        steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+        grad_clip=args.grad_clip, sampling=args.sampling, tasks_per_batch=args.tasks_per_batch,
+        seed=args.seed, device=str(device), logger=args.logger, progress=args.progress,
+    )
+    trainer = BCTrainer(policy, buffer, demos.instructions, config, args.out_dir)
+    try:
+        stats = trainer.train()
+    except KeyboardInterrupt:
+        sys.exit(130)
+    if not trainer.is_main:
+        sys.exit(0)
+    path = save_policy(policy, Path(args.out_dir) / "policy.safetensors", build)
+    (Path(args.out_dir) / "train_stats.json").write_text(json.dumps({**stats, "config": asdict(config)}, indent=1))
+    return path
+
+
+def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: float | None) -> Path:
+    results = Path(args.results or f"results/metaworld_ml45_{args.obs}.json")
+    results.parent.mkdir(parents=True, exist_ok=True)
+    summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
+    record = {
+        **provenance(),
+        "benchmark": "Meta-World ML45 (train tasks)" if sorted(args.tasks) == sorted(metaworld_tasks()) else "Meta-World",
+        "policy": "disc",
+        "checkpoint": str(checkpoint),
+        "observation": args.obs,
+        "episodes_per_task": args.eval_episodes,
+        "seeds": {
+            "train_seed": args.seed,
+            "demo_configurations": "config_seed(task, attempt, 'demo') = 10000 * task_index + attempt",
+            "eval_configurations": f"config_seed(task, k, 'eval') = 1000000 + 10000 * task_index + k, "
+                                   f"k in [{args.eval_seed_offset}, {args.eval_seed_offset + args.eval_episodes})",
+        },
+        "chunk_mode": args.chunk_mode,
+        "args": asdict(args),
+        "eval_seconds": result["seconds"],
+        "train_seconds": train_seconds,
+        **summary,
+        "per_task": result["per_task"],
+    }
+    results.write_text(json.dumps(record, indent=1))
+    results.with_suffix(".md").write_text(markdown_table(record))
+    return results
+
+
+def markdown_table(record: dict) -> str:
+    lines = [
+        f"# {record['benchmark']}: DISC, {record['observation']} observations",
+        "",
+        f"Overall success: **{100 * record['overall']:.1f}%** over {len(record['per_task'])} tasks x "
+        f"{record['episodes_per_task']} novel-configuration episodes (chunks: {record['chunk_mode']}).",
+        "",
+        "| category | tasks | success |",
+        "|---|---|---|",
+    ]
+    for cat in ML45_CATEGORIES:
+        if cat in record["per_category"]:
+            row = record["per_category"][cat]
+            lines.append(f"| {cat} | {row['tasks']} | {100 * row['success']:.1f}% |")
+    lines += ["", "| task | category | success | mean episode length |", "|---|---|---|---|"]
+    for task, row in sorted(record["per_task"].items()):
+        lines.append(f"| {task} | {task_category(task)} | {100 * row['success']:.0f}% | {row['mean_length']:.0f} |")
+    lines += [
+        "",
+        f"Command: `{record['command']}`  ",
+        f"Commit: `{record['git_commit']}`{' (dirty tree)' if record['git_dirty'] else ''}  ",
+        f"Machine: {record['machine']['processor']}, {record['machine']['cpu_count']} CPUs, "
+        f"CUDA: {record['machine']['cuda']}  ",
+        f"Seeds: {record['seeds']}",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    import time
+
+    args = parse_dataclass(Args, argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    unknown = [t for t in args.tasks if t not in metaworld_tasks("all")]
+    if unknown:
+        raise SystemExit(f"Unknown Meta-World tasks {unknown}; choose from {metaworld_tasks('all')}.")
+    device = resolve_device(args.device)
+    env_config = MetaWorldConfig(obs_mode=args.obs, camera=args.camera)
+    text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
+    train_seconds = None
+    if args.eval_only:
+        if not args.checkpoint:
+            raise SystemExit("--eval-only needs --checkpoint PATH (a policy .safetensors).")
+        checkpoint = Path(args.checkpoint)
+    else:
+        t0 = time.perf_counter()
+        checkpoint = train(args, env_config, text, device)
+        train_seconds = time.perf_counter() - t0
+    policy = load_policy(checkpoint, text).to(device)
+    seeds = range(args.eval_seed_offset, args.eval_seed_offset + args.eval_episodes)
+    env_fns = [
+        lambda t=t: make_torchrl_env(t, [config_seed(t, k, "eval") for k in seeds], env_config, args.instruction_style,
+                                     device=device)
+        for t in args.tasks
+    ]
+    result = evaluate_tasks(
+        policy, env_fns, args.tasks,
+        EvalConfig(episodes_per_task=args.eval_episodes, chunk_mode=args.chunk_mode, num_workers=args.eval_workers),
+        progress=args.progress,
+    )
+    path = write_results(args, result, checkpoint, train_seconds)
+    summary = json.loads(path.read_text())
+    print(path.with_suffix(".md").read_text())
+    return summary
+
+
+if __name__ == "__main__":
+    main()

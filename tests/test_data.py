@@ -1,0 +1,94 @@
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import disc_modules.data.metaworld_demos as demos_mod
+from disc_modules.data.chunks import add_action_chunks
+from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos
+from disc_modules.data.sampler import TaskGroupedSampler
+from disc_modules.keys import (
+    ACTION_CHUNK_KEY,
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    EPISODE_KEY,
+    STATE_KEY,
+    STEP_KEY,
+    TASK_ID_KEY,
+)
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+pytestmark = pytest.mark.metaworld
+
+
+def test_action_chunks_respect_episode_ends():
+    actions = torch.arange(10, dtype=torch.float32).unsqueeze(-1)  # (10, 1)
+    episode = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1, 1, 1])
+    td = add_action_chunks(TensorDict({ACTION_KEY: actions, EPISODE_KEY: episode}, [10]), horizon=3)
+    chunk, pad = td[ACTION_CHUNK_KEY][..., 0], td[ACTION_IS_PAD_KEY]
+    assert chunk[0].tolist() == [0, 1, 2] and not pad[0].any()
+    assert chunk[2].tolist() == [2, 3, 3] and pad[2].tolist() == [False, False, True]
+    assert chunk[3].tolist() == [3, 3, 3] and pad[3].tolist() == [False, True, True]
+    assert chunk[9].tolist() == [9, 9, 9] and pad[9].tolist() == [False, True, True]
+    with pytest.raises(ValueError, match="contiguous"):
+        add_action_chunks(TensorDict({ACTION_KEY: actions[:3], EPISODE_KEY: torch.tensor([0, 1, 0])}, [3]))
+
+
+def test_task_grouped_sampler_groups_rows():
+    task_ids = torch.tensor([0] * 5 + [1] * 7 + [2] * 3 + [3] * 9)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(24), sampler=TaskGroupedSampler(task_ids, tasks_per_batch=2), batch_size=8
+    )
+    buffer.extend(TensorDict({TASK_ID_KEY: task_ids}, [24]))
+    for _ in range(20):
+        groups = buffer.sample()[TASK_ID_KEY].reshape(2, 4)
+        assert (groups == groups[:, :1]).all() and groups[0, 0] != groups[1, 0]
+    with pytest.raises(ValueError, match="multiple of tasks_per_batch"):
+        buffer.sample(7)
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    collect_demos(root, DemoConfig(tasks=["reach", "drawer-open"], demos_per_task=2, workers=1), progress=False)
+    return root
+
+
+def test_collect_and_read_back(demo_dir):
+    demos = load_demos(demo_dir)
+    data = demos.data
+    assert demos.tasks == ["reach", "drawer-open"]
+    assert data[STATE_KEY].shape[1:] == (39,) and data[STATE_KEY].dtype == torch.float32
+    assert data[ACTION_KEY].shape[1:] == (4,)
+    assert data[ACTION_KEY].abs().max() <= 1.0
+    assert set(data[TASK_ID_KEY].tolist()) == {0, 1}
+    assert data[EPISODE_KEY].unique().numel() == 4
+    assert (data[STEP_KEY][data[STEP_KEY] > 0] > 0).all()
+    manifest = json.loads((demo_dir / "manifest.json").read_text())
+    assert len(manifest["tasks"]["reach"]["demo_seeds"]) == 2
+
+
+def test_resume_keeps_finished_tasks_and_drops_partial(tmp_path, monkeypatch):
+    root = tmp_path / "demos"
+    collect_demos(root, DemoConfig(tasks=["reach"], demos_per_task=1, workers=1), progress=False)
+    # a crash while writing drawer-open leaves a .partial directory and no manifest entry
+    partial = root / "tasks" / ".drawer-open.partial"
+    partial.mkdir()
+    (partial / "junk").write_text("half written")
+    with pytest.raises(FileNotFoundError, match="drawer-open"):
+        load_demos(root, ["reach", "drawer-open"])
+    collected = []
+    original = demos_mod.collect_task
+    monkeypatch.setattr(demos_mod, "collect_task", lambda task, *a: collected.append(task) or original(task, *a))
+    collect_demos(root, DemoConfig(tasks=["reach", "drawer-open"], demos_per_task=1, workers=1), progress=False)
+    assert collected == ["drawer-open"]
+    assert not partial.exists()
+    assert load_demos(root).tasks == ["reach", "drawer-open"]
+    with pytest.raises(ValueError, match="collected with"):
+        collect_demos(root, DemoConfig(tasks=["reach"], demos_per_task=3, workers=1), progress=False)
+
+
+def test_load_without_manifest_says_what_to_do(tmp_path):
+    with pytest.raises(FileNotFoundError, match="collect demos first"):
+        load_demos(tmp_path)

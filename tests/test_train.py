@@ -1,0 +1,78 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from disc_modules.data.chunks import add_action_chunks
+from disc_modules.keys import ACTION_KEY, EPISODE_KEY, STATE_KEY, TASK_ID_KEY
+from disc_modules.presets import build_disc_policy, metaworld_obs_config
+from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer
+from disc_modules.hyper import HyperConfig
+from disc_modules.policy import TargetMLPConfig
+from disc_modules.presets import Preset
+
+TINY = Preset(HyperConfig(d_model=16, num_heads=2, win_layers=1, num_steps=1, win_self_attention=False),
+              TargetMLPConfig(32, 3))
+
+
+def toy_data(n_tasks=2, episodes=4, length=12):
+    """Each task's action is a fixed linear function of the state: learnable."""
+    g = torch.Generator().manual_seed(0)
+    rows = []
+    for t in range(n_tasks):
+        w = torch.randn(39, 4, generator=g) * 0.2
+        for e in range(episodes):
+            s = torch.randn(length, 39, generator=g)
+            rows.append(TensorDict({
+                STATE_KEY: s, ACTION_KEY: (s @ w).tanh(), TASK_ID_KEY: torch.full((length,), t),
+                EPISODE_KEY: torch.full((length,), t * episodes + e),
+            }, [length]))
+    return add_action_chunks(torch.cat(rows), horizon=2)
+
+
+def make_trainer(text_encoder, out_dir, steps, **kw):
+    torch.manual_seed(0)
+    policy = build_disc_policy(TINY, text_encoder, metaworld_obs_config(), action_dim=4, horizon=2)
+    data = toy_data()
+    buffer = make_replay_buffer(data, 16, kw.pop("sampling", "grouped"), 2)
+    cfg = TrainConfig(steps=steps, batch_size=16, lr=3e-3, log_every=5, checkpoint_every=1000, logger="none",
+                      progress=False, **kw)
+    return BCTrainer(policy, buffer, ["open the drawer", "push the puck"], cfg, out_dir)
+
+
+@pytest.mark.parametrize("sampling", ["grouped", "uniform"])
+def test_loss_decreases(text_encoder, tmp_path, sampling):
+    trainer = make_trainer(text_encoder, tmp_path, steps=120, sampling=sampling)
+    first = torch.stack([trainer.train_step(trainer.sample()) for _ in range(5)]).mean()
+    last = trainer.train()["loss"]
+    assert last < 0.6 * float(first)
+
+
+def test_exact_resume_from_checkpoint(text_encoder, tmp_path):
+    straight = make_trainer(text_encoder, tmp_path / "a", steps=8)
+    straight.train()
+    reference = {k: v.clone() for k, v in straight.policy.state_dict().items()}
+
+    interrupted = make_trainer(text_encoder, tmp_path / "b", steps=8)
+    real_step = interrupted.train_step
+
+    def ctrl_c_after_four(batch):
+        if interrupted.progress.step == 4:
+            raise KeyboardInterrupt
+        return real_step(batch)
+
+    interrupted.train_step = ctrl_c_after_four
+    with pytest.raises(KeyboardInterrupt):
+        interrupted.train()  # Ctrl-C writes checkpoints/last at step 4
+    resumed = make_trainer(text_encoder, tmp_path / "b", steps=8)
+    torch.manual_seed(123)  # unrelated RNG use before resuming must not matter
+    stats = resumed.train()
+    assert stats["resumed"] and resumed.progress.step == 8
+    for key, value in resumed.policy.state_dict().items():
+        torch.testing.assert_close(value, reference[key], rtol=0, atol=0, msg=key)
+
+
+def test_training_updates_the_policy_module_itself(text_encoder, tmp_path):
+    trainer = make_trainer(text_encoder, tmp_path, steps=2)
+    before = trainer.policy.hyper.win.base[0].detach().clone()
+    trainer.train()
+    assert not torch.equal(before, trainer.policy.hyper.win.base[0])
