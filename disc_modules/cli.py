@@ -19,8 +19,10 @@ def arg(default, help: str, **kwargs):  # noqa: A002 - mirrors argparse
 
 def parse_dataclass(cls, argv: Sequence[str] | None = None, description: str | None = None):
     """Parse ``--field-name value`` flags into an instance of the dataclass ``cls``."""
-    parser = argparse.ArgumentParser(description=description or cls.__doc__,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=description or cls.__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
@@ -29,7 +31,9 @@ def parse_dataclass(cls, argv: Sequence[str] | None = None, description: str | N
         help_text = f.metadata.get("help", "")
         origin, targs = typing.get_origin(kind), typing.get_args(kind)
         if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
+            parser.add_argument(
+                flag, action=argparse.BooleanOptionalAction, default=default, help=help_text
+            )
             continue
         if origin in (list, tuple):
             parser.add_argument(flag, nargs="*", type=targs[0], default=default, help=help_text)

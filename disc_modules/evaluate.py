@@ -70,7 +70,11 @@ class TemporalEnsemble(TensorDictModuleBase):
         batch = chunk.shape[:-2]
         chunk = chunk.reshape(-1, *chunk.shape[-2:])  # (E, H, A)
         e, h, _ = chunk.shape
-        if self._history is None or self._history.shape[0] != e or self._history.device != chunk.device:
+        if (
+            self._history is None
+            or self._history.shape[0] != e
+            or self._history.device != chunk.device
+        ):
             self._history = chunk.new_zeros(e, h, *chunk.shape[1:])
             self._valid = torch.zeros(e, h, dtype=torch.bool, device=chunk.device)
         init = tensordict.get(self.init_key, None)
@@ -134,7 +138,11 @@ def evaluate_tasks(
         raise ValueError(f"chunk_mode must be 'ensemble' or 'first', got {config.chunk_mode!r}.")
     env_cls = ParallelEnv if config.num_workers > 1 else SerialEnv
     env = env_cls(len(env_fns), env_fns)
-    actor = TemporalEnsemble(policy, config.ensemble_decay) if config.chunk_mode == "ensemble" else policy
+    actor = (
+        TemporalEnsemble(policy, config.ensemble_decay)
+        if config.chunk_mode == "ensemble"
+        else policy
+    )
     policy.eval()
     start = time.perf_counter()
     lengths: list[torch.Tensor] = []
@@ -142,7 +150,9 @@ def evaluate_tasks(
     evaluator = Evaluator(env, actor, num_trajectories=len(env_fns), max_steps=config.max_steps)
     try:
         with torch.inference_mode():
-            for _ in tqdm(range(config.episodes_per_task), desc="eval", unit="round", disable=not progress):
+            for _ in tqdm(
+                range(config.episodes_per_task), desc="eval", unit="round", disable=not progress
+            ):
                 if isinstance(actor, TemporalEnsemble):
                     actor.reset_history()
                 episodes = evaluator.evaluate_episodes()
@@ -173,6 +183,8 @@ def summarize(per_task: dict, categories: dict[str, str]) -> dict:
     for task, row in per_task.items():
         by_cat.setdefault(categories[task], []).append(row["success"])
     return {
-        "per_category": {c: {"success": sum(v) / len(v), "tasks": len(v)} for c, v in sorted(by_cat.items())},
+        "per_category": {
+            c: {"success": sum(v) / len(v), "tasks": len(v)} for c, v in sorted(by_cat.items())
+        },
         "overall": sum(r["success"] for r in per_task.values()) / max(1, len(per_task)),
     }

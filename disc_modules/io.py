@@ -43,17 +43,25 @@ def load_policy(path: str | Path, text_encoder: FrozenTextEncoder | None = None)
     with safe_open(str(path), "pt") as f:
         meta = f.metadata() or {}
     if "disc_build" not in meta:
-        raise ValueError(f"{path} was not written by disc_modules.io.save_policy (no 'disc_build' metadata).")
+        raise ValueError(
+            f"{path} was not written by disc_modules.io.save_policy (no 'disc_build' metadata)."
+        )
     build = json.loads(meta["disc_build"])
     obs = build["obs_config"]
     obs["image_keys"] = tuple(tuple(k) if isinstance(k, list) else k for k in obs["image_keys"])
     if isinstance(obs.get("state_key"), list):
         obs["state_key"] = tuple(obs["state_key"])
-    text_encoder = text_encoder or FrozenTextEncoder.from_config(TextEncoderConfig(model=build.get("text_model")))
+    text_encoder = text_encoder or FrozenTextEncoder.from_config(
+        TextEncoderConfig(model=build.get("text_model"))
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # random-init backbones are overwritten right below
         policy = build_disc_policy(
-            build["preset"], text_encoder, ObsEncoderConfig(**obs), build["action_dim"], build["horizon"],
+            build["preset"],
+            text_encoder,
+            ObsEncoderConfig(**obs),
+            build["action_dim"],
+            build["horizon"],
             **build.get("hyper_overrides", {}),
         )
     load_model(policy, str(path))

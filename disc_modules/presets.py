@@ -99,7 +99,9 @@ def _print_sizes() -> None:  # pragma: no cover - documentation helper
 
     text = FrozenTextEncoder.from_config()
     rows = [("paper", libero_obs_config(), 7), ("cpu", metaworld_obs_config(), 4)]
-    print("| preset | target | generated params / task | hypernetwork params | obs encoder params |")
+    print(
+        "| preset | target | generated params / task | hypernetwork params | obs encoder params |"
+    )
     print("|---|---|---|---|---|")
     for name, obs, action_dim in rows:
         with warnings.catch_warnings():

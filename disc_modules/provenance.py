@@ -8,6 +8,7 @@ import shlex
 import subprocess
 import sys
 from datetime import datetime, timezone
+from pathlib import Path
 
 import torch
 
@@ -16,9 +17,13 @@ __all__ = ["provenance"]
 
 def provenance() -> dict:
     """The exact command line, git commit (and whether the tree was dirty), machine and time."""
+    repo = Path(__file__).resolve().parent.parent  # the checkout this code runs from
+
     def git(*args: str) -> str:
         try:
-            return subprocess.run(["git", *args], capture_output=True, text=True, timeout=10).stdout.strip()
+            return subprocess.run(
+                ["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=10
+            ).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return ""
 

@@ -48,32 +48,47 @@ from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffe
 class Args:
     """Meta-World behaviour cloning with DISC (collect, train, evaluate, report)."""
 
-    tasks: list[str] = arg(lambda: metaworld_tasks("ml45_train"), "Meta-World tasks (default: the 45 ML45 train tasks)")
+    tasks: list[str] = arg(
+        lambda: metaworld_tasks("ml45_train"), "Meta-World tasks (default: the 45 ML45 train tasks)"
+    )
     demos: int = arg(100, "successful expert demos per task")
     obs: str = arg("state", "observation mode", choices=["state", "pixels"])
     camera: str = arg("corner2", "camera for --obs pixels")
     preset: str = arg("auto", "model size: cpu, paper, or auto (paper on CUDA, cpu otherwise)")
     num_steps: int | None = arg(None, "refinement steps T (default: the preset's)")
-    instruction_style: str = arg("natural", "natural instructions or plain task names", choices=["natural", "name"])
-    text_model: str | None = arg(None, "text encoder directory (default: packaged all-MiniLM-L6-v2)")
+    instruction_style: str = arg(
+        "natural", "natural instructions or plain task names", choices=["natural", "name"]
+    )
+    text_model: str | None = arg(
+        None, "text encoder directory (default: packaged all-MiniLM-L6-v2)"
+    )
     steps: int = arg(10_000, "training steps")
     batch_size: int = arg(256, "transitions per step")
-    lr: float = arg(5e-4, "AdamW learning rate (paper: 1e-4 over 50 epochs on 4 GPUs; higher for short CPU runs)")
+    lr: float = arg(
+        5e-4,
+        "AdamW learning rate (paper: 1e-4 over 50 epochs on 4 GPUs; higher for short CPU runs)",
+    )
     warmup_steps: int = arg(500, "linear warm-up steps")
     grad_clip: float | None = arg(1.0, "max grad norm (none = no clipping)")
     sampling: str = arg("grouped", "batch sampling", choices=["grouped", "uniform"])
     tasks_per_batch: int = arg(8, "K tasks per grouped batch")
     horizon: int = arg(8, "action chunk length H")
-    chunk_mode: str = arg("ensemble", "chunk execution at evaluation", choices=["ensemble", "first"])
+    chunk_mode: str = arg(
+        "ensemble", "chunk execution at evaluation", choices=["ensemble", "first"]
+    )
     eval_episodes: int = arg(20, "evaluation episodes per task")
-    eval_seed_offset: int = arg(0, "first evaluation configuration index (use another to re-evaluate on new seeds)")
+    eval_seed_offset: int = arg(
+        0, "first evaluation configuration index (use another to re-evaluate on new seeds)"
+    )
     eval_workers: int = arg(1, "1 = all envs in this process; >1 = one process per task")
     seed: int = arg(0, "training seed")
     device: str = arg("auto", "auto, cpu or cuda")
     threads: int | None = arg(None, "torch CPU threads (default: all cores)")
     data_dir: str | None = arg(None, "demo directory (default: data/metaworld/<obs>_d<demos>)")
     out_dir: str = arg("runs/bc_metaworld", "logs and checkpoints")
-    results: str | None = arg(None, "results JSON (default: results/metaworld_ml45_<obs>.json); a .md is written beside")
+    results: str | None = arg(
+        None, "results JSON (default: results/metaworld_ml45_<obs>.json); a .md is written beside"
+    )
     eval_only: bool = arg(False, "skip collection and training; evaluate --checkpoint")
     checkpoint: str | None = arg(None, "policy .safetensors to evaluate with --eval-only")
     logger: str = arg("csv", "csv, tensorboard, wandb or none")
@@ -85,16 +100,28 @@ def build_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     overrides = {} if args.num_steps is None else {"num_steps": args.num_steps}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # pixel mode without ImageNet weights warns once below
-        policy = build_disc_policy(preset, text, metaworld_obs_config(args.obs == "pixels"), 4, args.horizon, **overrides)
-    build = {"preset": preset, "hyper_overrides": overrides, "action_dim": 4, "horizon": args.horizon,
-             "text_model": args.text_model}
+        policy = build_disc_policy(
+            preset, text, metaworld_obs_config(args.obs == "pixels"), 4, args.horizon, **overrides
+        )
+    build = {
+        "preset": preset,
+        "hyper_overrides": overrides,
+        "action_dim": 4,
+        "horizon": args.horizon,
+        "text_model": args.text_model,
+    }
     return policy, build
 
 
-def train(args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, device: torch.device) -> Path:
+def train(
+    args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, device: torch.device
+) -> Path:
     data_dir = args.data_dir or f"data/metaworld/{args.obs}_d{args.demos}"
-    collect_demos(data_dir, DemoConfig(tasks=args.tasks, demos_per_task=args.demos, env=env_config),
-                  progress=args.progress)
+    collect_demos(
+        data_dir,
+        DemoConfig(tasks=args.tasks, demos_per_task=args.demos, env=env_config),
+        progress=args.progress,
+    )
     demos = load_demos(data_dir, args.tasks, args.instruction_style)
     data = add_action_chunks(demos.data, args.horizon)
     policy, build = build_policy(args, text, device)
@@ -103,9 +130,17 @@ def train(args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, devi
     scratch = Path(args.out_dir) / "buffer" if args.obs == "pixels" else None
     buffer = make_replay_buffer(data, args.batch_size, args.sampling, args.tasks_per_batch, scratch)
     config = TrainConfig(
-        steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
-        grad_clip=args.grad_clip, sampling=args.sampling, tasks_per_batch=args.tasks_per_batch,
-        seed=args.seed, device=str(device), logger=args.logger, progress=args.progress,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        warmup_steps=args.warmup_steps,
+        grad_clip=args.grad_clip,
+        sampling=args.sampling,
+        tasks_per_batch=args.tasks_per_batch,
+        seed=args.seed,
+        device=str(device),
+        logger=args.logger,
+        progress=args.progress,
     )
     trainer = BCTrainer(policy, buffer, demos.instructions, config, args.out_dir)
     try:
@@ -115,7 +150,9 @@ def train(args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, devi
     if not trainer.is_main:
         sys.exit(0)
     path = save_policy(policy, Path(args.out_dir) / "policy.safetensors", build)
-    (Path(args.out_dir) / "train_stats.json").write_text(json.dumps({**stats, "config": asdict(config)}, indent=1))
+    (Path(args.out_dir) / "train_stats.json").write_text(
+        json.dumps({**stats, "config": asdict(config)}, indent=1)
+    )
     return path
 
 
@@ -125,7 +162,9 @@ def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: flo
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
     record = {
         **provenance(),
-        "benchmark": "Meta-World ML45 (train tasks)" if sorted(args.tasks) == sorted(metaworld_tasks()) else "Meta-World",
+        "benchmark": "Meta-World ML45 (train tasks)"
+        if sorted(args.tasks) == sorted(metaworld_tasks())
+        else "Meta-World",
         "policy": "disc",
         "checkpoint": str(checkpoint),
         "observation": args.obs,
@@ -134,7 +173,7 @@ def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: flo
             "train_seed": args.seed,
             "demo_configurations": "config_seed(task, attempt, 'demo') = 10000 * task_index + attempt",
             "eval_configurations": f"config_seed(task, k, 'eval') = 1000000 + 10000 * task_index + k, "
-                                   f"k in [{args.eval_seed_offset}, {args.eval_seed_offset + args.eval_episodes})",
+            f"k in [{args.eval_seed_offset}, {args.eval_seed_offset + args.eval_episodes})",
         },
         "chunk_mode": args.chunk_mode,
         "args": asdict(args),
@@ -164,7 +203,9 @@ def markdown_table(record: dict) -> str:
             lines.append(f"| {cat} | {row['tasks']} | {100 * row['success']:.1f}% |")
     lines += ["", "| task | category | success | mean episode length |", "|---|---|---|---|"]
     for task, row in sorted(record["per_task"].items()):
-        lines.append(f"| {task} | {task_category(task)} | {100 * row['success']:.0f}% | {row['mean_length']:.0f} |")
+        lines.append(
+            f"| {task} | {task_category(task)} | {100 * row['success']:.0f}% | {row['mean_length']:.0f} |"
+        )
     lines += [
         "",
         f"Command: `{record['command']}`  ",
@@ -185,7 +226,9 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.threads)
     unknown = [t for t in args.tasks if t not in metaworld_tasks("all")]
     if unknown:
-        raise SystemExit(f"Unknown Meta-World tasks {unknown}; choose from {metaworld_tasks('all')}.")
+        raise SystemExit(
+            f"Unknown Meta-World tasks {unknown}; choose from {metaworld_tasks('all')}."
+        )
     device = resolve_device(args.device)
     env_config = MetaWorldConfig(obs_mode=args.obs, camera=args.camera)
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
@@ -201,13 +244,24 @@ def main(argv=None) -> dict:
     policy = load_policy(checkpoint, text).to(device)
     seeds = range(args.eval_seed_offset, args.eval_seed_offset + args.eval_episodes)
     env_fns = [
-        lambda t=t: make_torchrl_env(t, [config_seed(t, k, "eval") for k in seeds], env_config, args.instruction_style,
-                                     device=device)
+        lambda t=t: make_torchrl_env(
+            t,
+            [config_seed(t, k, "eval") for k in seeds],
+            env_config,
+            args.instruction_style,
+            device=device,
+        )
         for t in args.tasks
     ]
     result = evaluate_tasks(
-        policy, env_fns, args.tasks,
-        EvalConfig(episodes_per_task=args.eval_episodes, chunk_mode=args.chunk_mode, num_workers=args.eval_workers),
+        policy,
+        env_fns,
+        args.tasks,
+        EvalConfig(
+            episodes_per_task=args.eval_episodes,
+            chunk_mode=args.chunk_mode,
+            num_workers=args.eval_workers,
+        ),
         progress=args.progress,
     )
     path = write_results(args, result, checkpoint, train_seconds)

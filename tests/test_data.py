@@ -3,6 +3,7 @@ import json
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 import disc_modules.data.metaworld_demos as demos_mod
 from disc_modules.data.chunks import add_action_chunks
@@ -17,7 +18,6 @@ from disc_modules.keys import (
     STEP_KEY,
     TASK_ID_KEY,
 )
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 pytestmark = pytest.mark.metaworld
 
@@ -32,13 +32,17 @@ def test_action_chunks_respect_episode_ends():
     assert chunk[3].tolist() == [3, 3, 3] and pad[3].tolist() == [False, True, True]
     assert chunk[9].tolist() == [9, 9, 9] and pad[9].tolist() == [False, True, True]
     with pytest.raises(ValueError, match="contiguous"):
-        add_action_chunks(TensorDict({ACTION_KEY: actions[:3], EPISODE_KEY: torch.tensor([0, 1, 0])}, [3]))
+        add_action_chunks(
+            TensorDict({ACTION_KEY: actions[:3], EPISODE_KEY: torch.tensor([0, 1, 0])}, [3])
+        )
 
 
 def test_task_grouped_sampler_groups_rows():
     task_ids = torch.tensor([0] * 5 + [1] * 7 + [2] * 3 + [3] * 9)
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(24), sampler=TaskGroupedSampler(task_ids, tasks_per_batch=2), batch_size=8
+        storage=LazyTensorStorage(24),
+        sampler=TaskGroupedSampler(task_ids, tasks_per_batch=2),
+        batch_size=8,
     )
     buffer.extend(TensorDict({TASK_ID_KEY: task_ids}, [24]))
     for _ in range(20):
@@ -51,7 +55,11 @@ def test_task_grouped_sampler_groups_rows():
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory):
     root = tmp_path_factory.mktemp("demos")
-    collect_demos(root, DemoConfig(tasks=["reach", "drawer-open"], demos_per_task=2, workers=1), progress=False)
+    collect_demos(
+        root,
+        DemoConfig(tasks=["reach", "drawer-open"], demos_per_task=2, workers=1),
+        progress=False,
+    )
     return root
 
 
@@ -80,13 +88,21 @@ def test_resume_keeps_finished_tasks_and_drops_partial(tmp_path, monkeypatch):
         load_demos(root, ["reach", "drawer-open"])
     collected = []
     original = demos_mod.collect_task
-    monkeypatch.setattr(demos_mod, "collect_task", lambda task, *a: collected.append(task) or original(task, *a))
-    collect_demos(root, DemoConfig(tasks=["reach", "drawer-open"], demos_per_task=1, workers=1), progress=False)
+    monkeypatch.setattr(
+        demos_mod, "collect_task", lambda task, *a: collected.append(task) or original(task, *a)
+    )
+    collect_demos(
+        root,
+        DemoConfig(tasks=["reach", "drawer-open"], demos_per_task=1, workers=1),
+        progress=False,
+    )
     assert collected == ["drawer-open"]
     assert not partial.exists()
     assert load_demos(root).tasks == ["reach", "drawer-open"]
     with pytest.raises(ValueError, match="collected with"):
-        collect_demos(root, DemoConfig(tasks=["reach"], demos_per_task=3, workers=1), progress=False)
+        collect_demos(
+            root, DemoConfig(tasks=["reach"], demos_per_task=3, workers=1), progress=False
+        )
 
 
 def test_load_without_manifest_says_what_to_do(tmp_path):

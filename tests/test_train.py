@@ -3,15 +3,16 @@ import torch
 from tensordict import TensorDict
 
 from disc_modules.data.chunks import add_action_chunks
-from disc_modules.keys import ACTION_KEY, EPISODE_KEY, STATE_KEY, TASK_ID_KEY
-from disc_modules.presets import build_disc_policy, metaworld_obs_config
-from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer
 from disc_modules.hyper import HyperConfig
+from disc_modules.keys import ACTION_KEY, EPISODE_KEY, STATE_KEY, TASK_ID_KEY
 from disc_modules.policy import TargetMLPConfig
-from disc_modules.presets import Preset
+from disc_modules.presets import Preset, build_disc_policy, metaworld_obs_config
+from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer
 
-TINY = Preset(HyperConfig(d_model=16, num_heads=2, win_layers=1, num_steps=1, win_self_attention=False),
-              TargetMLPConfig(32, 3))
+TINY = Preset(
+    HyperConfig(d_model=16, num_heads=2, win_layers=1, num_steps=1, win_self_attention=False),
+    TargetMLPConfig(32, 3),
+)
 
 
 def toy_data(n_tasks=2, episodes=4, length=12):
@@ -22,10 +23,17 @@ def toy_data(n_tasks=2, episodes=4, length=12):
         w = torch.randn(39, 4, generator=g) * 0.2
         for e in range(episodes):
             s = torch.randn(length, 39, generator=g)
-            rows.append(TensorDict({
-                STATE_KEY: s, ACTION_KEY: (s @ w).tanh(), TASK_ID_KEY: torch.full((length,), t),
-                EPISODE_KEY: torch.full((length,), t * episodes + e),
-            }, [length]))
+            rows.append(
+                TensorDict(
+                    {
+                        STATE_KEY: s,
+                        ACTION_KEY: (s @ w).tanh(),
+                        TASK_ID_KEY: torch.full((length,), t),
+                        EPISODE_KEY: torch.full((length,), t * episodes + e),
+                    },
+                    [length],
+                )
+            )
     return add_action_chunks(torch.cat(rows), horizon=2)
 
 
@@ -34,8 +42,16 @@ def make_trainer(text_encoder, out_dir, steps, **kw):
     policy = build_disc_policy(TINY, text_encoder, metaworld_obs_config(), action_dim=4, horizon=2)
     data = toy_data()
     buffer = make_replay_buffer(data, 16, kw.pop("sampling", "grouped"), 2)
-    cfg = TrainConfig(steps=steps, batch_size=16, lr=3e-3, log_every=5, checkpoint_every=1000, logger="none",
-                      progress=False, **kw)
+    cfg = TrainConfig(
+        steps=steps,
+        batch_size=16,
+        lr=3e-3,
+        log_every=5,
+        checkpoint_every=1000,
+        logger="none",
+        progress=False,
+        **kw,
+    )
     return BCTrainer(policy, buffer, ["open the drawer", "push the puck"], cfg, out_dir)
 
 
@@ -76,3 +92,37 @@ def test_training_updates_the_policy_module_itself(text_encoder, tmp_path):
     before = trainer.policy.hyper.win.base[0].detach().clone()
     trainer.train()
     assert not torch.equal(before, trainer.policy.hyper.win.base[0])
+
+
+@pytest.mark.slow
+def test_ddp_two_cpu_processes(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        "29517",
+        str(root / "tests" / "ddp_worker.py"),
+        str(tmp_path),
+    ]
+    proc = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=root,
+        env=dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS="1"),
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    a = torch.load(tmp_path / "params_rank0.pt", weights_only=True)
+    b = torch.load(tmp_path / "params_rank1.pt", weights_only=True)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)  # DDP keeps the replicas identical
+    assert (tmp_path / "checkpoints" / "last").exists()  # rank 0 wrote the checkpoint

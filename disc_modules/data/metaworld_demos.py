@@ -23,8 +23,8 @@ import json
 import os
 import shutil
 import warnings
-from dataclasses import asdict, dataclass, field
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -67,7 +67,9 @@ class DemoConfig:
     workers: int = 2
 
 
-def collect_task(task: str, task_id: int, num_demos: int, max_attempts: int, env_config: MetaWorldConfig) -> tuple[TensorDict, dict]:
+def collect_task(
+    task: str, task_id: int, num_demos: int, max_attempts: int, env_config: MetaWorldConfig
+) -> tuple[TensorDict, dict]:
     """Roll out the scripted expert on seeded configurations until ``num_demos`` succeed.
 
     Returns:
@@ -120,7 +122,12 @@ def collect_task(task: str, task_id: int, num_demos: int, max_attempts: int, env
     if pixels:
         data[IMAGE_KEY] = torch.from_numpy(np.concatenate([np.stack(i) for _, _, i in episodes]))
     td = TensorDict(data, batch_size=[sum(lengths)])
-    info = {"demo_seeds": kept_seeds, "failed_seeds": failed_seeds, "attempts": attempt, "transitions": sum(lengths)}
+    info = {
+        "demo_seeds": kept_seeds,
+        "failed_seeds": failed_seeds,
+        "attempts": attempt,
+        "transitions": sum(lengths),
+    }
     return td, info
 
 
@@ -147,7 +154,9 @@ def _write_manifest(root: Path, manifest: dict) -> None:
     os.replace(tmp, root / _MANIFEST)
 
 
-def collect_demos(root: str | Path, config: DemoConfig | None = None, progress: bool = True) -> dict:
+def collect_demos(
+    root: str | Path, config: DemoConfig | None = None, progress: bool = True
+) -> dict:
     """Collect (or finish collecting) expert demos into ``root``.
 
     Tasks already complete in ``root`` with the same settings are kept; the
@@ -171,19 +180,35 @@ def collect_demos(root: str | Path, config: DemoConfig | None = None, progress: 
         )
     for stale in (root / "tasks").glob(".*.partial"):
         shutil.rmtree(stale, ignore_errors=True)
-    todo = [t for t in config.tasks if not (t in manifest["tasks"] and (root / "tasks" / t).is_dir())]
+    todo = [
+        t for t in config.tasks if not (t in manifest["tasks"] and (root / "tasks" / t).is_dir())
+    ]
     jobs = [
-        (str(root), t, metaworld_tasks("all").index(t), config.demos_per_task, config.max_attempts_per_task, config.env)
+        (
+            str(root),
+            t,
+            metaworld_tasks("all").index(t),
+            config.demos_per_task,
+            config.max_attempts_per_task,
+            config.env,
+        )
         for t in todo
     ]
-    bar = tqdm(total=len(config.tasks), initial=len(config.tasks) - len(todo), desc="demos", unit="task",
-               disable=not progress)
+    bar = tqdm(
+        total=len(config.tasks),
+        initial=len(config.tasks) - len(todo),
+        desc="demos",
+        unit="task",
+        disable=not progress,
+    )
     results = map(_collect_to_disk, jobs)
     pool = None
     if config.workers > 1 and len(jobs) > 1:
         # A dead worker raises BrokenProcessPool here instead of hanging the collection.
         pool = ProcessPoolExecutor(config.workers, mp_context=get_context("spawn"))
-        results = (f.result() for f in as_completed([pool.submit(_collect_to_disk, j) for j in jobs]))
+        results = (
+            f.result() for f in as_completed([pool.submit(_collect_to_disk, j) for j in jobs])
+        )
     try:
         for task, info in results:
             manifest["tasks"][task] = {"instruction": task_instruction(task), **info}
@@ -215,7 +240,9 @@ class DemoSet:
     manifest: dict
 
 
-def load_demos(root: str | Path, tasks: list[str] | None = None, instruction_style: str = "natural") -> DemoSet:
+def load_demos(
+    root: str | Path, tasks: list[str] | None = None, instruction_style: str = "natural"
+) -> DemoSet:
     """Read finished tasks from a demo directory (unfinished ones are never read).
 
     Args:
@@ -226,15 +253,21 @@ def load_demos(root: str | Path, tasks: list[str] | None = None, instruction_sty
     root = Path(root)
     manifest = _read_manifest(root)
     if manifest is None:
-        raise FileNotFoundError(f"No {_MANIFEST} in {root}: collect demos first (collect_demos / the recipe).")
+        raise FileNotFoundError(
+            f"No {_MANIFEST} in {root}: collect demos first (collect_demos / the recipe)."
+        )
     finished = [t for t in manifest["tasks"] if (root / "tasks" / t).is_dir()]
     tasks = list(tasks) if tasks is not None else finished
     missing = [t for t in tasks if t not in finished]
     if missing:
-        raise FileNotFoundError(f"{root} has no finished demos for {missing}; rerun the collection.")
+        raise FileNotFoundError(
+            f"{root} has no finished demos for {missing}; rerun the collection."
+        )
     parts, offset = [], 0
     for i, task in enumerate(tasks):
-        td = TensorDict.load_memmap(root / "tasks" / task).clone()  # into RAM, detached from the files
+        td = TensorDict.load_memmap(
+            root / "tasks" / task
+        ).clone()  # into RAM, detached from the files
         td[TASK_ID_KEY] = torch.full_like(td[TASK_ID_KEY], i)
         td[EPISODE_KEY] = td[EPISODE_KEY] + offset
         offset = int(td[EPISODE_KEY].max()) + 1

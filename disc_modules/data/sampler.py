@@ -59,8 +59,7 @@ class TaskGroupedSampler(Sampler):
     def dumps(self, path) -> None:  # stateless between draws: nothing to write
         ...
 
-    def loads(self, path) -> None:
-        ...
+    def loads(self, path) -> None: ...
 
     def state_dict(self) -> dict[str, Any]:
         return {}

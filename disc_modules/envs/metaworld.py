@@ -55,7 +55,9 @@ def metaworld_tasks(split: str = "ml45_train") -> list[str]:
 def _check_task(task: str) -> str:
     task = task.removesuffix("-v3")
     if task not in _task_table()["tasks"]:
-        raise ValueError(f"Unknown Meta-World task {task!r}; known: {', '.join(metaworld_tasks('all'))}.")
+        raise ValueError(
+            f"Unknown Meta-World task {task!r}; known: {', '.join(metaworld_tasks('all'))}."
+        )
     return task
 
 
@@ -180,5 +182,9 @@ def make_torchrl_env(
     from disc_modules.envs.torchrl_metaworld import MetaWorldTorchRLEnv
 
     return MetaWorldTorchRLEnv(
-        task, seeds, config or MetaWorldConfig(), task_instruction(task, instruction_style), device=device
+        task,
+        seeds,
+        config or MetaWorldConfig(),
+        task_instruction(task, instruction_style),
+        device=device,
     )

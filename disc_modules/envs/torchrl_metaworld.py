@@ -62,23 +62,33 @@ class SeededMetaWorld(gym.Env):
         self._steps += 1
         success = bool(info["success"])
         truncated = self._steps >= self.config.max_steps
-        return self._obs(state), float(reward), success, truncated and not success, {
-            "success": np.asarray(success, np.float32)
-        }
+        return (
+            self._obs(state),
+            float(reward),
+            success,
+            truncated and not success,
+            {"success": np.asarray(success, np.float32)},
+        )
 
     def close(self):
         self.env.close()
 
 
 def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
-    task: str, seeds: list[int], config: MetaWorldConfig, instruction: str, device: str | torch.device = "cpu"
+    task: str,
+    seeds: list[int],
+    config: MetaWorldConfig,
+    instruction: str,
+    device: str | torch.device = "cpu",
 ) -> TransformedEnv:
     """``GymWrapper(SeededMetaWorld)`` with VLA keys, the success flag and the instruction."""
     base = GymWrapper(SeededMetaWorld(task, seeds, config), device=device)
     # reads info["success"]; the spec is given so that no dummy rollout (which
     # would consume a configuration seed) is needed to discover it
     base.set_info_dict_reader(
-        default_info_dict_reader(["success"], spec=Composite(success=Unbounded((), dtype=torch.float32)))
+        default_info_dict_reader(
+            ["success"], spec=Composite(success=Unbounded((), dtype=torch.float32))
+        )
     )
     in_keys, out_keys = ["mw_state"], [STATE_KEY]
     if config.obs_mode == "pixels":

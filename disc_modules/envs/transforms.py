@@ -28,14 +28,20 @@ class InstructionTransform(Transform):
         self.instruction = instruction
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict.set(self.out_keys[0], NonTensorData(self.instruction, batch_size=next_tensordict.batch_size))
+        next_tensordict.set(
+            self.out_keys[0], NonTensorData(self.instruction, batch_size=next_tensordict.batch_size)
+        )
         return next_tensordict
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec):
         observation_spec[self.out_keys[0]] = NonTensor(
-            shape=observation_spec.shape, device=observation_spec.device, example_data=self.instruction
+            shape=observation_spec.shape,
+            device=observation_spec.device,
+            example_data=self.instruction,
         )
         return observation_spec

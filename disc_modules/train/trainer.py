@@ -133,14 +133,34 @@ class _Progress:
         self.step = int(state["step"])
 
 
+class _StepRNG(GlobalRNGState):
+    """Global RNG state as it was at the last step boundary.
+
+    A Ctrl-C lands mid-step, after the batch of the unfinished step was drawn;
+    saving the RNG as it stood before that draw makes the resumed run draw the
+    same batch again, so an interrupted run matches an uninterrupted one.
+    """
+
+    def __init__(self) -> None:
+        self.snapshot: dict | None = None
+
+    def state_dict(self) -> dict:
+        return self.snapshot if self.snapshot is not None else super().state_dict()
+
+
 def _param_groups(module: nn.Module, weight_decay: float) -> list[dict]:
     decay, no_decay = [], []
     for name, p in module.named_parameters():
         if not p.requires_grad:
             continue
         # matrices decay; biases, norm scales, embeddings / queries (1-D or named so) do not
-        (decay if p.dim() >= 2 and "embed" not in name and "queries" not in name else no_decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+        (
+            decay if p.dim() >= 2 and "embed" not in name and "queries" not in name else no_decay
+        ).append(p)
+    return [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
 
 
 class BCTrainer:
@@ -185,10 +205,12 @@ class BCTrainer:
         if self.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.model = nn.parallel.DistributedDataParallel(self.loss_module, device_ids=ids)
-        self.optimizer = torch.optim.AdamW(_param_groups(self.loss_module, config.weight_decay), lr=config.lr)
+        self.optimizer = torch.optim.AdamW(
+            _param_groups(self.loss_module, config.weight_decay), lr=config.lr
+        )
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.progress = _Progress()
-        self.rng = GlobalRNGState()
+        self.rng = _StepRNG()
         self.checkpoint = Checkpoint(
             policy=self.policy,
             optimizer=self.optimizer,
@@ -212,7 +234,9 @@ class BCTrainer:
             return None
         from torchrl.record.loggers import get_logger
 
-        return get_logger(self.config.logger, logger_name=str(self.out_dir), experiment_name="train")
+        return get_logger(
+            self.config.logger, logger_name=str(self.out_dir), experiment_name="train"
+        )
 
     # ---------------------------------------------------------- checkpoints
     @property
@@ -264,25 +288,42 @@ class BCTrainer:
         torch.manual_seed(c.seed + self.rank)
         resumed = self.maybe_resume()
         self.policy.train()
-        bar = tqdm(total=c.steps, initial=self.progress.step, desc="train", disable=not (c.progress and self.is_main))
+        bar = tqdm(
+            total=c.steps,
+            initial=self.progress.step,
+            desc="train",
+            disable=not (c.progress and self.is_main),
+        )
         window_loss, window_n, t0 = 0.0, 0, time.perf_counter()
-        stats = {"step": self.progress.step, "loss": float("nan"), "samples_per_s": 0.0, "resumed": resumed}
+        stats = {
+            "step": self.progress.step,
+            "loss": float("nan"),
+            "samples_per_s": 0.0,
+            "resumed": resumed,
+        }
         try:
             while self.progress.step < c.steps:
+                self.rng.snapshot = GlobalRNGState().state_dict()
                 loss = self.train_step(self.sample())
                 self.progress.step += 1
+                self.rng.snapshot = None  # at a step boundary: the live state is the right one
                 window_loss += float(loss)
                 window_n += 1
                 step = self.progress.step
                 if step % c.log_every == 0 or step == c.steps:
                     dt = time.perf_counter() - t0
-                    stats.update(step=step, loss=window_loss / window_n,
-                                 samples_per_s=window_n * c.batch_size / max(dt, 1e-9))
+                    stats.update(
+                        step=step,
+                        loss=window_loss / window_n,
+                        samples_per_s=window_n * c.batch_size / max(dt, 1e-9),
+                    )
                     if self.logger is not None:
                         self.logger.log_scalar("loss_bc", stats["loss"], step=step)
                         self.logger.log_scalar("lr", self.scheduler.get_last_lr()[0], step=step)
                         self.logger.log_scalar("samples_per_s", stats["samples_per_s"], step=step)
-                    bar.set_postfix(loss=f"{stats['loss']:.4f}", sps=f"{stats['samples_per_s']:.0f}")
+                    bar.set_postfix(
+                        loss=f"{stats['loss']:.4f}", sps=f"{stats['samples_per_s']:.0f}"
+                    )
                     window_loss, window_n, t0 = 0.0, 0, time.perf_counter()
                 if step % c.checkpoint_every == 0 and step < c.steps:
                     self.save()
@@ -290,8 +331,10 @@ class BCTrainer:
         except KeyboardInterrupt:
             self.save()
             bar.close()
-            print(f"\nInterrupted at step {self.progress.step}: checkpoint saved to {self.checkpoint_path}; "
-                  "rerun the same command to resume.")
+            print(
+                f"\nInterrupted at step {self.progress.step}: checkpoint saved to {self.checkpoint_path}; "
+                "rerun the same command to resume."
+            )
             raise
         bar.close()
         self.save()

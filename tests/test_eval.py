@@ -1,0 +1,179 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import check_env_specs
+
+from disc_modules.envs.metaworld import config_seed, expert_policy, make_torchrl_env, task_category
+from disc_modules.evaluate import EvalConfig, TemporalEnsemble, evaluate_tasks, summarize
+from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
+
+pytestmark = pytest.mark.metaworld
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class ExpertChunkPolicy(TensorDictModuleBase):
+    """The scripted expert as a batched TorchRL actor writing 1-step chunks."""
+
+    def __init__(self, tasks):
+        super().__init__()
+        self.experts = [expert_policy(t) for t in tasks]
+        self.in_keys, self.out_keys = [STATE_KEY, INSTRUCTION_KEY], [ACTION_CHUNK_KEY, ACTION_KEY]
+
+    def forward(self, td):
+        states = td.get(STATE_KEY).reshape(-1, 39).numpy()
+        acts = np.stack([np.clip(e.get_action(s), -1, 1) for e, s in zip(self.experts, states)])
+        chunk = torch.as_tensor(acts, dtype=torch.float32).reshape(*td.batch_size, 1, 4)
+        td.set(ACTION_CHUNK_KEY, chunk)
+        td.set(ACTION_KEY, chunk[..., 0, :])
+        return td
+
+
+def test_env_specs_and_keys():
+    env = make_torchrl_env("drawer-open", [config_seed("drawer-open", 0, "eval")])
+    check_env_specs(env)
+    td = env.reset()
+    assert td[STATE_KEY].shape == (39,) and td[INSTRUCTION_KEY] == "pull the drawer open"
+
+
+@pytest.mark.parametrize("chunk_mode", ["first", "ensemble"])
+def test_scripted_expert_succeeds_through_torchrl_evaluator(chunk_mode):
+    tasks = ["drawer-open", "button-press"]
+    fns = [lambda t=t: make_torchrl_env(t, [config_seed(t, 0, "eval")]) for t in tasks]
+    result = evaluate_tasks(
+        ExpertChunkPolicy(tasks),
+        fns,
+        tasks,
+        EvalConfig(episodes_per_task=1, chunk_mode=chunk_mode),
+        progress=False,
+    )
+    for task in tasks:
+        assert result["per_task"][task]["success"] == 1.0
+        assert result["per_task"][task]["mean_length"] < 500
+    summary = summarize(result["per_task"], {t: task_category(t) for t in tasks})
+    assert summary["overall"] == 1.0
+
+
+def test_zero_policy_fails_and_is_counted_as_failure():
+    class Still(ExpertChunkPolicy):
+        def forward(self, td):
+            chunk = torch.zeros(*td.batch_size, 1, 4)
+            td.set(ACTION_CHUNK_KEY, chunk)
+            td.set(ACTION_KEY, chunk[..., 0, :])
+            return td
+
+    fns = [lambda: make_torchrl_env("drawer-open", [config_seed("drawer-open", 0, "eval")])]
+    result = evaluate_tasks(
+        Still(["drawer-open"]),
+        fns,
+        ["drawer-open"],
+        EvalConfig(episodes_per_task=1, max_steps=30),
+        progress=False,
+    )
+    assert result["per_task"]["drawer-open"]["success"] == 0.0
+
+
+def test_temporal_ensemble_averages_aligned_predictions():
+    class Counter(TensorDictModuleBase):
+        def __init__(self):
+            super().__init__()
+            self.t = 0
+            self.in_keys, self.out_keys = [STATE_KEY], [ACTION_CHUNK_KEY, ACTION_KEY]
+
+        def forward(self, td):
+            # chunk predicted at time t proposes value t + 10 * k for step t + k
+            chunk = (self.t + 10 * torch.arange(3.0)).reshape(1, 3, 1)
+            self.t += 1
+            td.set(ACTION_CHUNK_KEY, chunk)
+            td.set(ACTION_KEY, chunk[:, 0])
+            return td
+
+    ens = TemporalEnsemble(Counter(), decay=0.0)
+    td = lambda init: TensorDict(
+        {STATE_KEY: torch.zeros(1, 1), "is_init": torch.tensor([[init]])}, [1]
+    )  # noqa: E731
+    assert ens(td(True))[ACTION_KEY].item() == 0.0  # only the chunk of t=0
+    # t=1: own chunk says 1, chunk of t=0 says 0 + 10 -> mean 5.5
+    assert ens(td(False))[ACTION_KEY].item() == pytest.approx(5.5)
+    # t=2: 2, 1 + 10, 0 + 20 -> 11
+    assert ens(td(False))[ACTION_KEY].item() == pytest.approx(11.0)
+    assert ens(td(True))[ACTION_KEY].item() == 3.0  # history cleared at a new episode
+
+
+@pytest.mark.slow
+def test_recipe_smoke_run_writes_results(tmp_path):
+    results = tmp_path / "res.json"
+    cmd = [
+        sys.executable,
+        str(ROOT / "recipes" / "bc_metaworld.py"),
+        "--tasks",
+        "drawer-open",
+        "button-press",
+        "--demos",
+        "2",
+        "--steps",
+        "3",
+        "--batch-size",
+        "8",
+        "--tasks-per-batch",
+        "2",
+        "--warmup-steps",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--data-dir",
+        str(tmp_path / "demos"),
+        "--out-dir",
+        str(tmp_path / "run"),
+        "--results",
+        str(results),
+        "--no-progress",
+        "--threads",
+        "1",
+        "--logger",
+        "csv",
+    ]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = json.loads(results.read_text())
+    assert set(record["per_task"]) == {"drawer-open", "button-press"}
+    assert 0.0 <= record["overall"] <= 1.0 and record["episodes_per_task"] == 1
+    for field in ("command", "git_commit", "machine", "seeds", "per_category"):
+        assert field in record
+    assert results.with_suffix(".md").exists()
+    assert (tmp_path / "run" / "policy.safetensors").exists()
+    # --eval-only on the saved policy reproduces the same numbers
+    proc = subprocess.run(
+        cmd[:2]
+        + [
+            "--tasks",
+            "drawer-open",
+            "button-press",
+            "--eval-only",
+            "--checkpoint",
+            str(tmp_path / "run" / "policy.safetensors"),
+            "--eval-episodes",
+            "1",
+            "--results",
+            str(tmp_path / "again.json"),
+            "--no-progress",
+            "--threads",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert again["per_task"] == record["per_task"]
