@@ -96,9 +96,10 @@ def test_temporal_ensemble_averages_aligned_predictions():
             return td
 
     ens = TemporalEnsemble(Counter(), decay=0.0)
-    td = lambda init: TensorDict(
-        {STATE_KEY: torch.zeros(1, 1), "is_init": torch.tensor([[init]])}, [1]
-    )  # noqa: E731
+
+    def td(init):
+        return TensorDict({STATE_KEY: torch.zeros(1, 1), "is_init": torch.tensor([[init]])}, [1])  # noqa: E731
+
     assert ens(td(True))[ACTION_KEY].item() == 0.0  # only the chunk of t=0
     # t=1: own chunk says 1, chunk of t=0 says 0 + 10 -> mean 5.5
     assert ens(td(False))[ACTION_KEY].item() == pytest.approx(5.5)
