@@ -24,8 +24,8 @@ def save_policy(policy: DISCPolicy, path: str | Path, build: dict) -> Path:
     Args:
         policy: the trained policy.
         path: ``.safetensors`` destination.
-        build: ``{"preset", "hyper_overrides", "action_dim", "horizon", "text_model"}``;
-            the observation-encoder config is taken from the policy.
+        build: ``{"policy", "preset", "width", "hyper_overrides", "action_dim", "horizon",
+            "text_model"}``; the observation-encoder config is taken from the policy.
     """
     path = Path(path)
     meta = dict(build, obs_config=asdict(policy.obs_encoder.config))
@@ -36,7 +36,7 @@ def save_policy(policy: DISCPolicy, path: str | Path, build: dict) -> Path:
     return path
 
 
-def load_policy(path: str | Path, text_encoder: FrozenTextEncoder | None = None) -> DISCPolicy:
+def load_policy(path: str | Path, text_encoder: FrozenTextEncoder | None = None):
     """Rebuild and load a policy written by :func:`save_policy` (no code is executed)."""
     from safetensors import safe_open
 

@@ -39,6 +39,7 @@ from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa:
 from disc_modules.io import load_policy, save_policy  # noqa: E402
 from disc_modules.keys import STATE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
+from disc_modules.policies import build_policy  # noqa: E402
 from disc_modules.presets import build_disc_policy, metaworld_obs_config  # noqa: E402
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer, resolve_device  # noqa: E402
@@ -54,6 +55,10 @@ class Args:
     demos: int = arg(100, "successful expert demos per task")
     obs: str = arg("state", "observation mode", choices=["state", "pixels"])
     camera: str = arg("corner2", "camera for --obs pixels")
+    policy: str = arg(
+        "disc", "policy family", choices=["disc", "hyperzero", "hypogen", "film", "octo", "dp"]
+    )
+    width: int | None = arg(None, "the baseline's size knob (see python -m disc_modules.policies)")
     preset: str = arg("auto", "model size: cpu, paper, or auto (paper on CUDA, cpu otherwise)")
     num_steps: int | None = arg(None, "refinement steps T (default: the preset's)")
     instruction_style: str = arg(
@@ -157,7 +162,8 @@ def train(
 
 
 def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: float | None) -> Path:
-    results = Path(args.results or f"results/metaworld_ml45_{args.obs}.json")
+    suffix = "" if args.policy == "disc" else f"_{args.policy}"
+    results = Path(args.results or f"results/metaworld_ml45_{args.obs}{suffix}.json")
     results.parent.mkdir(parents=True, exist_ok=True)
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
     record = {
@@ -165,7 +171,7 @@ def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: flo
         "benchmark": "Meta-World ML45 (train tasks)"
         if sorted(args.tasks) == sorted(metaworld_tasks())
         else "Meta-World",
-        "policy": "disc",
+        "policy": args.policy,
         "checkpoint": str(checkpoint),
         "observation": args.obs,
         "episodes_per_task": args.eval_episodes,
@@ -189,7 +195,7 @@ def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: flo
 
 def markdown_table(record: dict) -> str:
     lines = [
-        f"# {record['benchmark']}: DISC, {record['observation']} observations",
+        f"# {record['benchmark']}: {record['policy']}, {record['observation']} observations",
         "",
         f"Overall success: **{100 * record['overall']:.1f}%** over {len(record['per_task'])} tasks x "
         f"{record['episodes_per_task']} novel-configuration episodes (chunks: {record['chunk_mode']}).",

@@ -196,8 +196,11 @@ class BCTrainer:
             policy.text_encoder.to(self.device)
         self.buffer = buffer
         self.instructions = list(instructions)
-        self.loss_module = BCLoss(self.policy, loss_function="l2")
-        self.loss_module.set_keys(action=ACTION_CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
+        if hasattr(policy, "make_loss"):  # e.g. Diffusion Policy's noise-prediction loss
+            self.loss_module = policy.make_loss()
+        else:
+            self.loss_module = BCLoss(self.policy, loss_function="l2")
+            self.loss_module.set_keys(action=ACTION_CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
         if config.compile:
             for child in self.policy.children():
                 child.compile()

@@ -1,0 +1,86 @@
+"""HyperZero baseline: an MLP maps the pooled instruction straight to every target parameter."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from disc_modules.baselines.common import masked_mean
+from disc_modules.hyper.layers import check_task_inputs
+from disc_modules.keys import PARAMS_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
+from disc_modules.target import TargetSpec
+
+__all__ = ["HyperZeroConfig", "HyperZero"]
+
+
+@dataclass
+class HyperZeroConfig:
+    """Attributes:
+    hidden: MLP width (paper: 48; the size knob).
+    depth: MLP layers (paper: 5).
+    rank: rank of each generated weight update ``U V`` (keeps the heads affordable).
+    """
+
+    hidden: int = 48
+    depth: int = 5
+    rank: int = 16
+
+
+class HyperZero(TensorDictModuleBase):
+    """``e = mean(tokens)``; ``z = MLP(e)``; per layer ``W = W0 + U(z) V(z)``, ``b = b0 + c(z)``.
+
+    One low-rank head per target layer; ``W0, b0`` are learned shared weights
+    (the target's initialisation). Drop-in for :class:`~disc_modules.HyperPolicy`.
+    """
+
+    def __init__(self, spec: TargetSpec, task_dim: int, config: HyperZeroConfig | None = None):
+        super().__init__()
+        c = self.config = config or HyperZeroConfig()
+        self.spec, self.task_dim = spec, task_dim
+        self.in_keys, self.out_keys = [TASK_TOKENS_KEY, TASK_MASK_KEY], [PARAMS_KEY]
+        dims = [task_dim] + [c.hidden] * c.depth
+        layers: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        self.mlp = nn.Sequential(*layers)
+        self.heads = nn.ModuleList(
+            [
+                nn.Linear(
+                    c.hidden, c.rank * (lay.out_features + lay.in_features) + lay.out_features
+                )
+                for lay in spec.layers
+            ]
+        )
+        for head in self.heads:
+            nn.init.normal_(head.weight, std=1e-3)
+            nn.init.zeros_(head.bias)
+        base = spec.init_params(1)[0]
+        self.base = nn.ParameterDict(
+            {"/".join(k): nn.Parameter(v.clone()) for k, v in base.items(True, True)}
+        )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tokens, mask = tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1])
+        check_task_inputs(tokens, mask, self.task_dim)
+        z = self.mlp(masked_mean(tokens, mask))  # (B, hidden)
+        params = self.spec.init_params(z.shape[0]).to(z.device)
+        r = self.config.rank
+        for lay, head in zip(self.spec.layers, self.heads):
+            out = head(z)
+            u = out[:, : r * lay.out_features].view(-1, lay.out_features, r)
+            v = out[:, r * lay.out_features : r * (lay.out_features + lay.in_features)].view(
+                -1, r, lay.in_features
+            )
+            params.set(
+                (*lay.key, "weight"), self.base["/".join((*lay.key, "weight"))] + u @ v / r**0.5
+            )
+            if lay.bias:
+                params.set(
+                    (*lay.key, "bias"),
+                    self.base["/".join((*lay.key, "bias"))] + out[:, -lay.out_features :],
+                )
+        tensordict.set(self.out_keys[0], params)
+        return tensordict

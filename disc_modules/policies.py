@@ -1,0 +1,166 @@
+"""One registry for every policy: ``build_policy("disc" | "hyperzero" | "hypogen" | "film" | "octo" | "dp", ...)``.
+
+``width`` is each family's size knob (see :data:`SIZE_KNOBS`); :func:`match_width`
+searches it so a baseline's trainable parameters match a budget, and
+``python -m disc_modules.policies`` prints the matched table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import warnings
+
+from torch import nn
+
+from disc_modules.baselines import (
+    DiffusionConfig,
+    DiffusionPolicy,
+    FiLMConfig,
+    FiLMPolicy,
+    HyperZero,
+    HyperZeroConfig,
+    HyPoGen,
+    HyPoGenConfig,
+    OctoConfig,
+    OctoStylePolicy,
+)
+from disc_modules.language import FrozenTextEncoder
+from disc_modules.policy import DISCPolicy, make_target_mlp
+from disc_modules.presets import PRESETS, build_disc_policy
+from disc_modules.target import TargetSpec
+from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
+
+__all__ = ["POLICIES", "SIZE_KNOBS", "build_policy", "count_trainable", "match_width"]
+
+POLICIES = ("disc", "hyperzero", "hypogen", "film", "octo", "dp")
+
+#: The config field each family scales (``None``: keep the family's default).
+SIZE_KNOBS = {
+    "disc": "d_model",
+    "hyperzero": "hidden",
+    "hypogen": "latent",
+    "film": "hidden",
+    "octo": "d_model",
+    "dp": "down_dims",
+}
+
+
+def count_trainable(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def build_policy(
+    name: str,
+    text_encoder: FrozenTextEncoder,
+    obs_config: ObsEncoderConfig,
+    action_dim: int,
+    horizon: int = 8,
+    preset: str = "cpu",
+    width: int | None = None,
+) -> nn.Module:
+    """Any policy of the library with the VLA keys in and an action chunk out.
+
+    Args:
+        name: one of :data:`POLICIES`.
+        preset: the DISC preset; hypernetwork baselines generate the same target.
+        width: the family's size knob (``None`` = default; for ``dp`` the first
+            U-Net width, the others doubling).
+    """
+    if name not in POLICIES:
+        raise ValueError(f"Unknown policy {name!r}; choose one of {', '.join(POLICIES)}.")
+    if name == "disc":
+        return build_disc_policy(
+            preset,
+            text_encoder,
+            obs_config,
+            action_dim,
+            horizon,
+            **({"d_model": width} if width else {}),
+        )
+    obs = ObservationEncoder(obs_config)
+    task_dim = text_encoder.feature_dim
+    if name in ("hyperzero", "hypogen"):
+        spec = TargetSpec.from_module(
+            make_target_mlp(obs.feature_dim, action_dim * horizon, PRESETS[preset].target)
+        )
+        if name == "hyperzero":
+            hyper = HyperZero(
+                spec, task_dim, HyperZeroConfig(**({"hidden": width} if width else {}))
+            )
+        else:
+            hyper = HyPoGen(spec, task_dim, HyPoGenConfig(**({"latent": width} if width else {})))
+        return DISCPolicy(hyper, obs, text_encoder, action_dim, horizon)
+    if name == "film":
+        return FiLMPolicy(
+            obs,
+            text_encoder,
+            action_dim,
+            horizon,
+            FiLMConfig(**({"hidden": width} if width else {})),
+        )
+    if name == "octo":
+        heads = (
+            next(h for h in (8, 4, 2, 1) if width and width % h == 0 and width // h >= 8)
+            if width
+            else 8
+        )
+        cfg = OctoConfig(d_model=width, num_heads=heads) if width else OctoConfig()
+        return OctoStylePolicy(obs, text_encoder, action_dim, horizon, cfg)
+    cfg = DiffusionConfig(down_dims=(width, 2 * width, 4 * width)) if width else DiffusionConfig()
+    return DiffusionPolicy(obs, text_encoder, action_dim, horizon, cfg)
+
+
+def match_width(name: str, budget: int, build, lo: int = 8, hi: int = 2048, step: int = 8) -> int:
+    """Smallest multiple of ``step`` whose trainable count reaches ``budget`` (bisection)."""
+
+    def count(w: int) -> int:
+        return count_trainable(build(name, w))
+
+    lo, hi = lo // step, hi // step
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if count(mid * step) < budget:
+            lo = mid + 1
+        else:
+            hi = mid
+    best = lo * step
+    below = max(step, best - step)
+    return below if abs(count(below) - budget) < abs(count(best) - budget) else best
+
+
+def main() -> None:  # pragma: no cover - CLI
+    from disc_modules.presets import libero_obs_config, metaworld_obs_config
+
+    parser = argparse.ArgumentParser(
+        description="Trainable parameters of every policy, matched to DISC."
+    )
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    parser.add_argument("--obs", default="metaworld_state", choices=["metaworld_state", "libero"])
+    args = parser.parse_args()
+    text = FrozenTextEncoder.from_config()
+    obs, action_dim = (
+        (metaworld_obs_config(), 4) if args.obs == "metaworld_state" else (libero_obs_config(), 7)
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+
+        def build(name, width=None):
+            return build_policy(
+                name, text, dataclasses.replace(obs), action_dim, 8, args.preset, width
+            )
+
+        disc = count_trainable(build("disc"))
+        print(f"| policy | {'/'.join(SIZE_KNOBS.values())} | trainable params | vs DISC |")
+        print("|---|---|---|---|")
+        print(f"| disc | default | {disc:,} | 1.00 |")
+        for name in POLICIES[1:]:
+            w = match_width(
+                name, disc, build, lo=4 if name == "hypogen" else 8, step=4 if name != "octo" else 8
+            )
+            n = count_trainable(build(name, w))
+            print(f"| {name} | {SIZE_KNOBS[name]}={w} | {n:,} | {n / disc:.2f} |")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

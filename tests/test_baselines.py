@@ -1,0 +1,72 @@
+import pytest
+import torch
+
+from disc_modules.envs.metaworld import config_seed, make_torchrl_env
+from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY
+from disc_modules.policies import POLICIES, build_policy, count_trainable, match_width
+from disc_modules.presets import metaworld_obs_config
+from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer
+from tests.test_train import toy_data
+
+TINY_WIDTH = {"disc": 16, "hyperzero": 16, "hypogen": 8, "film": 32, "octo": 32, "dp": 8}
+
+
+def tiny(name, text_encoder, horizon=2):
+    torch.manual_seed(0)
+    return build_policy(
+        name, text_encoder, metaworld_obs_config(), 4, horizon, "cpu", TINY_WIDTH[name]
+    )
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_every_policy_learns_on_toy_data(name, text_encoder, tmp_path):
+    policy = tiny(name, text_encoder)
+    buffer = make_replay_buffer(toy_data(), 16, "grouped", 2)
+    # the noise-prediction loss of DP is noisy (random diffusion steps): longer run, wider window
+    steps, window = (200, 50) if name == "dp" else (40, 5)
+    cfg = TrainConfig(
+        steps=steps, batch_size=16, lr=3e-3, log_every=window, logger="none", progress=False
+    )
+    trainer = BCTrainer(policy, buffer, ["open the drawer", "push the puck"], cfg, tmp_path)
+    first = float(torch.stack([trainer.train_step(trainer.sample()) for _ in range(window)]).mean())
+    last = trainer.train()["loss"]
+    assert last < first, (name, first, last)
+
+
+@pytest.mark.metaworld
+@pytest.mark.parametrize("name", POLICIES)
+def test_every_policy_acts_through_a_torchrl_rollout(name, text_encoder):
+    policy = tiny(name, text_encoder, horizon=8).eval()
+    env = make_torchrl_env("reach", [config_seed("reach", 0, "eval")])
+    with torch.no_grad():
+        rollout = env.rollout(5, policy)
+    assert rollout[ACTION_CHUNK_KEY].shape == (5, 8, 4)
+    assert rollout[ACTION_KEY].shape == (5, 4)
+
+
+def test_diffusion_sampling_is_deterministic_under_a_seed(text_encoder):
+    from tensordict import TensorDict
+
+    from disc_modules.keys import INSTRUCTION_KEY, STATE_KEY
+
+    policy = tiny("dp", text_encoder).eval()
+    policy.config.inference_steps = 5
+    td = TensorDict({INSTRUCTION_KEY: ["push the puck"] * 2, STATE_KEY: torch.randn(2, 39)}, [2])
+    with torch.no_grad():
+        torch.manual_seed(7)
+        a = policy(td.clone())[ACTION_CHUNK_KEY]
+        torch.manual_seed(7)
+        b = policy(td.clone())[ACTION_CHUNK_KEY]
+        torch.manual_seed(8)
+        c = policy(td.clone())[ACTION_CHUNK_KEY]
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+@pytest.mark.parametrize("name", ["hyperzero", "film", "octo"])
+def test_size_matching_within_ten_percent(name, text_encoder):
+    def build(n, w=None):
+        return build_policy(n, text_encoder, metaworld_obs_config(), 4, 8, "cpu", w)
+
+    budget = count_trainable(build("disc"))
+    width = match_width(name, budget, build, step=8)
+    assert abs(count_trainable(build(name, width)) - budget) <= 0.1 * budget
