@@ -100,16 +100,27 @@ class Args:
     progress: bool = arg(True, "progress bars")
 
 
-def build_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
+def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
     overrides = {} if args.num_steps is None else {"num_steps": args.num_steps}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # pixel mode without ImageNet weights warns once below
-        policy = build_disc_policy(
-            preset, text, metaworld_obs_config(args.obs == "pixels"), 4, args.horizon, **overrides
+    obs_config = metaworld_obs_config(args.obs == "pixels")
+    if args.obs == "pixels":
+        warnings.warn(
+            "pixels: the ResNet-18 starts from random init (no ImageNet weights offline).",
+            stacklevel=2,
         )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if args.policy == "disc":
+            policy = build_disc_policy(preset, text, obs_config, 4, args.horizon, **overrides)
+        else:
+            policy = build_policy(
+                args.policy, text, obs_config, 4, args.horizon, preset, args.width
+            )
     build = {
+        "policy": args.policy,
         "preset": preset,
+        "width": args.width,
         "hyper_overrides": overrides,
         "action_dim": 4,
         "horizon": args.horizon,
@@ -129,7 +140,7 @@ def train(
     )
     demos = load_demos(data_dir, args.tasks, args.instruction_style)
     data = add_action_chunks(demos.data, args.horizon)
-    policy, build = build_policy(args, text, device)
+    policy, build = make_policy(args, text, device)
     states = data.get(STATE_KEY)
     policy.obs_encoder.set_state_stats(states.mean(0), states.std(0))
     scratch = Path(args.out_dir) / "buffer" if args.obs == "pixels" else None
