@@ -56,13 +56,15 @@ def load_policy(path: str | Path, text_encoder: FrozenTextEncoder | None = None)
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # random-init backbones are overwritten right below
-        policy = build_disc_policy(
-            build["preset"],
-            text_encoder,
-            ObsEncoderConfig(**obs),
-            build["action_dim"],
-            build["horizon"],
-            **build.get("hyper_overrides", {}),
-        )
+        name = build.get("policy", "disc")
+        args = (text_encoder, ObsEncoderConfig(**obs), build["action_dim"], build["horizon"])
+        if name == "disc":
+            policy = build_disc_policy(build["preset"], *args, **build.get("hyper_overrides", {}))
+        else:
+            from disc_modules.policies import (
+                build_policy,
+            )  # the registry imports this module's users
+
+            policy = build_policy(name, *args, build["preset"], build.get("width"))
     load_model(policy, str(path))
     return policy

@@ -70,3 +70,29 @@ def test_size_matching_within_ten_percent(name, text_encoder):
     budget = count_trainable(build("disc"))
     width = match_width(name, budget, build, step=8)
     assert abs(count_trainable(build(name, width)) - budget) <= 0.1 * budget
+
+
+@pytest.mark.parametrize("name", ["disc", "octo"])
+def test_save_and_load_policy_round_trip(name, text_encoder, tmp_path):
+    from tensordict import TensorDict
+
+    from disc_modules.io import load_policy, save_policy
+    from disc_modules.keys import INSTRUCTION_KEY, STATE_KEY
+
+    policy = tiny(name, text_encoder, horizon=8).eval()
+    build = {
+        "policy": name,
+        "preset": "cpu",
+        "width": TINY_WIDTH[name],
+        "hyper_overrides": {"d_model": 16} if name == "disc" else {},
+        "action_dim": 4,
+        "horizon": 8,
+        "text_model": None,
+    }
+    path = save_policy(policy, tmp_path / "p.safetensors", build)
+    again = load_policy(path, text_encoder).eval()
+    td = TensorDict({INSTRUCTION_KEY: ["push the puck"], STATE_KEY: torch.randn(1, 39)}, [1])
+    with torch.no_grad():
+        torch.testing.assert_close(
+            policy(td.clone())[ACTION_CHUNK_KEY], again(td.clone())[ACTION_CHUNK_KEY]
+        )
