@@ -161,6 +161,9 @@ class DISCPolicy(TensorDictModuleBase):
         self.in_keys = [instruction_key, *obs_encoder.in_keys]
         self.out_keys = [action_chunk_key, action_key]
         self._cached: tuple[tuple[str, ...], TensorDictBase] | None = None
+        #: generate one parameter set per *row* instead of per distinct instruction
+        #: (what the authors' trainer does; only useful to measure what dedupe saves)
+        self.per_sample_generation = False
 
     @property
     def spec(self) -> TargetSpec:
@@ -212,7 +215,10 @@ class DISCPolicy(TensorDictModuleBase):
         flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
         n = flat.batch_size[0]
         instructions = read_instructions(flat, self.instruction_key, n)
-        distinct, inverse = unique_instructions(instructions)
+        if self.per_sample_generation:  # the authors' scheme, kept as a reference for benchmarks
+            distinct, inverse = instructions, torch.arange(n)
+        else:
+            distinct, inverse = unique_instructions(instructions)
         params = self.params_for(distinct)
         chunk = self.act(params, flat.select(*self.obs_encoder.in_keys), inverse.to(self.device))
         chunk = chunk.reshape(*batch, self.horizon, self.action_dim)

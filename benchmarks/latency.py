@@ -1,0 +1,214 @@
+"""Inference latency: "generate once, act many" against entangled baselines.
+
+    python benchmarks/latency.py [--device cpu|cuda] [--preset paper|cpu] [--output PATH]
+
+Measures, in inference mode, after warm-up, median and interquartile range over
+``--runs`` repetitions:
+
+(a) DISC weight generation for one instruction and for a batch of 90;
+(b) the generated target policy's step at batch 1;
+(c) the full control step at batch 1 (encode two 128 px cameras + proprio, then
+    the action) for DISC (parameters cached), the Octo-style transformer and
+    Diffusion Policy (``--dp-steps`` DDIM steps, paper: 100), the baselines
+    sized to DISC's trainable parameter count.
+
+Text encoding is cached per instruction in every policy and excluded from (a)
+(reported separately). ``--compile`` wraps the control step in ``torch.compile``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from disc_modules.envs.metaworld import metaworld_tasks, task_instruction  # noqa: E402
+from disc_modules.keys import INSTRUCTION_KEY, STATE_KEY  # noqa: E402
+from disc_modules.language import FrozenTextEncoder  # noqa: E402
+from disc_modules.policies import build_policy, count_trainable, match_width  # noqa: E402
+from disc_modules.presets import libero_obs_config  # noqa: E402
+from disc_modules.provenance import provenance  # noqa: E402
+
+INSTRUCTIONS = [task_instruction(t) for t in metaworld_tasks("all")]
+
+
+def timeit(fn, runs: int, warmup: int, device: torch.device) -> dict:
+    """Median and IQR of ``fn()`` in milliseconds."""
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    for _ in range(warmup):
+        fn()
+    sync()
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        times.append(1e3 * (time.perf_counter() - t0))
+    q = statistics.quantiles(times, n=4) if len(times) > 1 else [times[0]] * 3
+    return {"median_ms": statistics.median(times), "iqr_ms": q[2] - q[0], "runs": runs}
+
+
+def observation(instruction: str, device: torch.device, image_size: int) -> TensorDict:
+    cfg = libero_obs_config()
+    return TensorDict(
+        {
+            INSTRUCTION_KEY: [instruction],
+            cfg.image_keys[0]: torch.randint(
+                0, 255, (1, image_size, image_size, 3), dtype=torch.uint8
+            ),
+            cfg.image_keys[1]: torch.randint(
+                0, 255, (1, image_size, image_size, 3), dtype=torch.uint8
+            ),
+            STATE_KEY: torch.randn(1, 8),
+        },
+        batch_size=[1],
+    ).to(device)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--preset", default="paper", choices=["paper", "cpu"])
+    parser.add_argument("--runs", type=int, default=50)
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument(
+        "--dp-steps", type=int, default=100, help="Diffusion Policy DDIM steps (paper: 100)"
+    )
+    parser.add_argument("--dp-runs", type=int, default=None, help="runs for DP (default: --runs)")
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--compile", action="store_true", help="torch.compile the control steps")
+    parser.add_argument("--tiny", action="store_true", help="tiny models and 3 runs (tests)")
+    parser.add_argument(
+        "--output", default=None, help="JSON path (default: results/latency_<device>.json)"
+    )
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    if args.tiny:
+        args.runs, args.warmup, args.dp_steps, args.image_size = 3, 1, 2, 32
+    text = FrozenTextEncoder.from_config()
+    text.encode(INSTRUCTIONS)  # fill the per-instruction cache; (a) times generation only
+    obs_cfg = libero_obs_config()
+
+    def build(name: str, width: int | None = None):
+        with warnings.catch_warnings():
+            warnings.simplefilter(
+                "ignore"
+            )  # random-init ResNets: latency does not depend on the weights
+            width = width if width is not None else (16 if args.tiny and name == "disc" else None)
+            return build_policy(name, text, obs_cfg, 7, 8, args.preset, width).to(device).eval()
+
+    disc = build("disc")
+    budget = count_trainable(disc)
+    widths = {}
+    if args.tiny:
+        widths = {"octo": 32, "dp": 8}
+    else:
+        for name, step in (("octo", 8), ("dp", 8)):
+            widths[name] = match_width(name, budget, lambda n, w: build(n, w).cpu(), step=step)
+    octo, dp = build("octo", widths["octo"]), build("dp", widths["dp"])
+    dp.config.inference_steps = args.dp_steps
+    results: dict = {
+        "sizes": {"disc": budget, "octo": count_trainable(octo), "dp": count_trainable(dp)},
+        "widths": widths,
+    }
+
+    with torch.inference_mode():
+        one, many = INSTRUCTIONS[:1], (INSTRUCTIONS * 2)[:90]
+        results["text_encoding_1_ms"] = timeit(
+            lambda: FrozenTextEncoder.encode(_uncached(text), one),
+            max(3, args.runs // 10),
+            1,
+            device,
+        )
+        results["generation_1"] = timeit(lambda: disc.generate(one), args.runs, args.warmup, device)
+        results["generation_90"] = timeit(
+            lambda: disc.generate(many), max(3, args.runs // 5), args.warmup, device
+        )
+        params = disc.generate(one)
+        feats = disc.obs_encoder(observation(one[0], device, args.image_size))
+        results["target_step_b1"] = timeit(
+            lambda: disc.spec.apply(params, feats), args.runs, args.warmup, device
+        )
+        for name, policy in (("disc", disc), ("octo", octo), ("dp", dp)):
+            td = observation(one[0], device, args.image_size)
+            step = torch.compile(policy) if args.compile else policy
+            runs = args.dp_runs or args.runs if name == "dp" else args.runs
+            results[f"control_step_{name}"] = timeit(
+                lambda s=step, t=td: s(t.clone()), runs, args.warmup, device
+            )
+    c = results
+    results["ratios"] = {
+        "disc_over_octo": c["control_step_disc"]["median_ms"] / c["control_step_octo"]["median_ms"],
+        "disc_over_dp": c["control_step_disc"]["median_ms"] / c["control_step_dp"]["median_ms"],
+    }
+    record = {
+        **provenance(),
+        "device": str(device),
+        "preset": args.preset,
+        "image_size": args.image_size,
+        "dp_inference_steps": args.dp_steps,
+        "compile": args.compile,
+        "seed": None,
+        **results,
+    }
+    out = Path(args.output or f"results/latency_{device.type}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1))
+    out.with_suffix(".md").write_text(markdown(record))
+    print(markdown(record))
+    return record
+
+
+def _uncached(text: FrozenTextEncoder) -> FrozenTextEncoder:
+    text._cache.clear()
+    return text
+
+
+def markdown(r: dict) -> str:
+    def row(label, key):
+        m = r[key]
+        return f"| {label} | {m['median_ms']:.2f} | {m['iqr_ms']:.2f} | {m['runs']} |"
+
+    lines = [
+        f"# Inference latency ({r['device']}, preset {r['preset']}, {r['image_size']} px, compile={r['compile']})",
+        "",
+        "| measurement | median ms | IQR ms | runs |",
+        "|---|---|---|---|",
+        row("text encoding, 1 instruction (uncached)", "text_encoding_1_ms"),
+        row("DISC weight generation, 1 instruction", "generation_1"),
+        row("DISC weight generation, 90 instructions", "generation_90"),
+        row("DISC target policy step, batch 1", "target_step_b1"),
+        row("control step DISC (2 cameras + proprio -> action)", "control_step_disc"),
+        row(f"control step Octo-style ({r['sizes']['octo']:,} params)", "control_step_octo"),
+        row(
+            f"control step Diffusion Policy ({r['dp_inference_steps']} DDIM steps, {r['sizes']['dp']:,} params)",
+            "control_step_dp",
+        ),
+        "",
+        f"DISC trainable params: {r['sizes']['disc']:,}. Control-step ratios: DISC/Octo = "
+        f"{r['ratios']['disc_over_octo']:.3f}, DISC/DP = {r['ratios']['disc_over_dp']:.4f}.",
+        "",
+        f"Command: `{r['command']}`; commit `{r['git_commit']}`; machine: {r['machine']['processor']}, "
+        f"{r['machine']['cpu_count']} CPUs, CUDA {r['machine']['cuda']}.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""The benchmarks run in a tiny mode and write valid JSON with every field present (no timing asserted)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.slow
+
+
+def run(script: str, out: Path) -> dict:
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / script),
+            "--tiny",
+            "--device",
+            "cpu",
+            "--output",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+        env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(out.read_text())
+
+
+def test_latency_tiny(tmp_path):
+    r = run("latency.py", tmp_path / "lat.json")
+    for key in (
+        "generation_1",
+        "generation_90",
+        "target_step_b1",
+        "control_step_disc",
+        "control_step_octo",
+        "control_step_dp",
+        "text_encoding_1_ms",
+    ):
+        assert r[key]["median_ms"] > 0 and r[key]["iqr_ms"] >= 0 and r[key]["runs"] >= 3
+    assert set(r["sizes"]) == {"disc", "octo", "dp"} and set(r["ratios"]) == {
+        "disc_over_octo",
+        "disc_over_dp",
+    }
+    for key in ("command", "git_commit", "machine"):
+        assert key in r
+    assert (tmp_path / "lat.md").exists()
+
+
+def test_throughput_tiny(tmp_path):
+    r = run("throughput.py", tmp_path / "thr.json")
+    assert set(r["rows"]) == {
+        "disc/per_sample",
+        "disc/unique",
+        "disc/grouped",
+        "film",
+        "octo",
+        "dp",
+    }
+    for row in r["rows"].values():
+        assert row["samples_per_s"] > 0 and row["trainable_params"] > 0 and "peak_memory_mb" in row
+    assert r["grouped_over_per_sample"] > 0 and "command" in r
