@@ -99,7 +99,7 @@ def test_resume_keeps_finished_tasks_and_drops_partial(tmp_path, monkeypatch):
     assert collected == ["drawer-open"]
     assert not partial.exists()
     assert load_demos(root).tasks == ["reach", "drawer-open"]
-    with pytest.raises(ValueError, match="collected with"):
+    with pytest.raises(ValueError, match="written with"):
         collect_demos(
             root, DemoConfig(tasks=["reach"], demos_per_task=3, workers=1), progress=False
         )

@@ -1,15 +1,9 @@
 """Scripted-expert demonstrations for Meta-World, stored as memmap TensorDicts.
 
-Layout of a demo directory ``root``::
-
-    root/manifest.json          settings + per-task entries (written last, atomically)
-    root/tasks/<task>/          one memmap TensorDict per finished task
-    root/tasks/.<task>.partial/ a task being written (ignored, removed on resume)
-
-A task directory appears only through an atomic rename once all its demos are
-on disk, and the manifest entry is written after it, so a killed collection
-never leaves a half-written task that :func:`load_demos` would read. Rerunning
-:func:`collect_demos` keeps finished tasks and redoes the rest.
+Demos live in a :mod:`disc_modules.data.storage` store (one memmap TensorDict per
+task, made visible atomically): a killed collection never leaves a half-written
+task that :func:`load_demos` would read, and rerunning :func:`collect_demos`
+keeps finished tasks and redoes the rest.
 
 Each transition holds the TorchRL VLA keys ``("observation","state")`` (39,
 float32), ``("observation","image")`` in pixel mode (S, S, 3 uint8),
@@ -19,9 +13,6 @@ over the storage) and ``"step"``. Episodes end at the expert's first success.
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
@@ -32,6 +23,13 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from disc_modules.data.storage import (
+    finished_tasks,
+    open_store,
+    read_store,
+    record_task,
+    write_task,
+)
 from disc_modules.envs.metaworld import (
     MetaWorldConfig,
     config_seed,
@@ -44,8 +42,6 @@ from disc_modules.envs.metaworld import (
 from disc_modules.keys import ACTION_KEY, EPISODE_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, TASK_ID_KEY
 
 __all__ = ["DemoConfig", "collect_demos", "collect_task", "load_demos", "DemoSet"]
-
-_MANIFEST = "manifest.json"
 
 
 @dataclass
@@ -135,23 +131,8 @@ def _collect_to_disk(args: tuple) -> tuple[str, dict]:
     root, task, task_id, num_demos, max_attempts, env_config = args
     torch.set_num_threads(1)
     td, info = collect_task(task, task_id, num_demos, max_attempts, env_config)
-    tasks_dir = Path(root) / "tasks"
-    partial = tasks_dir / f".{task}.partial"
-    shutil.rmtree(partial, ignore_errors=True)
-    td.memmap(partial)
-    os.replace(partial, tasks_dir / task)  # atomic: the task becomes visible complete or not at all
+    write_task(root, task, td)
     return task, info
-
-
-def _read_manifest(root: Path) -> dict | None:
-    path = root / _MANIFEST
-    return json.loads(path.read_text()) if path.exists() else None
-
-
-def _write_manifest(root: Path, manifest: dict) -> None:
-    tmp = root / f".{_MANIFEST}.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, root / _MANIFEST)
 
 
 def collect_demos(
@@ -170,19 +151,11 @@ def collect_demos(
 
     config = config or DemoConfig()
     root = Path(root)
-    (root / "tasks").mkdir(parents=True, exist_ok=True)
-    settings = {"demos_per_task": config.demos_per_task, "env": asdict(config.env)}
-    manifest = _read_manifest(root) or {"settings": settings, "tasks": {}}
-    if manifest["settings"] != settings:
-        raise ValueError(
-            f"{root} holds demos collected with {manifest['settings']}, not {settings}; "
-            "use another directory or delete it."
-        )
-    for stale in (root / "tasks").glob(".*.partial"):
-        shutil.rmtree(stale, ignore_errors=True)
-    todo = [
-        t for t in config.tasks if not (t in manifest["tasks"] and (root / "tasks" / t).is_dir())
-    ]
+    manifest = open_store(
+        root, {"demos_per_task": config.demos_per_task, "env": asdict(config.env)}
+    )
+    done = set(finished_tasks(root, manifest))
+    todo = [t for t in config.tasks if t not in done]
     jobs = [
         (
             str(root),
@@ -211,8 +184,7 @@ def collect_demos(
         )
     try:
         for task, info in results:
-            manifest["tasks"][task] = {"instruction": task_instruction(task), **info}
-            _write_manifest(root, manifest)
+            record_task(root, manifest, task, {"instruction": task_instruction(task), **info})
             bar.set_postfix(task=task, failed=len(info["failed_seeds"]))
             bar.update()
     finally:
@@ -250,27 +222,5 @@ def load_demos(
         tasks: which tasks (default: all finished ones, in manifest order).
         instruction_style: ``"natural"`` or ``"name"``.
     """
-    root = Path(root)
-    manifest = _read_manifest(root)
-    if manifest is None:
-        raise FileNotFoundError(
-            f"No {_MANIFEST} in {root}: collect demos first (collect_demos / the recipe)."
-        )
-    finished = [t for t in manifest["tasks"] if (root / "tasks" / t).is_dir()]
-    tasks = list(tasks) if tasks is not None else finished
-    missing = [t for t in tasks if t not in finished]
-    if missing:
-        raise FileNotFoundError(
-            f"{root} has no finished demos for {missing}; rerun the collection."
-        )
-    parts, offset = [], 0
-    for i, task in enumerate(tasks):
-        td = TensorDict.load_memmap(
-            root / "tasks" / task
-        ).clone()  # into RAM, detached from the files
-        td[TASK_ID_KEY] = torch.full_like(td[TASK_ID_KEY], i)
-        td[EPISODE_KEY] = td[EPISODE_KEY] + offset
-        offset = int(td[EPISODE_KEY].max()) + 1
-        parts.append(td)
-    instructions = [task_instruction(t, instruction_style) for t in tasks]
-    return DemoSet(torch.cat(parts), tasks, instructions, manifest)
+    data, tasks, manifest = read_store(root, tasks)
+    return DemoSet(data, tasks, [task_instruction(t, instruction_style) for t in tasks], manifest)
