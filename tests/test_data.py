@@ -106,5 +106,5 @@ def test_resume_keeps_finished_tasks_and_drops_partial(tmp_path, monkeypatch):
 
 
 def test_load_without_manifest_says_what_to_do(tmp_path):
-    with pytest.raises(FileNotFoundError, match="collect demos first"):
+    with pytest.raises(FileNotFoundError, match="collect or import demos first"):
         load_demos(tmp_path)
