@@ -99,6 +99,10 @@ def read_store(
         raise FileNotFoundError(f"No {_MANIFEST} in {root}: collect or import demos first.")
     finished = finished_tasks(root, manifest)
     tasks = list(tasks) if tasks is not None else finished
+    if not tasks:
+        raise FileNotFoundError(
+            f"{root} holds no finished task yet; rerun the collection / import."
+        )
     missing = [t for t in tasks if t not in finished]
     if missing:
         raise FileNotFoundError(
