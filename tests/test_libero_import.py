@@ -136,7 +136,7 @@ def test_malformed_inputs_name_file_and_key(tmp_path):
     with h5py.File(path, "a") as f:
         del f["data/demo_0/obs/gripper_states"]
         f["data/demo_0/obs/gripper_states"] = np.zeros((2, 2))
-    with pytest.raises(LiberoDataError, match="5 actions but 2 steps"):
+    with pytest.raises(LiberoDataError, match="5 actions but .*2.* steps"):
         import_libero(bad, tmp_path / "s4", config=cfg, progress=False)
 
 

@@ -129,13 +129,18 @@ def _instruction(f, path: Path) -> str:
     return instruction_from_filename(path)
 
 
-def _proprio(obs, keys: tuple[str, ...], path: Path, where: str) -> np.ndarray:
+def _proprio(obs, keys: tuple[str, ...], path: Path, where: str, n: int) -> np.ndarray:
     parts = []
     for key in keys:
         if key == "ee_states" and key not in obs and "ee_pos" in obs and "ee_ori" in obs:
             parts += [obs["ee_pos"][()], obs["ee_ori"][()]]
         else:
             parts.append(_require(obs, key, path, where)[()])
+    if any(len(p) != n for p in parts):
+        lengths = [len(p) for p in parts]
+        raise LiberoDataError(
+            f"{path}: '{where}' has {n} actions but {lengths} steps of {list(keys)}."
+        )
     return np.concatenate([np.asarray(p, np.float32).reshape(len(p), -1) for p in parts], -1)
 
 
@@ -197,7 +202,7 @@ def read_libero_file(
                     raw = _require(obs, src, path, f"{where}/obs")[()]
                     fields[("observation", dst)] = _images(raw, config, path, f"{where}/obs/{src}")
                 fields[STATE_KEY] = torch.from_numpy(
-                    _proprio(obs, config.proprio, path, f"{where}/obs")
+                    _proprio(obs, config.proprio, path, f"{where}/obs", len(actions))
                 )
             except OSError as err:  # h5py raises OSError on truncated datasets
                 raise LiberoDataError(
