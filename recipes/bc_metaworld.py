@@ -42,6 +42,7 @@ from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: 
 from disc_modules.policies import build_policy  # noqa: E402
 from disc_modules.presets import build_disc_policy, metaworld_obs_config  # noqa: E402
 from disc_modules.provenance import provenance  # noqa: E402
+from disc_modules.report import write_report  # noqa: E402
 from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer, resolve_device  # noqa: E402
 
 
@@ -175,7 +176,6 @@ def train(
 def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: float | None) -> Path:
     suffix = "" if args.policy == "disc" else f"_{args.policy}"
     results = Path(args.results or f"results/metaworld_ml45_{args.obs}{suffix}.json")
-    results.parent.mkdir(parents=True, exist_ok=True)
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
     record = {
         **provenance(),
@@ -199,40 +199,7 @@ def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: flo
         **summary,
         "per_task": result["per_task"],
     }
-    results.write_text(json.dumps(record, indent=1))
-    results.with_suffix(".md").write_text(markdown_table(record))
-    return results
-
-
-def markdown_table(record: dict) -> str:
-    lines = [
-        f"# {record['benchmark']}: {record['policy']}, {record['observation']} observations",
-        "",
-        f"Overall success: **{100 * record['overall']:.1f}%** over {len(record['per_task'])} tasks x "
-        f"{record['episodes_per_task']} novel-configuration episodes (chunks: {record['chunk_mode']}).",
-        "",
-        "| category | tasks | success |",
-        "|---|---|---|",
-    ]
-    for cat in ML45_CATEGORIES:
-        if cat in record["per_category"]:
-            row = record["per_category"][cat]
-            lines.append(f"| {cat} | {row['tasks']} | {100 * row['success']:.1f}% |")
-    lines += ["", "| task | category | success | mean episode length |", "|---|---|---|---|"]
-    for task, row in sorted(record["per_task"].items()):
-        lines.append(
-            f"| {task} | {task_category(task)} | {100 * row['success']:.0f}% | {row['mean_length']:.0f} |"
-        )
-    lines += [
-        "",
-        f"Command: `{record['command']}`  ",
-        f"Commit: `{record['git_commit']}`{' (dirty tree)' if record['git_dirty'] else ''}  ",
-        f"Machine: {record['machine']['processor']}, {record['machine']['cpu_count']} CPUs, "
-        f"CUDA: {record['machine']['cuda']}  ",
-        f"Seeds: {record['seeds']}",
-        "",
-    ]
-    return "\n".join(lines)
+    return write_report(results, record, ML45_CATEGORIES, task_category)
 
 
 def main(argv=None) -> dict:

@@ -63,7 +63,8 @@ def test_import_both_layouts_key_by_key(tmp_path, layout):
         else "turn_on_the_stove_demo.hdf5"
     )
     write_demo_file(src / name, layout)
-    import_libero(src, tmp_path / "store", config=LiberoImportConfig(image_size=16), progress=False)
+    cfg = LiberoImportConfig(image_size=16, flip="none")  # keep the stored orientation
+    import_libero(src, tmp_path / "store", config=cfg, progress=False)
     demos = load_libero(tmp_path / "store")
     data = demos.data
     assert demos.instructions == ["turn on the stove"]
@@ -85,7 +86,7 @@ def test_resize_and_rotation(tmp_path):
     src = tmp_path / "src"
     src.mkdir()
     write_demo_file(src / "open_the_microwave_demo.hdf5", size=32)
-    cfg = LiberoImportConfig(image_size=16, flip="rotate180")
+    cfg = LiberoImportConfig(image_size=16)  # default: rotate180, upright like the envs
     import_libero(src, tmp_path / "store", config=cfg, progress=False)
     img = load_libero(tmp_path / "store").data[IMAGE_KEY]
     assert img.shape[1:] == (16, 16, 3)

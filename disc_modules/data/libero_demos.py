@@ -11,10 +11,11 @@ Two layouts are read, both ``data/demo_<i>/...`` groups:
   place of ``ee_states`` in some releases, and often no ``problem_info``
   (the instruction is then read from the file name).
 
-Both store images as the simulator renders them (upside down); the LIBERO
-envs of this library return the raw render too, so the default keeps the
-stored orientation (``flip="none"``). Use ``flip="rotate180"`` for files whose
-images were already turned upright, so that training and evaluation agree.
+Both store images as the simulator renders them (upside down). The LIBERO
+envs of this library return upright images (TorchRL's ``LiberoEnv`` turns the
+render by 180 degrees), so the import does the same by default
+(``flip="rotate180"``); use ``flip="none"`` for files whose images were
+already turned upright, so that training and evaluation agree.
 
 Transitions get the TorchRL VLA keys: ``("observation","image")`` (agentview),
 ``("observation","wrist_image")`` (eye-in-hand), both ``(S, S, 3)`` uint8,
@@ -79,13 +80,13 @@ class LiberoImportConfig:
         image_size: side of the stored square images (resized with antialiasing).
         proprio: obs keys concatenated into the state; ``"ee_states"`` falls back
             to ``ee_pos + ee_ori`` for files that store those instead.
-        flip: ``"none"`` (keep the render orientation), ``"rotate180"`` or ``"vertical"``.
+        flip: ``"rotate180"`` (upright, as the envs return them), ``"none"`` or ``"vertical"``.
         max_demos_per_task: keep at most this many demos per file (``None`` = all).
     """
 
     image_size: int = 128
     proprio: tuple[str, ...] = ("ee_states", "gripper_states")
-    flip: str = "none"
+    flip: str = "rotate180"
     max_demos_per_task: int | None = None
     cameras: dict = field(
         default_factory=lambda: {"agentview_rgb": "image", "eye_in_hand_rgb": "wrist_image"}

@@ -1,0 +1,51 @@
+"""Results files: a JSON record (with provenance) and a Markdown table beside it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+__all__ = ["write_report", "markdown_table"]
+
+
+def markdown_table(record: dict, category_order: tuple[str, ...], category_of) -> str:
+    """Overall, per-category and per-task success of a results ``record``."""
+    lines = [
+        f"# {record['benchmark']}: {record['policy']}, {record['observation']} observations",
+        "",
+        f"Overall success: **{100 * record['overall']:.1f}%** over {len(record['per_task'])} tasks x "
+        f"{record['episodes_per_task']} episodes (chunks: {record['chunk_mode']}).",
+        "",
+        "| category | tasks | success |",
+        "|---|---|---|",
+    ]
+    for cat in category_order:
+        if cat in record["per_category"]:
+            row = record["per_category"][cat]
+            lines.append(f"| {cat} | {row['tasks']} | {100 * row['success']:.1f}% |")
+    lines += ["", "| task | category | success | mean episode length |", "|---|---|---|---|"]
+    for task, row in sorted(record["per_task"].items()):
+        lines.append(
+            f"| {task} | {category_of(task)} | {100 * row['success']:.0f}% | {row['mean_length']:.0f} |"
+        )
+    m = record["machine"]
+    lines += [
+        "",
+        f"Command: `{record['command']}`  ",
+        f"Commit: `{record['git_commit']}`{' (dirty tree)' if record['git_dirty'] else ''}  ",
+        f"Machine: {m['processor']}, {m['cpu_count']} CPUs, CUDA: {m['cuda']}  ",
+        f"Seeds: {record['seeds']}",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_report(
+    path: str | Path, record: dict, category_order: tuple[str, ...], category_of
+) -> Path:
+    """Write ``record`` as JSON at ``path`` and its Markdown table at ``path.md``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1))
+    path.with_suffix(".md").write_text(markdown_table(record, category_order, category_of))
+    return path

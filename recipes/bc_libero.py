@@ -1,0 +1,285 @@
+"""LIBERO end to end: import the official demos -> BC training -> evaluation in the simulator.
+
+    python recipes/bc_libero.py --data-dir /path/to/libero_90            # the HDF5 files of a suite
+    python recipes/bc_libero.py --data-dir DIR --suite libero_10 --preset paper --device cuda
+    python recipes/bc_libero.py --smoke                                  # whole path on tiny written data
+
+The demonstration files are not in any package: without ``--data-dir`` the
+recipe says how to obtain them and exits with status 2. Evaluation needs the
+``libero`` extra (``pip install -e .[libero]``). Every stage resumes like the
+Meta-World recipe (import is idempotent, training restarts from its checkpoint).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+from disc_modules.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.data.chunks import add_action_chunks  # noqa: E402
+from disc_modules.data.libero_demos import (  # noqa: E402
+    LIBERO_SUITES,
+    LiberoImportConfig,
+    import_libero,
+    libero90_category,
+    load_libero,
+)
+from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
+from disc_modules.io import load_policy, save_policy  # noqa: E402
+from disc_modules.keys import STATE_KEY  # noqa: E402
+from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
+from disc_modules.policies import build_policy  # noqa: E402
+from disc_modules.presets import libero_obs_config  # noqa: E402
+from disc_modules.provenance import provenance  # noqa: E402
+from disc_modules.report import write_report  # noqa: E402
+from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer, resolve_device  # noqa: E402
+
+HOW_TO_GET_DATA = """No LIBERO demonstrations given (--data-dir).
+The demo HDF5 files are not shipped by any package. Download the suite you want
+(libero_90, libero_10, libero_spatial, libero_object, libero_goal) from the LIBERO
+release ('datasets'), or its no-op-filtered regeneration, unpack it, and run
+    python recipes/bc_libero.py --data-dir /path/to/libero_90 --suite libero_90
+(or try the whole pipeline on tiny generated data: python recipes/bc_libero.py --smoke)."""
+
+
+@dataclass
+class Args:
+    """LIBERO behaviour cloning with DISC or a baseline (import, train, evaluate, report)."""
+
+    data_dir: str | None = arg(None, "folder holding the suite's *.hdf5 demo files")
+    suite: str = arg("libero_90", "LIBERO suite", choices=list(LIBERO_SUITES))
+    policy: str = arg(
+        "disc", "policy family", choices=["disc", "hyperzero", "hypogen", "film", "octo", "dp"]
+    )
+    width: int | None = arg(None, "the baseline's size knob")
+    preset: str = arg("auto", "cpu, paper, or auto (paper on CUDA, cpu otherwise)")
+    image_size: int = arg(128, "stored / rendered image side")
+    flip: str = arg(
+        "rotate180", "orientation fix applied at import", choices=["rotate180", "none", "vertical"]
+    )
+    pretrained_resnet: str | None = arg(
+        None, "ImageNet ResNet-18 weights file (.pth / .safetensors)"
+    )
+    text_model: str | None = arg(
+        None, "text encoder directory (default: packaged all-MiniLM-L6-v2)"
+    )
+    steps: int = arg(50_000, "training steps")
+    batch_size: int = arg(256, "transitions per step")
+    lr: float = arg(1e-4, "AdamW learning rate (paper: 1e-4)")
+    warmup_steps: int = arg(1000, "linear warm-up steps")
+    grad_clip: float | None = arg(1.0, "max grad norm (none = no clipping)")
+    tasks_per_batch: int = arg(16, "K tasks per grouped batch")
+    sampling: str = arg("grouped", "batch sampling", choices=["grouped", "uniform"])
+    horizon: int = arg(8, "action chunk length")
+    chunk_mode: str = arg(
+        "ensemble", "chunk execution at evaluation", choices=["ensemble", "first"]
+    )
+    eval_episodes: int = arg(20, "evaluation episodes per task (fixed init states, cycled)")
+    eval_tasks: list[str] = arg(list, "evaluate only these tasks (default: all imported)")
+    eval_workers: int = arg(1, "1 = all envs in this process; >1 = one process per task")
+    seed: int = arg(0, "training seed")
+    device: str = arg("auto", "auto, cpu or cuda")
+    store_dir: str | None = arg(None, "imported data (default: data/libero/<suite>_<size>px)")
+    out_dir: str = arg("runs/bc_libero", "logs and checkpoints")
+    results: str | None = arg(None, "results JSON (default: results/libero_<suite>.json)")
+    eval_only: bool = arg(False, "skip import and training; evaluate --checkpoint")
+    checkpoint: str | None = arg(None, "policy .safetensors for --eval-only")
+    smoke: bool = arg(False, "run the whole path on tiny generated data (2 tasks, few steps)")
+    logger: str = arg("csv", "csv, tensorboard, wandb or none")
+    progress: bool = arg(True, "progress bars")
+
+
+def smoke_data(folder: Path, suite: str, image_size: int) -> list[str]:
+    """Write two tiny demo files named after the suite's first tasks (or generic names)."""
+    import h5py
+    import numpy as np
+
+    try:
+        from disc_modules.envs.libero import libero_task_names
+
+        names = libero_task_names(suite)[:2]
+    except ImportError:
+        names = ["KITCHEN_SCENE3_turn_on_the_stove", "KITCHEN_SCENE7_open_the_microwave"]
+    rng = np.random.default_rng(0)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        with h5py.File(folder / f"{name}_demo.hdf5", "w") as f:
+            for i in range(2):
+                g = f.create_group(f"data/demo_{i}")
+                g["actions"] = rng.uniform(-1, 1, (12, 7))
+                g["obs/agentview_rgb"] = rng.integers(
+                    0, 255, (12, image_size, image_size, 3), dtype=np.uint8
+                )
+                g["obs/eye_in_hand_rgb"] = rng.integers(
+                    0, 255, (12, image_size, image_size, 3), dtype=np.uint8
+                )
+                g["obs/ee_states"] = rng.normal(size=(12, 6))
+                g["obs/gripper_states"] = rng.normal(size=(12, 2))
+    return names
+
+
+def main(argv=None) -> dict | None:
+    args = parse_dataclass(Args, argv)
+    if args.smoke:
+        tmp = Path(tempfile.mkdtemp(prefix="disc_libero_smoke_"))
+        args.data_dir = args.data_dir or str(tmp / "hdf5")
+        smoke_data(Path(args.data_dir), args.suite, 32)
+        args.image_size, args.steps, args.batch_size, args.tasks_per_batch = 32, 2, 8, 2
+        args.eval_episodes, args.warmup_steps, args.preset = 1, 1, "cpu"
+        args.store_dir = args.store_dir or str(tmp / "store")
+        args.out_dir = str(tmp / "run")
+        args.results = args.results or str(tmp / "results.json")
+    if not args.eval_only and not args.data_dir:
+        print(HOW_TO_GET_DATA, file=sys.stderr)
+        sys.exit(2)
+    device = resolve_device(args.device)
+    preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
+    text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
+    store = args.store_dir or f"data/libero/{args.suite}_{args.image_size}px"
+    train_seconds = None
+    if args.eval_only:
+        if not args.checkpoint:
+            raise SystemExit("--eval-only needs --checkpoint PATH.")
+        checkpoint = Path(args.checkpoint)
+        tasks = args.eval_tasks
+    else:
+        t0 = time.perf_counter()
+        import_libero(
+            args.data_dir,
+            store,
+            args.suite,
+            LiberoImportConfig(image_size=args.image_size, flip=args.flip),
+            progress=args.progress,
+        )
+        demos = load_libero(store)
+        data = add_action_chunks(demos.data, args.horizon)
+        with warnings.catch_warnings():
+            if args.smoke:
+                warnings.simplefilter("ignore")
+            policy = build_policy(
+                args.policy,
+                text,
+                libero_obs_config(args.pretrained_resnet),
+                7,
+                args.horizon,
+                preset,
+                args.width,
+            )
+        states = data.get(STATE_KEY)
+        policy.obs_encoder.set_state_stats(states.mean(0), states.std(0))
+        buffer = make_replay_buffer(
+            data,
+            args.batch_size,
+            args.sampling,
+            args.tasks_per_batch,
+            Path(args.out_dir) / "buffer",
+        )
+        config = TrainConfig(
+            steps=args.steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            warmup_steps=args.warmup_steps,
+            grad_clip=args.grad_clip,
+            sampling=args.sampling,
+            tasks_per_batch=args.tasks_per_batch,
+            seed=args.seed,
+            device=str(device),
+            logger=args.logger,
+            progress=args.progress,
+        )
+        trainer = BCTrainer(policy, buffer, demos.instructions, config, args.out_dir)
+        try:
+            stats = trainer.train()
+        except KeyboardInterrupt:
+            sys.exit(130)
+        if not trainer.is_main:
+            return None
+        build = {
+            "policy": args.policy,
+            "preset": preset,
+            "width": args.width,
+            "hyper_overrides": {},
+            "action_dim": 7,
+            "horizon": args.horizon,
+            "text_model": args.text_model,
+        }
+        checkpoint = save_policy(policy, Path(args.out_dir) / "policy.safetensors", build)
+        (Path(args.out_dir) / "train_stats.json").write_text(
+            json.dumps({**stats, "config": asdict(config)}, indent=1)
+        )
+        train_seconds = time.perf_counter() - t0
+        tasks = args.eval_tasks or demos.tasks
+    try:
+        from disc_modules.envs.libero import LIBERO_MAX_STEPS, libero_task_names, make_libero_env
+    except ImportError as err:
+        print(
+            f"Trained {checkpoint}; evaluation needs the libero extra (pip install -e .[libero]): {err}",
+            file=sys.stderr,
+        )
+        return None
+    names = libero_task_names(args.suite)
+    unknown = [t for t in tasks if t not in names]
+    if unknown:
+        raise SystemExit(f"Tasks {unknown} are not in {args.suite}; its tasks: {names[:5]}...")
+    policy = load_policy(checkpoint, text).to(device)
+    max_steps = 30 if args.smoke else LIBERO_MAX_STEPS[args.suite]
+    env_fns = [
+        lambda t=t: make_libero_env(
+            args.suite, names.index(t), args.image_size, max_steps=max_steps, device=device
+        )
+        for t in tasks
+    ]
+    result = evaluate_tasks(
+        policy,
+        env_fns,
+        tasks,
+        EvalConfig(
+            episodes_per_task=args.eval_episodes,
+            max_steps=max_steps,
+            chunk_mode=args.chunk_mode,
+            num_workers=args.eval_workers,
+        ),
+        progress=args.progress,
+    )
+    category = libero90_category if args.suite == "libero_90" else (lambda t: "all")
+    record = {
+        **provenance(),
+        "benchmark": f"LIBERO {args.suite}",
+        "policy": args.policy,
+        "checkpoint": str(checkpoint),
+        "observation": "agentview + wrist 128px + proprio",
+        "episodes_per_task": args.eval_episodes,
+        "chunk_mode": args.chunk_mode,
+        "seeds": {
+            "train_seed": args.seed,
+            "eval_init_states": f"fixed init states 0..{args.eval_episodes - 1}",
+        },
+        "args": asdict(args),
+        "eval_seconds": result["seconds"],
+        "train_seconds": train_seconds,
+        **summarize(result["per_task"], {t: category(t) for t in tasks}),
+        "per_task": result["per_task"],
+    }
+    path = write_report(
+        args.results or f"results/libero_{args.suite}.json",
+        record,
+        ("easy", "medium", "long", "all"),
+        category,
+    )
+    print(path.with_suffix(".md").read_text())
+    return record
+
+
+if __name__ == "__main__":
+    main()
