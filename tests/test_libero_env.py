@@ -1,0 +1,57 @@
+"""LIBERO simulator tests (need the libero extra: pip install -e .[libero])."""
+
+import pytest
+import torch
+
+pytest.importorskip("libero.libero", reason="needs the libero extra")
+pytestmark = [pytest.mark.libero, pytest.mark.slow]
+
+from disc_modules.envs.libero import libero_task_names, make_libero_env, quat_to_axis_angle  # noqa: E402
+from disc_modules.keys import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY, WRIST_IMAGE_KEY  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = make_libero_env("libero_90", 0, image_size=64, max_steps=5)
+    yield env
+    env.close()
+
+
+def test_one_libero90_task_resets_steps_and_renders(env):
+    td = env.reset()
+    assert td[IMAGE_KEY].shape == (3, 64, 64) and td[IMAGE_KEY].dtype == torch.uint8
+    assert td[WRIST_IMAGE_KEY].shape == (3, 64, 64)
+    assert td[IMAGE_KEY].float().std() > 0  # a rendered scene, not a blank frame
+    assert td[STATE_KEY].shape == (8,)
+    assert isinstance(td[INSTRUCTION_KEY], str) and td[INSTRUCTION_KEY]
+    td["action"] = torch.zeros(7)
+    out = env.step(td)["next"]
+    assert not bool(out["success"].any())
+    assert libero_task_names("libero_90")[0]
+
+
+def test_random_policy_episode_through_the_harness():
+    from tensordict.nn import TensorDictModuleBase
+
+    from disc_modules.evaluate import EvalConfig, evaluate_tasks
+    from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY
+
+    class RandomChunks(TensorDictModuleBase):
+        in_keys, out_keys = [STATE_KEY], [ACTION_CHUNK_KEY, ACTION_KEY]
+
+        def forward(self, td):
+            chunk = torch.rand(*td.batch_size, 8, 7) * 2 - 1
+            td.set(ACTION_CHUNK_KEY, chunk)
+            td.set(ACTION_KEY, chunk[..., 0, :])
+            return td
+
+    fns = [lambda: make_libero_env("libero_90", 0, image_size=32, max_steps=4)]
+    result = evaluate_tasks(
+        RandomChunks(), fns, ["t0"], EvalConfig(episodes_per_task=1, max_steps=4), progress=False
+    )
+    assert result["per_task"]["t0"]["episodes"] == 1 and result["per_task"]["t0"]["success"] == 0.0
+
+
+def test_axis_angle_of_identity_and_half_turn():
+    assert quat_to_axis_angle([0, 0, 0, 1]).tolist() == [0, 0, 0]
+    assert abs(quat_to_axis_angle([1.0, 0, 0, 0])[0] - 3.14159265) < 1e-6
