@@ -55,3 +55,35 @@ def test_random_policy_episode_through_the_harness():
 def test_axis_angle_of_identity_and_half_turn():
     assert quat_to_axis_angle([0, 0, 0, 1]).tolist() == [0, 0, 0]
     assert abs(quat_to_axis_angle([1.0, 0, 0, 0])[0] - 3.14159265) < 1e-6
+
+
+def test_recipe_smoke_runs_the_whole_path(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "res.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(root / "recipes" / "bc_libero.py"),
+            "--smoke",
+            "--no-progress",
+            "--results",
+            str(out),
+            "--logger",
+            "none",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+        env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(root)),
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = json.loads(out.read_text())
+    assert len(record["per_task"]) == 2 and record["episodes_per_task"] == 1
+    assert set(record["per_category"]) <= {"easy", "medium", "long", "other"}

@@ -156,3 +156,20 @@ def test_instruction_from_filename_and_categories():
     assert (
         libero90_category("KITCHEN_SCENE3_turn_on_the_stove_and_put_the_frying_pan_on_it") == "long"
     )
+
+
+def test_recipe_without_data_says_how_to_get_it():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run(
+        [sys.executable, str(root / "recipes" / "bc_libero.py")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=root,
+    )
+    assert proc.returncode == 2
+    assert "--data-dir" in proc.stderr and "not shipped by any package" in proc.stderr
