@@ -12,7 +12,6 @@ Meta-World recipe (import is idempotent, training restarts from its checkpoint).
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import tempfile
@@ -36,14 +35,13 @@ from disc_modules.data.libero_demos import (  # noqa: E402
     load_libero,
 )
 from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
-from disc_modules.io import load_policy, save_policy  # noqa: E402
-from disc_modules.keys import STATE_KEY  # noqa: E402
+from disc_modules.io import load_policy  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy  # noqa: E402
 from disc_modules.presets import libero_obs_config  # noqa: E402
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.report import write_report  # noqa: E402
-from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer, resolve_device  # noqa: E402
+from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
 
 HOW_TO_GET_DATA = """No LIBERO demonstrations given (--data-dir).
 The demo HDF5 files are not shipped by any package. Download the suite you want
@@ -176,35 +174,7 @@ def main(argv=None) -> dict | None:
                 preset,
                 args.width,
             )
-        states = data.get(STATE_KEY)
-        policy.obs_encoder.set_state_stats(states.mean(0), states.std(0))
-        buffer = make_replay_buffer(
-            data,
-            args.batch_size,
-            args.sampling,
-            args.tasks_per_batch,
-            Path(args.out_dir) / "buffer",
-        )
-        config = TrainConfig(
-            steps=args.steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            warmup_steps=args.warmup_steps,
-            grad_clip=args.grad_clip,
-            sampling=args.sampling,
-            tasks_per_batch=args.tasks_per_batch,
-            seed=args.seed,
-            device=str(device),
-            logger=args.logger,
-            progress=args.progress,
-        )
-        trainer = BCTrainer(policy, buffer, demos.instructions, config, args.out_dir)
-        try:
-            stats = trainer.train()
-        except KeyboardInterrupt:
-            sys.exit(130)
-        if not trainer.is_main:
-            return None
+        config = train_config_from(args, device)
         build = {
             "policy": args.policy,
             "preset": preset,
@@ -214,10 +184,17 @@ def main(argv=None) -> dict | None:
             "horizon": args.horizon,
             "text_model": args.text_model,
         }
-        checkpoint = save_policy(policy, Path(args.out_dir) / "policy.safetensors", build)
-        (Path(args.out_dir) / "train_stats.json").write_text(
-            json.dumps({**stats, "config": asdict(config)}, indent=1)
+        checkpoint = fit_and_save(
+            policy,
+            data,
+            demos.instructions,
+            config,
+            args.out_dir,
+            build,
+            Path(args.out_dir) / "buffer",
         )
+        if checkpoint is None:  # a DDP rank other than 0
+            return None
         train_seconds = time.perf_counter() - t0
         tasks = args.eval_tasks or demos.tasks
     try:

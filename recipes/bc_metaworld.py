@@ -36,14 +36,13 @@ from disc_modules.envs.metaworld import (  # noqa: E402
     task_category,
 )
 from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
-from disc_modules.io import load_policy, save_policy  # noqa: E402
-from disc_modules.keys import STATE_KEY  # noqa: E402
+from disc_modules.io import load_policy  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy  # noqa: E402
 from disc_modules.presets import build_disc_policy, metaworld_obs_config  # noqa: E402
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.report import write_report  # noqa: E402
-from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer, resolve_device  # noqa: E402
+from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
 
 
 @dataclass
@@ -142,34 +141,11 @@ def train(
     demos = load_demos(data_dir, args.tasks, args.instruction_style)
     data = add_action_chunks(demos.data, args.horizon)
     policy, build = make_policy(args, text, device)
-    states = data.get(STATE_KEY)
-    policy.obs_encoder.set_state_stats(states.mean(0), states.std(0))
     scratch = Path(args.out_dir) / "buffer" if args.obs == "pixels" else None
-    buffer = make_replay_buffer(data, args.batch_size, args.sampling, args.tasks_per_batch, scratch)
-    config = TrainConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        warmup_steps=args.warmup_steps,
-        grad_clip=args.grad_clip,
-        sampling=args.sampling,
-        tasks_per_batch=args.tasks_per_batch,
-        seed=args.seed,
-        device=str(device),
-        logger=args.logger,
-        progress=args.progress,
-    )
-    trainer = BCTrainer(policy, buffer, demos.instructions, config, args.out_dir)
-    try:
-        stats = trainer.train()
-    except KeyboardInterrupt:
-        sys.exit(130)
-    if not trainer.is_main:
+    config = train_config_from(args, device)
+    path = fit_and_save(policy, data, demos.instructions, config, args.out_dir, build, scratch)
+    if path is None:  # a DDP rank other than 0
         sys.exit(0)
-    path = save_policy(policy, Path(args.out_dir) / "policy.safetensors", build)
-    (Path(args.out_dir) / "train_stats.json").write_text(
-        json.dumps({**stats, "config": asdict(config)}, indent=1)
-    )
     return path
 
 

@@ -32,7 +32,14 @@ from torchrl.objectives import BCLoss
 from disc_modules.data.sampler import TaskGroupedSampler
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, TASK_ID_KEY
 
-__all__ = ["TrainConfig", "BCTrainer", "make_replay_buffer", "resolve_device"]
+__all__ = [
+    "TrainConfig",
+    "BCTrainer",
+    "make_replay_buffer",
+    "resolve_device",
+    "train_config_from",
+    "fit_and_save",
+]
 
 
 @dataclass
@@ -79,6 +86,14 @@ class TrainConfig:
     device: str = "auto"
     logger: str = "csv"
     progress: bool = True
+
+
+def train_config_from(args, device: torch.device | str) -> TrainConfig:
+    """A :class:`TrainConfig` taking every field a recipe's argument dataclass also has."""
+    from dataclasses import fields
+
+    values = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)}
+    return TrainConfig(**{**values, "device": str(device)})
 
 
 def resolve_device(name: str) -> torch.device:
@@ -342,3 +357,52 @@ class BCTrainer:
         bar.close()
         self.save()
         return stats
+
+
+def fit_and_save(
+    policy: nn.Module,
+    data: TensorDictBase,
+    instructions: list[str],
+    config: TrainConfig,
+    out_dir: str | Path,
+    build: dict,
+    scratch_dir: str | Path | None = None,
+) -> Path | None:
+    """The recipes' training stage: normalise states, train (resuming), export the policy.
+
+    Args:
+        policy: any policy of the library.
+        data: transitions with action chunks (``add_action_chunks``).
+        instructions: one per task id.
+        config: trainer settings.
+        out_dir: logs, checkpoints and ``policy.safetensors``.
+        build: the settings :func:`disc_modules.io.load_policy` rebuilds it from.
+        scratch_dir: memory-map the replay buffer there (image data).
+
+    Returns:
+        The exported ``policy.safetensors`` on rank 0, ``None`` on other DDP ranks.
+        Ctrl-C exits with status 130 after the trainer saved its checkpoint.
+    """
+    import json
+    import sys
+
+    from disc_modules.io import save_policy
+    from disc_modules.keys import STATE_KEY
+
+    states = data.get(STATE_KEY)
+    policy.obs_encoder.set_state_stats(states.mean(0), states.std(0))
+    buffer = make_replay_buffer(
+        data, config.batch_size, config.sampling, config.tasks_per_batch, scratch_dir
+    )
+    trainer = BCTrainer(policy, buffer, instructions, config, out_dir)
+    try:
+        stats = trainer.train()
+    except KeyboardInterrupt:
+        sys.exit(130)
+    if not trainer.is_main:
+        return None
+    path = save_policy(policy, Path(out_dir) / "policy.safetensors", build)
+    (Path(out_dir) / "train_stats.json").write_text(
+        json.dumps({**stats, "config": asdict(config)}, indent=1)
+    )
+    return path
