@@ -95,6 +95,7 @@ class Args:
     checkpoint: str | None = arg(None, "policy .safetensors for --eval-only")
     smoke: bool = arg(False, "run the whole path on tiny generated data (2 tasks, few steps)")
     logger: str = arg("csv", "csv, tensorboard, wandb or none")
+    compile: bool = arg(False, "torch.compile the policy modules")
     progress: bool = arg(True, "progress bars")
 
 

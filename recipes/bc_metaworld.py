@@ -97,6 +97,7 @@ class Args:
     eval_only: bool = arg(False, "skip collection and training; evaluate --checkpoint")
     checkpoint: str | None = arg(None, "policy .safetensors to evaluate with --eval-only")
     logger: str = arg("csv", "csv, tensorboard, wandb or none")
+    compile: bool = arg(False, "torch.compile the policy modules")
     progress: bool = arg(True, "progress bars")
 
 
