@@ -108,3 +108,17 @@ def test_resume_keeps_finished_tasks_and_drops_partial(tmp_path, monkeypatch):
 def test_load_without_manifest_says_what_to_do(tmp_path):
     with pytest.raises(FileNotFoundError, match="collect or import demos first"):
         load_demos(tmp_path)
+
+
+@pytest.mark.slow
+def test_pixel_demos_have_upright_camera_images(tmp_path):
+    from disc_modules.envs.metaworld import MetaWorldConfig
+    from disc_modules.keys import IMAGE_KEY
+
+    cfg = DemoConfig(tasks=["reach"], demos_per_task=1, workers=1,
+                     env=MetaWorldConfig(obs_mode="pixels", camera="corner2", image_size=32))
+    collect_demos(tmp_path, cfg, progress=False)
+    data = load_demos(tmp_path).data
+    images = data[IMAGE_KEY]
+    assert images.shape == (data.batch_size[0], 32, 32, 3) and images.dtype == torch.uint8
+    assert images.float().std() > 1  # a rendered scene
