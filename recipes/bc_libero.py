@@ -12,6 +12,7 @@ Meta-World recipe (import is idempotent, training restarts from its checkpoint).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 import tempfile
@@ -236,6 +237,7 @@ def main(argv=None) -> dict | None:
         "benchmark": f"LIBERO {args.suite}",
         "policy": args.policy,
         "checkpoint": str(checkpoint),
+        "checkpoint_sha256": hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
         "observation": "agentview + wrist 128px + proprio",
         "episodes_per_task": args.eval_episodes,
         "chunk_mode": args.chunk_mode,

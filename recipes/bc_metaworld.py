@@ -11,6 +11,7 @@ last checkpoint in ``--out-dir`` (Ctrl-C writes one), evaluation reruns.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import sys
@@ -161,6 +162,7 @@ def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: flo
         else "Meta-World",
         "policy": args.policy,
         "checkpoint": str(checkpoint),
+        "checkpoint_sha256": hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
         "observation": args.obs,
         "episodes_per_task": args.eval_episodes,
         "seeds": {

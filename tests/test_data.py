@@ -115,8 +115,12 @@ def test_pixel_demos_have_upright_camera_images(tmp_path):
     from disc_modules.envs.metaworld import MetaWorldConfig
     from disc_modules.keys import IMAGE_KEY
 
-    cfg = DemoConfig(tasks=["reach"], demos_per_task=1, workers=1,
-                     env=MetaWorldConfig(obs_mode="pixels", camera="corner2", image_size=32))
+    cfg = DemoConfig(
+        tasks=["reach"],
+        demos_per_task=1,
+        workers=1,
+        env=MetaWorldConfig(obs_mode="pixels", camera="corner2", image_size=32),
+    )
     collect_demos(tmp_path, cfg, progress=False)
     data = load_demos(tmp_path).data
     images = data[IMAGE_KEY]
