@@ -130,6 +130,7 @@ def smoke_data(folder: Path, suite: str, image_size: int) -> list[str]:
 
 
 def main(argv=None) -> dict | None:
+    started = provenance()  # the commit and command of the code that runs, not of a later HEAD
     args = parse_dataclass(Args, argv)
     if args.smoke:
         tmp = Path(tempfile.mkdtemp(prefix="disc_libero_smoke_"))
@@ -233,7 +234,7 @@ def main(argv=None) -> dict | None:
     )
     category = libero90_category if args.suite == "libero_90" else (lambda t: "all")
     record = {
-        **provenance(),
+        **started,
         "benchmark": f"LIBERO {args.suite}",
         "policy": args.policy,
         "checkpoint": str(checkpoint),

@@ -151,12 +151,15 @@ def train(
     return path
 
 
-def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: float | None) -> Path:
+def write_results(
+    args: Args, result: dict, checkpoint: Path, train_seconds: float | None, started: dict
+) -> Path:
+    """``started``: :func:`provenance` taken when the run began (the code that trained)."""
     suffix = "" if args.policy == "disc" else f"_{args.policy}"
     results = Path(args.results or f"results/metaworld_ml45_{args.obs}{suffix}.json")
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
     record = {
-        **provenance(),
+        **started,
         "benchmark": "Meta-World ML45 (train tasks)"
         if sorted(args.tasks) == sorted(metaworld_tasks())
         else "Meta-World",
@@ -184,6 +187,7 @@ def write_results(args: Args, result: dict, checkpoint: Path, train_seconds: flo
 def main(argv=None) -> dict:
     import time
 
+    started = provenance()  # the commit and command of the code that runs, not of a later HEAD
     args = parse_dataclass(Args, argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -227,7 +231,7 @@ def main(argv=None) -> dict:
         ),
         progress=args.progress,
     )
-    path = write_results(args, result, checkpoint, train_seconds)
+    path = write_results(args, result, checkpoint, train_seconds, started)
     summary = json.loads(path.read_text())
     print(path.with_suffix(".md").read_text())
     return summary
