@@ -10,8 +10,10 @@ per measurement (forward, backward, AdamW):
 * ``disc/grouped``     - K tasks x M samples, one generation per task, grouped apply;
 * ``film``, ``octo``, ``dp`` - entangled baselines sized to DISC's trainable count.
 
-Peak memory: ``torch.cuda.max_memory_allocated`` on CUDA, the process's peak
-RSS growth on CPU (a coarse upper bound).
+Memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the process's
+peak-RSS growth, which only the first configuration can show (the peak never
+falls), so every row also reports the bytes autograd saves for backward in one
+step (activation memory, measured with ``saved_tensors_hooks`` on any device).
 """
 
 from __future__ import annotations
@@ -94,11 +96,20 @@ def measure(policy, args, grouped: bool, obs_cfg, action_dim: int, steps: int, t
     peak = (
         torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else peak_rss_mb() - rss0
     )
+    saved = [0]
+
+    def pack(t: torch.Tensor) -> torch.Tensor:  # bytes autograd keeps for backward, any device
+        saved[0] += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        trainer.train_step(batches[0])
     return {
         "samples_per_s": args.batch_size / step_s,
         "step_ms": 1e3 * step_s,
         "steps": steps,
         "peak_memory_mb": peak,
+        "saved_for_backward_mb": saved[0] / 2**20,
         "trainable_params": count_trainable(policy),
     }
 
@@ -184,12 +195,13 @@ def main(argv=None) -> dict:
     lines = [
         f"# Training throughput ({args.device}, preset {args.preset}, obs {args.obs}, batch {args.batch_size})",
         "",
-        "| configuration | samples/s | step ms | peak memory MB | trainable params |",
-        "|---|---|---|---|---|",
+        "| configuration | samples/s | step ms | peak memory MB | saved for backward MB | trainable params |",
+        "|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         lines.append(
             f"| {name} | {r['samples_per_s']:.0f} | {r['step_ms']:.0f} | {r['peak_memory_mb']:.0f} | "
+            f"{r['saved_for_backward_mb']:.0f} | "
             f"{r['trainable_params']:,} |"
         )
     lines += [

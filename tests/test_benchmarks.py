@@ -65,4 +65,5 @@ def test_throughput_tiny(tmp_path):
     }
     for row in r["rows"].values():
         assert row["samples_per_s"] > 0 and row["trainable_params"] > 0 and "peak_memory_mb" in row
+        assert row["saved_for_backward_mb"] > 0
     assert r["grouped_over_per_sample"] > 0 and "command" in r
