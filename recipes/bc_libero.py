@@ -64,6 +64,10 @@ class Args:
     width: int | None = arg(None, "the baseline's size knob")
     preset: str = arg("auto", "cpu, paper, or auto (paper on CUDA, cpu otherwise)")
     image_size: int = arg(128, "stored / rendered image side")
+    fast_render: bool = arg(
+        False,
+        "no shadows / reflections / multisampling at evaluation (faster, differs from the demos)",
+    )
     flip: str = arg(
         "rotate180", "orientation fix applied at import", choices=["rotate180", "none", "vertical"]
     )
@@ -216,7 +220,12 @@ def main(argv=None) -> dict | None:
     max_steps = 30 if args.smoke else LIBERO_MAX_STEPS[args.suite]
     env_fns = [
         lambda t=t: make_libero_env(
-            args.suite, names.index(t), args.image_size, max_steps=max_steps, device=device
+            args.suite,
+            names.index(t),
+            args.image_size,
+            max_steps=max_steps,
+            fast_render=args.fast_render,
+            device=device,
         )
         for t in tasks
     ]

@@ -11,8 +11,10 @@ so this module only subclasses it where the package and the demo files differ:
 * proprio: the demo files store ``ee_states`` = end-effector position +
   axis-angle orientation (6) and ``gripper_states`` (2); the env reports a
   quaternion, converted here so that the 8-dim state matches the data;
-* fast rendering: no shadows, reflections or multisampling (robosuite's
-  defaults cost several times more per frame on a CPU).
+* optional fast rendering (``fast_render=True``): no shadows, reflections or
+  multisampling from the second step of each episode on. Off by default: the
+  demo files were rendered with robosuite's defaults, and a policy trained on
+  them sees a slightly different image otherwise.
 
 Images come out upright (``flip_image=True``), as the import's default
 ``flip="rotate180"`` stores them.
@@ -75,16 +77,23 @@ def _env_class():
             index = list(suite.get_task_names()).index(task.name)
             return np.asarray(suite.get_task_init_states(index))
 
-        def _build_env(self, *args, **kwargs):
-            env = super()._build_env(*args, **kwargs)
+        fast_render = False
+
+        def _apply_fast_render(self) -> None:
+            # robosuite rebuilds the MuJoCo model at every (hard) reset: reapply each time
             try:
-                model = env.env.sim.model._model
-                model.light_castshadow[:] = 0
-                model.mat_reflectance[:] = 0
-                model.vis.quality.offsamples = 0
+                model = self._env.env.sim.model._model
             except AttributeError:  # another robosuite layout: keep its defaults
-                pass
-            return env
+                return
+            model.light_castshadow[:] = 0
+            model.mat_reflectance[:] = 0
+            model.vis.quality.offsamples = 0
+
+        def _reset(self, tensordict=None, **kwargs):
+            out = super()._reset(tensordict, **kwargs)
+            if self.fast_render:
+                self._apply_fast_render()
+            return out
 
         def _read_state(self, obs: dict) -> torch.Tensor:
             state = np.concatenate(
@@ -107,6 +116,7 @@ def make_libero_env(
     max_steps: int | None = None,
     settle_steps: int = 10,
     video: bool = False,
+    fast_render: bool = False,
     device: str | torch.device = "cpu",
 ):
     """One LIBERO task as a TorchRL env with the library's keys.
@@ -119,6 +129,7 @@ def make_libero_env(
     Args:
         video: also expose the agentview frame as HWC ``"pixels"`` (for
             ``torchrl.record.VideoRecorder``).
+        fast_render: cheaper frames (see the module docstring for the trade-off).
     """
     from torchrl.envs import TransformedEnv
     from torchrl.envs.transforms import InitTracker
@@ -139,5 +150,6 @@ def make_libero_env(
         from_pixels=video,
         device=device,
     )
+    env.fast_render = fast_render
     env._episode_count = init_state_offset  # "cycle" indexes init states by episode count
     return TransformedEnv(env, InitTracker())
