@@ -9,6 +9,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from disc_modules.baselines.common import masked_mean
+from disc_modules.baselines.low_rank import LowRankDecoder, SharedBase
 from disc_modules.hyper.layers import check_task_inputs
 from disc_modules.keys import PARAMS_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
 from disc_modules.target import TargetSpec
@@ -46,41 +47,18 @@ class HyperZero(TensorDictModuleBase):
         for a, b in zip(dims[:-1], dims[1:]):
             layers += [nn.Linear(a, b), nn.ReLU()]
         self.mlp = nn.Sequential(*layers)
-        self.heads = nn.ModuleList(
-            [
-                nn.Linear(
-                    c.hidden, c.rank * (lay.out_features + lay.in_features) + lay.out_features
-                )
-                for lay in spec.layers
-            ]
-        )
-        for head in self.heads:
-            nn.init.normal_(head.weight, std=1e-3)
-            nn.init.zeros_(head.bias)
-        base = spec.init_params(1)[0]
-        self.base = nn.ParameterDict(
-            {"/".join(k): nn.Parameter(v.clone()) for k, v in base.items(True, True)}
-        )
+        self.decoder = LowRankDecoder(spec, c.hidden, c.rank)
+        self.base = SharedBase(spec)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tokens, mask = tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1])
         check_task_inputs(tokens, mask, self.task_dim)
         z = self.mlp(masked_mean(tokens, mask))  # (B, hidden)
         params = self.spec.init_params(z.shape[0]).to(z.device)
-        r = self.config.rank
-        for lay, head in zip(self.spec.layers, self.heads):
-            out = head(z)
-            u = out[:, : r * lay.out_features].view(-1, lay.out_features, r)
-            v = out[:, r * lay.out_features : r * (lay.out_features + lay.in_features)].view(
-                -1, r, lay.in_features
-            )
-            params.set(
-                (*lay.key, "weight"), self.base["/".join((*lay.key, "weight"))] + u @ v / r**0.5
-            )
+        for i, lay in enumerate(self.spec.layers):
+            dw, db = self.decoder(i, z)
+            params.set((*lay.key, "weight"), self.base.get((*lay.key, "weight")) + dw)
             if lay.bias:
-                params.set(
-                    (*lay.key, "bias"),
-                    self.base["/".join((*lay.key, "bias"))] + out[:, -lay.out_features :],
-                )
+                params.set((*lay.key, "bias"), self.base.get((*lay.key, "bias")) + db)
         tensordict.set(self.out_keys[0], params)
         return tensordict

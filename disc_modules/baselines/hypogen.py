@@ -10,6 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from disc_modules.baselines.common import masked_mean
+from disc_modules.baselines.low_rank import LowRankDecoder, SharedBase
 from disc_modules.hyper.layers import check_task_inputs
 from disc_modules.keys import PARAMS_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
 from disc_modules.target import TargetSpec
@@ -55,22 +56,9 @@ class HyPoGen(TensorDictModuleBase):
                 for _ in range(c.blocks)
             ]
         )
-        self.decode = nn.ModuleList(
-            [
-                nn.Linear(
-                    c.latent, c.rank * (lay.out_features + lay.in_features) + lay.out_features
-                )
-                for lay in spec.layers
-            ]
-        )
-        for head in self.decode:
-            nn.init.normal_(head.weight, std=1e-3)
-            nn.init.zeros_(head.bias)
+        self.decoder = LowRankDecoder(spec, c.latent, c.rank)
         self.step = nn.Parameter(torch.full((c.blocks,), -2.0))
-        base = spec.init_params(1)[0]
-        self.base = nn.ParameterDict(
-            {"/".join(k): nn.Parameter(v.clone()) for k, v in base.items(True, True)}
-        )
+        self.base = SharedBase(spec)
 
     def _summary(self, w: torch.Tensor) -> torch.Tensor:
         norms = w.norm(dim=-1)  # (B, out)
@@ -82,13 +70,11 @@ class HyPoGen(TensorDictModuleBase):
         e = self.task(masked_mean(tokens, mask))  # (B, latent)
         b = e.shape[0]
         layers = self.spec.layers
-        weights = [self.base["/".join((*lay.key, "weight"))].expand(b, -1, -1) for lay in layers]
+        weights = [self.base.get((*lay.key, "weight")).expand(b, -1, -1) for lay in layers]
         biases = [
-            self.base["/".join((*lay.key, "bias"))].expand(b, -1) if lay.bias else None
-            for lay in layers
+            self.base.get((*lay.key, "bias")).expand(b, -1) if lay.bias else None for lay in layers
         ]
         z = self.z0.unsqueeze(0).expand(b, -1, -1)  # (B, n, latent)
-        r = self.config.rank
         for k, update in enumerate(self.update):
             prev = torch.cat([z[:, :1] * 0, z[:, :-1]], 1)
             nxt = torch.cat([z[:, 1:], z[:, -1:] * 0], 1)
@@ -96,14 +82,10 @@ class HyPoGen(TensorDictModuleBase):
             z = z + update(torch.cat([z, prev, nxt, e.unsqueeze(1).expand_as(z), summary], -1))
             gate = torch.sigmoid(self.step[k])
             for i, lay in enumerate(layers):
-                out = self.decode[i](z[:, i])
-                u = out[:, : r * lay.out_features].view(b, lay.out_features, r)
-                v = out[:, r * lay.out_features : r * (lay.out_features + lay.in_features)].view(
-                    b, r, lay.in_features
-                )
-                weights[i] = weights[i] + gate * u @ v / r**0.5
+                dw, db = self.decoder(i, z[:, i])
+                weights[i] = weights[i] + gate * dw
                 if lay.bias:
-                    biases[i] = biases[i] + gate * out[:, -lay.out_features :]
+                    biases[i] = biases[i] + gate * db
         params = self.spec.init_params(b).to(e.device)
         for lay, w, bias in zip(layers, weights, biases):
             params.set((*lay.key, "weight"), w)
