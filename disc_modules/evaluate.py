@@ -159,7 +159,7 @@ def evaluate_tasks(
                 order = torch.argsort(episodes["env_index"])
                 length = episodes["episode_length"][order]
                 # envs terminate at the first success; anything else runs to the limit (truncated)
-                successes.append(~episodes["truncated"][order] & (length <= config.max_steps))
+                successes.append(~episodes["truncated"][order])
                 lengths.append(length)
     finally:
         evaluator.shutdown()

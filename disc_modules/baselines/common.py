@@ -64,16 +64,22 @@ class EntangledPolicy(TensorDictModuleBase):
         """``(N, L, D)`` text tokens, ``(N, L)`` mask, ``(N, F)`` features -> ``(N, H, A)``."""
         raise NotImplementedError
 
+    def inputs(self, flat: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-row text tokens ``(N, L, D)``, mask ``(N, L)`` and features ``(N, F)`` of a flat batch.
+
+        The text encoder runs once per distinct instruction; rows index into it.
+        """
+        n = flat.batch_size[0]
+        distinct, inverse = unique_instructions(read_instructions(flat, self.instruction_key, n))
+        tokens, mask = self.text_encoder.encode(distinct)
+        inverse = inverse.to(self.device)
+        features = self.obs_encoder(flat.select(*self.obs_encoder.in_keys))
+        return tokens.to(self.device)[inverse], mask.to(self.device)[inverse], features
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
-        n = flat.batch_size[0]
-        distinct, inverse = unique_instructions(read_instructions(flat, self.instruction_key, n))
-        tokens, mask = self.text_encoder.encode(distinct)  # once per distinct instruction
-        inverse = inverse.to(self.device)
-        tokens, mask = tokens.to(self.device)[inverse], mask.to(self.device)[inverse]
-        features = self.obs_encoder(flat.select(*self.obs_encoder.in_keys))
-        chunk = self.predict(tokens, mask, features).reshape(*batch, self.horizon, self.action_dim)
+        chunk = self.predict(*self.inputs(flat)).reshape(*batch, self.horizon, self.action_dim)
         tensordict.set(self.out_keys[0], chunk)
         tensordict.set(self.out_keys[1], chunk[..., 0, :])
         return tensordict

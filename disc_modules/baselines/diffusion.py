@@ -196,17 +196,8 @@ class DiffusionChunkLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         p = self.policy
         flat = tensordict.reshape(-1)
-        from disc_modules.policy import read_instructions, unique_instructions
-
         n = flat.batch_size[0]
-        distinct, inverse = unique_instructions(read_instructions(flat, p.instruction_key, n))
-        tokens, mask = p.text_encoder.encode(distinct)
-        inverse = inverse.to(p.device)
-        cond = p.condition(
-            tokens.to(p.device)[inverse],
-            mask.to(p.device)[inverse],
-            p.obs_encoder(flat.select(*p.obs_encoder.in_keys)),
-        )
+        cond = p.condition(*p.inputs(flat))
         clean = flat.get(ACTION_CHUNK_KEY)  # (N, H, A)
         keep = ~flat.get(ACTION_IS_PAD_KEY)  # (N, H)
         pad = p.padded_horizon - p.horizon
