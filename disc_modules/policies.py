@@ -31,7 +31,14 @@ from disc_modules.presets import PRESETS, build_disc_policy
 from disc_modules.target import TargetSpec
 from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
 
-__all__ = ["POLICIES", "SIZE_KNOBS", "build_policy", "count_trainable", "match_width"]
+__all__ = [
+    "POLICIES",
+    "SIZE_KNOBS",
+    "build_policy",
+    "count_trainable",
+    "match_width",
+    "matched_sizes",
+]
 
 POLICIES = ("disc", "hyperzero", "hypogen", "film", "octo", "dp")
 
@@ -129,37 +136,57 @@ def match_width(name: str, budget: int, build, lo: int = 8, hi: int = 2048, step
     return below if abs(count(below) - budget) < abs(count(best) - budget) else best
 
 
-def main() -> None:  # pragma: no cover - CLI
+def matched_sizes(
+    preset: str = "cpu", obs: str = "metaworld_state", text_encoder: FrozenTextEncoder | None = None
+) -> dict[str, tuple[int | None, int]]:
+    """``{policy: (width, trainable params)}`` with every baseline's width matched to DISC's count.
+
+    Args:
+        preset: the DISC preset whose trainable count is the budget.
+        obs: ``"metaworld_state"`` (39-dim state, 4-dim action) or ``"libero"`` (two cameras +
+            proprio, 7-dim action).
+        text_encoder: reused if given (loading MiniLM takes a second).
+    """
     from disc_modules.presets import libero_obs_config, metaworld_obs_config
 
-    parser = argparse.ArgumentParser(
-        description="Trainable parameters of every policy, matched to DISC."
-    )
-    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
-    parser.add_argument("--obs", default="metaworld_state", choices=["metaworld_state", "libero"])
-    args = parser.parse_args()
-    text = FrozenTextEncoder.from_config()
-    obs, action_dim = (
-        (metaworld_obs_config(), 4) if args.obs == "metaworld_state" else (libero_obs_config(), 7)
+    if obs not in ("metaworld_state", "libero"):
+        raise ValueError(f"obs must be 'metaworld_state' or 'libero', got {obs!r}")
+    text = text_encoder or FrozenTextEncoder.from_config()
+    obs_config, action_dim = (
+        (metaworld_obs_config(), 4) if obs == "metaworld_state" else (libero_obs_config(), 7)
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
 
         def build(name, width=None):
             return build_policy(
-                name, text, dataclasses.replace(obs), action_dim, 8, args.preset, width
+                name, text, dataclasses.replace(obs_config), action_dim, 8, preset, width
             )
 
         disc = count_trainable(build("disc"))
-        print(f"| policy | {'/'.join(SIZE_KNOBS.values())} | trainable params | vs DISC |")
-        print("|---|---|---|---|")
-        print(f"| disc | default | {disc:,} | 1.00 |")
+        sizes: dict[str, tuple[int | None, int]] = {"disc": (None, disc)}
         for name in POLICIES[1:]:
             w = match_width(
                 name, disc, build, lo=4 if name == "hypogen" else 8, step=4 if name != "octo" else 8
             )
-            n = count_trainable(build(name, w))
-            print(f"| {name} | {SIZE_KNOBS[name]}={w} | {n:,} | {n / disc:.2f} |")
+            sizes[name] = (w, count_trainable(build(name, w)))
+    return sizes
+
+
+def main() -> None:  # pragma: no cover - CLI
+    parser = argparse.ArgumentParser(
+        description="Trainable parameters of every policy, matched to DISC."
+    )
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    parser.add_argument("--obs", default="metaworld_state", choices=["metaworld_state", "libero"])
+    args = parser.parse_args()
+    sizes = matched_sizes(args.preset, args.obs)
+    disc = sizes["disc"][1]
+    print(f"| policy | {'/'.join(SIZE_KNOBS.values())} | trainable params | vs DISC |")
+    print("|---|---|---|---|")
+    for name, (w, n) in sizes.items():
+        knob = "default" if w is None else f"{SIZE_KNOBS[name]}={w}"
+        print(f"| {name} | {knob} | {n:,} | {n / disc:.2f} |")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -82,6 +82,9 @@ class Args:
     chunk_mode: str = arg(
         "ensemble", "chunk execution at evaluation", choices=["ensemble", "first"]
     )
+    dp_inference_steps: int | None = arg(
+        None, "DDIM steps at evaluation for --policy dp (default: the model's, 100 as the paper)"
+    )
     eval_episodes: int = arg(20, "evaluation episodes per task")
     eval_seed_offset: int = arg(
         0, "first evaluation configuration index (use another to re-evaluate on new seeds)"
@@ -209,6 +212,10 @@ def main(argv=None) -> dict:
         checkpoint = train(args, env_config, text, device)
         train_seconds = time.perf_counter() - t0
     policy = load_policy(checkpoint, text).to(device)
+    if args.dp_inference_steps is not None:
+        if args.policy != "dp":
+            raise SystemExit("--dp-inference-steps applies to --policy dp only.")
+        policy.config.inference_steps = args.dp_inference_steps
     seeds = range(args.eval_seed_offset, args.eval_seed_offset + args.eval_episodes)
     env_fns = [
         lambda t=t: make_torchrl_env(

@@ -1,0 +1,196 @@
+"""Meta-World ML45: DISC against the five baselines under one harness, one results table.
+
+    python recipes/compare_metaworld.py                      # all six, short CPU budget
+    python recipes/compare_metaworld.py --steps 10000 --eval-episodes 20 --out-dir runs/compare_long \
+        --results results/metaworld_ml45_state_compare_long.json
+
+Each policy is trained and evaluated by ``recipes/bc_metaworld.py`` in its own
+subprocess with the same demos, seed, steps, batch, learning-rate schedule and
+evaluation configurations; only ``--policy`` and ``--width`` (matched to DISC's
+trainable count by :func:`disc_modules.policies.matched_sizes`) differ. A policy
+whose results file already exists with the same settings is not rerun, so an
+interrupted comparison resumes; the table is rebuilt from the per-policy files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+from disc_modules.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.envs.metaworld import ML45_CATEGORIES  # noqa: E402
+from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes  # noqa: E402
+from disc_modules.provenance import provenance  # noqa: E402
+
+RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
+
+
+@dataclass
+class Args:
+    """Train and evaluate every policy on Meta-World ML45 (state) and tabulate the results."""
+
+    policies: list[str] = arg(lambda: list(POLICIES), "policies to compare (DISC first)")
+    steps: int = arg(1500, "training steps, the same for every policy")
+    warmup_steps: int = arg(150, "linear warm-up steps")
+    batch_size: int = arg(256, "transitions per step")
+    lr: float = arg(5e-4, "AdamW learning rate")
+    eval_episodes: int = arg(10, "evaluation episodes per task (configurations 0..N-1)")
+    chunk_mode: str = arg("ensemble", "chunk execution", choices=["ensemble", "first"])
+    dp_inference_steps: int | None = arg(
+        10, "DDIM steps when evaluating dp (none = the model's 100; 10 keeps a CPU run in hours)"
+    )
+    seed: int = arg(0, "training seed, the same for every policy")
+    preset: str = arg("cpu", "DISC preset whose trainable count every baseline matches")
+    threads: int | None = arg(None, "torch CPU threads per run")
+    out_dir: str = arg("runs/compare", "per-policy logs and checkpoints")
+    results: str = arg(
+        "results/metaworld_ml45_state_compare.json", "comparison JSON (a .md is written beside)"
+    )
+
+
+def policy_command(args: Args, name: str, width: int | None, result: Path) -> list[str]:
+    """The ``bc_metaworld.py`` command line that trains and evaluates one policy."""
+    cmd = [
+        sys.executable,
+        str(RECIPE),
+        "--policy", name,
+        "--preset", args.preset,
+        "--steps", str(args.steps),
+        "--warmup-steps", str(args.warmup_steps),
+        "--batch-size", str(args.batch_size),
+        "--lr", str(args.lr),
+        "--eval-episodes", str(args.eval_episodes),
+        "--chunk-mode", args.chunk_mode,
+        "--seed", str(args.seed),
+        "--device", "cpu" if args.preset == "cpu" else "auto",
+        "--out-dir", str(Path(args.out_dir) / name),
+        "--results", str(result),
+        "--no-progress",
+    ]  # fmt: skip
+    if width is not None:
+        cmd += ["--width", str(width)]
+    if name == "dp" and args.dp_inference_steps is not None:
+        cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    return cmd
+
+
+def _same_run(record: dict, cmd: list[str]) -> bool:
+    return record.get("comparison_command") == cmd[2:]
+
+
+def run_policy(args: Args, name: str, width: int | None) -> dict:
+    """Train + evaluate one policy (skipped when its results file matches the settings)."""
+    result = Path(args.results).with_suffix("") / f"{name}.json"
+    cmd = policy_command(args, name, width, result)
+    if result.exists():
+        record = json.loads(result.read_text())
+        if _same_run(record, cmd):
+            print(f"[compare] {name}: reusing {result}", flush=True)
+            return record
+    log = Path(args.out_dir) / f"{name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"[compare] {name}: {' '.join(cmd[1:])} (log: {log})", flush=True)
+    with open(log, "a") as out:
+        done = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT)
+    if done.returncode != 0:
+        raise SystemExit(f"{name} failed with exit code {done.returncode}; see {log}.")
+    record = json.loads(result.read_text())
+    record["comparison_command"] = cmd[2:]
+    result.write_text(json.dumps(record, indent=2))
+    return record
+
+
+def table(records: dict[str, dict], sizes: dict[str, tuple[int | None, int]]) -> list[str]:
+    """Markdown rows: policy, size knob, trainable params, per-category and overall success."""
+    cats = list(ML45_CATEGORIES)
+    disc_params = sizes["disc"][1]
+    lines = [
+        "| policy | size knob | trainable params | vs DISC | "
+        + " | ".join(cats)
+        + " | overall | train min | eval min |",
+        "|---|---|---|---|" + "---|" * (len(cats) + 3),
+    ]
+    for name, rec in records.items():
+        width, n = sizes[name]
+        knob = "default" if width is None else f"{SIZE_KNOBS[name]}={width}"
+        per_cat = [f"{100 * rec['per_category'][c]['success']:.1f}" for c in cats]
+        lines.append(
+            f"| {name} | {knob} | {n:,} | {n / disc_params:.2f} | "
+            + " | ".join(per_cat)
+            + f" | **{100 * rec['overall']:.1f}** | {rec['train_seconds'] / 60:.1f}"
+            f" | {rec['eval_seconds'] / 60:.1f} |"
+        )
+    return lines
+
+
+def main(argv=None) -> dict:
+    started = provenance()
+    args = parse_dataclass(Args, argv)
+    unknown = [p for p in args.policies if p not in POLICIES]
+    if unknown:
+        raise SystemExit(f"Unknown policies {unknown}; choose from {list(POLICIES)}.")
+    if "disc" not in args.policies:
+        raise SystemExit("The comparison needs 'disc' among --policies (it sets the budget).")
+    sizes = matched_sizes(args.preset, "metaworld_state")
+    records = {name: run_policy(args, name, sizes[name][0]) for name in args.policies}
+    out = Path(args.results)
+    summary = {
+        **started,
+        "benchmark": "Meta-World ML45 (train tasks), state observations",
+        "settings": asdict(args),
+        "seeds": {"train_seed": args.seed, "eval_configurations": f"0..{args.eval_episodes - 1}"},
+        "policies": {
+            name: {
+                "width": sizes[name][0],
+                "trainable_params": sizes[name][1],
+                "overall_success": rec["overall"],
+                "per_category": {c: v["success"] for c, v in rec["per_category"].items()},
+                "train_seconds": rec["train_seconds"],
+                "eval_seconds": rec["eval_seconds"],
+                "git_commit": rec["git_commit"],
+                "command": "python " + " ".join(rec["comparison_command"]),
+                "results_file": str(out.with_suffix("") / f"{name}.json"),
+            }
+            for name, rec in records.items()
+        },
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(summary, indent=2))
+    md = [
+        "# Meta-World ML45 (state): DISC against the baselines, one harness",
+        "",
+        f"{args.steps} training steps x {args.batch_size} transitions for every policy (seed "
+        f"{args.seed}, AdamW lr {args.lr}, {args.warmup_steps} warm-up, cosine), the same 45 x 100 "
+        f"expert demos, {args.eval_episodes} novel configurations per task (0..{args.eval_episodes - 1}), "
+        f"chunks: {args.chunk_mode}"
+        + (
+            f"; dp samples with {args.dp_inference_steps} DDIM steps."
+            if "dp" in records and args.dp_inference_steps
+            else "."
+        ),
+        "Success in %. Widths matched to DISC's trainable count (`python -m disc_modules.policies`).",
+        "",
+        *table(records, sizes),
+        "",
+        f"Command: `{started['command']}`; commit `{started['git_commit']}`; machine: "
+        f"{started['machine']['processor']}, {started['machine']['cpu_count']} CPUs.",
+        "Per-policy commands and per-task results: "
+        f"`{out.with_suffix('')}/<policy>.json` (each records its own commit).",
+        "",
+    ]
+    out.with_suffix(".md").write_text("\n".join(md))
+    print("\n".join(md))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
