@@ -136,6 +136,17 @@ def match_width(name: str, budget: int, build, lo: int = 8, hi: int = 2048, step
     return below if abs(count(below) - budget) < abs(count(best) - budget) else best
 
 
+def _obs(obs: str) -> tuple[ObsEncoderConfig, int]:
+    """The observation config and action width of a benchmark name."""
+    from disc_modules.presets import libero_obs_config, metaworld_obs_config
+
+    if obs == "metaworld_state":
+        return metaworld_obs_config(), 4
+    if obs == "libero":
+        return libero_obs_config(), 7
+    raise ValueError(f"obs must be 'metaworld_state' or 'libero', got {obs!r}")
+
+
 def matched_sizes(
     preset: str = "cpu", obs: str = "metaworld_state", text_encoder: FrozenTextEncoder | None = None
 ) -> dict[str, tuple[int | None, int]]:
@@ -147,14 +158,8 @@ def matched_sizes(
             proprio, 7-dim action).
         text_encoder: reused if given (loading MiniLM takes a second).
     """
-    from disc_modules.presets import libero_obs_config, metaworld_obs_config
-
-    if obs not in ("metaworld_state", "libero"):
-        raise ValueError(f"obs must be 'metaworld_state' or 'libero', got {obs!r}")
     text = text_encoder or FrozenTextEncoder.from_config()
-    obs_config, action_dim = (
-        (metaworld_obs_config(), 4) if obs == "metaworld_state" else (libero_obs_config(), 7)
-    )
+    obs_config, action_dim = _obs(obs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
 
@@ -187,6 +192,28 @@ def main() -> None:  # pragma: no cover - CLI
     for name, (w, n) in sizes.items():
         knob = "default" if w is None else f"{SIZE_KNOBS[name]}={w}"
         print(f"| {name} | {knob} | {n:,} | {n / disc:.2f} |")
+    lora_budgets(args.preset, args.obs)
+
+
+def lora_budgets(preset: str, obs: str) -> None:  # pragma: no cover - CLI
+    """Print the LoRA rank of each entangled baseline matched to DISC's generated target."""
+    from disc_modules.baselines.lora import LoRAConfig, add_lora
+
+    sizes = matched_sizes(preset, obs)
+    text = FrozenTextEncoder.from_config()
+    obs_config, action_dim = _obs(obs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        target = build_policy("disc", text, obs_config, action_dim, 8, preset).spec.num_params
+        print(f"\nLoRA adapters matched to DISC's generated target ({target:,} params per task):")
+        print("| policy | rank | trainable (adapters) | vs target |")
+        print("|---|---|---|---|")
+        for name in ("film", "octo", "dp"):
+            policy = build_policy(name, text, _obs(obs)[0], action_dim, 8, preset, sizes[name][0])
+            report = add_lora(policy, LoRAConfig(budget=target))
+            print(
+                f"| {name} | {report.rank} | {report.trainable:,} | {report.trainable / target:.2f} |"
+            )
 
 
 if __name__ == "__main__":  # pragma: no cover

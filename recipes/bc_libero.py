@@ -35,7 +35,12 @@ from disc_modules.data.libero_demos import (  # noqa: E402
     libero90_category,
     load_libero,
 )
-from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
+from disc_modules.evaluate import (  # noqa: E402
+    EvalConfig,
+    TemporalEnsemble,
+    evaluate_tasks,
+    summarize,
+)
 from disc_modules.io import load_policy  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy  # noqa: E402
@@ -43,6 +48,7 @@ from disc_modules.presets import libero_obs_config  # noqa: E402
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.report import write_report  # noqa: E402
 from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
+from disc_modules.video import check_video_writer, record_episode  # noqa: E402
 
 HOW_TO_GET_DATA = """No LIBERO demonstrations given (--data-dir).
 The demo HDF5 files are not shipped by any package. Download the suite you want
@@ -91,6 +97,9 @@ class Args:
     eval_episodes: int = arg(20, "evaluation episodes per task (fixed init states, cycled)")
     eval_tasks: list[str] = arg(list, "evaluate only these tasks (default: all imported)")
     eval_workers: int = arg(1, "1 = all envs in this process; >1 = one process per task")
+    videos: int = arg(
+        3, "episodes saved as MP4 (first init state of the first N tasks) in <out-dir>/videos"
+    )
     seed: int = arg(0, "training seed")
     device: str = arg("auto", "auto, cpu or cuda")
     store_dir: str | None = arg(None, "imported data (default: data/libero/<suite>_<size>px)")
@@ -142,12 +151,15 @@ def main(argv=None) -> dict | None:
         smoke_data(Path(args.data_dir), args.suite, 32)
         args.image_size, args.steps, args.batch_size, args.tasks_per_batch = 32, 2, 8, 2
         args.eval_episodes, args.warmup_steps, args.preset = 1, 1, "cpu"
+        args.videos = min(args.videos, 1)
         args.store_dir = args.store_dir or str(tmp / "store")
         args.out_dir = str(tmp / "run")
         args.results = args.results or str(tmp / "results.json")
     if not args.eval_only and not args.data_dir:
         print(HOW_TO_GET_DATA, file=sys.stderr)
         sys.exit(2)
+    if args.videos:
+        check_video_writer()  # fail before training, not after
     device = resolve_device(args.device)
     preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
@@ -241,6 +253,20 @@ def main(argv=None) -> dict | None:
         ),
         progress=args.progress,
     )
+    videos = []
+    for t in tasks[: args.videos]:
+        env = make_libero_env(
+            args.suite, names.index(t), args.image_size, max_steps=max_steps, video=True,
+            fast_render=args.fast_render, device=device,
+        )  # fmt: skip
+        actor = TemporalEnsemble(policy) if args.chunk_mode == "ensemble" else policy
+        try:
+            videos.append(
+                record_episode(actor, env, Path(args.out_dir) / "videos" / f"{t}.mp4", max_steps)
+            )
+        finally:
+            env.close()
+        print(f"video: {videos[-1]}", flush=True)
     category = libero90_category if args.suite == "libero_90" else (lambda t: "all")
     record = {
         **started,
@@ -258,6 +284,7 @@ def main(argv=None) -> dict | None:
         "args": asdict(args),
         "eval_seconds": result["seconds"],
         "train_seconds": train_seconds,
+        "videos": videos,
         **summarize(result["per_task"], {t: category(t) for t in tasks}),
         "per_task": result["per_task"],
     }

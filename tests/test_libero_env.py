@@ -87,3 +87,9 @@ def test_recipe_smoke_runs_the_whole_path(tmp_path):
     record = json.loads(out.read_text())
     assert len(record["per_task"]) == 2 and record["episodes_per_task"] == 1
     assert set(record["per_category"]) <= {"easy", "medium", "long", "other"}
+    import av
+
+    (video,) = record["videos"]
+    with av.open(video["path"]) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == video["steps"] + 1 and frames[0].shape == (32, 32, 3)

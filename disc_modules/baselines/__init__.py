@@ -4,6 +4,7 @@ from disc_modules.baselines.diffusion import DiffusionChunkLoss, DiffusionConfig
 from disc_modules.baselines.film import FiLMConfig, FiLMPolicy
 from disc_modules.baselines.hyperzero import HyperZero, HyperZeroConfig
 from disc_modules.baselines.hypogen import HyPoGen, HyPoGenConfig
+from disc_modules.baselines.lora import LoRAConfig, LoRAReport, add_lora, merge_lora
 from disc_modules.baselines.octo import OctoConfig, OctoStylePolicy
 
 __all__ = [
@@ -18,4 +19,8 @@ __all__ = [
     "DiffusionPolicy",
     "DiffusionConfig",
     "DiffusionChunkLoss",
+    "LoRAConfig",
+    "LoRAReport",
+    "add_lora",
+    "merge_lora",
 ]
