@@ -10,7 +10,9 @@ Measures, in inference mode, after warm-up, median and interquartile range over
 (c) the full control step at batch 1 (encode two 128 px cameras + proprio, then
     the action) for DISC (parameters cached), the Octo-style transformer and
     Diffusion Policy (``--dp-steps`` DDIM steps, paper: 100), the baselines
-    sized to DISC's trainable parameter count.
+    sized to DISC's trainable parameter count;
+(d) that step split: the shared observation encoding alone, and each policy's
+    action head on precomputed features (what the method changes).
 
 Text encoding is cached per instruction in every policy and excluded from (a)
 (reported separately). ``--compile`` wraps the control step in ``torch.compile``.
@@ -144,6 +146,22 @@ def main(argv=None) -> dict:
         results["target_step_b1"] = timeit(
             lambda: disc.spec.apply(params, feats), args.runs, args.warmup, device
         )
+        results["obs_encoding_b1"] = timeit(
+            lambda: disc.obs_encoder(observation(one[0], device, args.image_size)),
+            args.runs,
+            args.warmup,
+            device,
+        )
+        results["head_disc"] = results["target_step_b1"]
+        tokens, mask = (t.to(device) for t in text.encode(one))
+        for name, policy in (("octo", octo), ("dp", dp)):
+            f = policy.obs_encoder(observation(one[0], device, args.image_size))
+            results[f"head_{name}"] = timeit(
+                lambda p=policy, f=f: p.predict(tokens, mask, f),
+                args.dp_runs or args.runs if name == "dp" else args.runs,
+                args.warmup,
+                device,
+            )
         for name, policy in (("disc", disc), ("octo", octo), ("dp", dp)):
             td = observation(one[0], device, args.image_size)
             step = torch.compile(policy) if args.compile else policy
@@ -155,6 +173,8 @@ def main(argv=None) -> dict:
     results["ratios"] = {
         "disc_over_octo": c["control_step_disc"]["median_ms"] / c["control_step_octo"]["median_ms"],
         "disc_over_dp": c["control_step_disc"]["median_ms"] / c["control_step_dp"]["median_ms"],
+        "head_disc_over_octo": c["head_disc"]["median_ms"] / c["head_octo"]["median_ms"],
+        "head_disc_over_dp": c["head_disc"]["median_ms"] / c["head_dp"]["median_ms"],
     }
     record = {
         **provenance(),
@@ -199,9 +219,15 @@ def markdown(r: dict) -> str:
             f"control step Diffusion Policy ({r['dp_inference_steps']} DDIM steps, {r['sizes']['dp']:,} params)",
             "control_step_dp",
         ),
+        row("  of which: observation encoding (2 ResNet-18 + proprio, shared)", "obs_encoding_b1"),
+        row("  action head on features: DISC target MLP", "head_disc"),
+        row("  action head on features: Octo-style transformer", "head_octo"),
+        row("  action head on features: Diffusion Policy", "head_dp"),
         "",
         f"DISC trainable params: {r['sizes']['disc']:,}. Control-step ratios: DISC/Octo = "
-        f"{r['ratios']['disc_over_octo']:.3f}, DISC/DP = {r['ratios']['disc_over_dp']:.4f}.",
+        f"{r['ratios']['disc_over_octo']:.3f}, DISC/DP = {r['ratios']['disc_over_dp']:.4f}. "
+        f"Action-head ratios: DISC/Octo = {r['ratios']['head_disc_over_octo']:.4f}, "
+        f"DISC/DP = {r['ratios']['head_disc_over_dp']:.5f}.",
         "",
         f"Command: `{r['command']}`; commit `{r['git_commit']}`; machine: {r['machine']['processor']}, "
         f"{r['machine']['cpu_count']} CPUs, CUDA {r['machine']['cuda']}.",

@@ -42,11 +42,17 @@ def test_latency_tiny(tmp_path):
         "control_step_octo",
         "control_step_dp",
         "text_encoding_1_ms",
+        "obs_encoding_b1",
+        "head_disc",
+        "head_octo",
+        "head_dp",
     ):
         assert r[key]["median_ms"] > 0 and r[key]["iqr_ms"] >= 0 and r[key]["runs"] >= 3
     assert set(r["sizes"]) == {"disc", "octo", "dp"} and set(r["ratios"]) == {
         "disc_over_octo",
         "disc_over_dp",
+        "head_disc_over_octo",
+        "head_disc_over_dp",
     }
     for key in ("command", "git_commit", "machine"):
         assert key in r
