@@ -42,7 +42,7 @@ from disc_modules.keys import INSTRUCTION_KEY, STATE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder  # noqa: E402
 from disc_modules.policies import build_policy, count_trainable, match_width  # noqa: E402
 from disc_modules.presets import libero_obs_config  # noqa: E402
-from disc_modules.provenance import provenance  # noqa: E402
+from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
 INSTRUCTIONS = [task_instruction(t) for t in metaworld_tasks("all")]
 
@@ -229,8 +229,7 @@ def markdown(r: dict) -> str:
         f"Action-head ratios: DISC/Octo = {r['ratios']['head_disc_over_octo']:.4f}, "
         f"DISC/DP = {r['ratios']['head_disc_over_dp']:.5f}.",
         "",
-        f"Command: `{r['command']}`; commit `{r['git_commit']}`; machine: {r['machine']['processor']}, "
-        f"{r['machine']['cpu_count']} CPUs, CUDA {r['machine']['cuda']}.",
+        provenance_line(r),
         "",
     ]
     return "\n".join(lines)

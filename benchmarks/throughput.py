@@ -41,7 +41,7 @@ from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_K
 from disc_modules.language import FrozenTextEncoder  # noqa: E402
 from disc_modules.policies import build_policy, count_trainable, match_width  # noqa: E402
 from disc_modules.presets import libero_obs_config, metaworld_obs_config  # noqa: E402
-from disc_modules.provenance import provenance  # noqa: E402
+from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.train.trainer import BCTrainer, TrainConfig  # noqa: E402
 
 TASKS = [task_instruction(t) for t in metaworld_tasks("ml45_train")]
@@ -208,8 +208,7 @@ def main(argv=None) -> dict:
         "",
         f"Task-grouped / per-sample generation: {speedup:.1f}x samples/s.",
         "",
-        f"Command: `{record['command']}`; commit `{record['git_commit']}`; "
-        f"machine: {record['machine']['processor']}, {record['machine']['cpu_count']} CPUs.",
+        provenance_line(record),
         "",
     ]
     out.with_suffix(".md").write_text("\n".join(lines))

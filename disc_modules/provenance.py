@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["provenance"]
+__all__ = ["provenance", "provenance_line"]
 
 
 def provenance() -> dict:
@@ -42,3 +42,13 @@ def provenance() -> dict:
         },
         "utc_time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
+
+
+def provenance_line(record: dict) -> str:
+    """One Markdown line naming the command, commit and machine of a :func:`provenance` record."""
+    m = record["machine"]
+    cuda = f", CUDA {m['cuda']}" if m.get("cuda") else ""
+    return (
+        f"Command: `{record['command']}`; commit `{record['git_commit']}`; "
+        f"machine: {m['processor']}, {m['cpu_count']} CPUs{cuda}."
+    )

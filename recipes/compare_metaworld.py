@@ -27,7 +27,7 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 from disc_modules.cli import arg, parse_dataclass  # noqa: E402
 from disc_modules.envs.metaworld import ML45_CATEGORIES  # noqa: E402
 from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes  # noqa: E402
-from disc_modules.provenance import provenance  # noqa: E402
+from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
 
@@ -181,8 +181,7 @@ def main(argv=None) -> dict:
         "",
         *table(records, sizes),
         "",
-        f"Command: `{started['command']}`; commit `{started['git_commit']}`; machine: "
-        f"{started['machine']['processor']}, {started['machine']['cpu_count']} CPUs.",
+        provenance_line(started),
         "Per-policy commands and per-task results: "
         f"`{out.with_suffix('')}/<policy>.json` (each records its own commit).",
         "",

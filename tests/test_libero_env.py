@@ -93,3 +93,26 @@ def test_recipe_smoke_runs_the_whole_path(tmp_path):
     with av.open(video["path"]) as container:
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
     assert len(frames) == video["steps"] + 1 and frames[0].shape == (32, 32, 3)
+
+
+def test_env_cost_benchmark_writes_every_field(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "env.json"
+    proc = subprocess.run(
+        [sys.executable, str(root / "benchmarks" / "libero_env.py"), "--steps", "2", "--resets", "1",
+         "--output", str(out)],
+        capture_output=True, text=True, timeout=300, cwd=root,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert r["build_s"] > 0 and r["reset_median_s"] > 0 and r["step_median_ms"] > 0
+    e = r["estimate"]
+    assert e["total_hours_one_process"] == e["simulation_hours"] + e["policy_hours"] > 0
+    assert {"command", "git_commit", "machine"} <= set(r) and out.with_suffix(".md").exists()
