@@ -37,9 +37,12 @@ class Args:
     """Train and evaluate every policy on Meta-World ML45 (state) and tabulate the results."""
 
     policies: list[str] = arg(lambda: list(POLICIES), "policies to compare (DISC first)")
+    tasks: list[str] = arg(list, "Meta-World tasks (default: the 45 ML45 train tasks)")
+    demos: int = arg(100, "expert demos per task")
     steps: int = arg(1500, "training steps, the same for every policy")
     warmup_steps: int = arg(150, "linear warm-up steps")
     batch_size: int = arg(256, "transitions per step")
+    tasks_per_batch: int = arg(8, "K tasks per grouped batch")
     lr: float = arg(5e-4, "AdamW learning rate")
     eval_episodes: int = arg(10, "evaluation episodes per task (configurations 0..N-1)")
     chunk_mode: str = arg("ensemble", "chunk execution", choices=["ensemble", "first"])
@@ -65,6 +68,7 @@ def policy_command(args: Args, name: str, width: int | None, result: Path) -> li
         "--steps", str(args.steps),
         "--warmup-steps", str(args.warmup_steps),
         "--batch-size", str(args.batch_size),
+        "--tasks-per-batch", str(args.tasks_per_batch),
         "--lr", str(args.lr),
         "--eval-episodes", str(args.eval_episodes),
         "--chunk-mode", args.chunk_mode,
@@ -72,8 +76,11 @@ def policy_command(args: Args, name: str, width: int | None, result: Path) -> li
         "--device", "cpu" if args.preset == "cpu" else "auto",
         "--out-dir", str(Path(args.out_dir) / name),
         "--results", str(result),
+        "--demos", str(args.demos),
         "--no-progress",
     ]  # fmt: skip
+    if args.tasks:
+        cmd += ["--tasks", *args.tasks]
     if width is not None:
         cmd += ["--width", str(width)]
     if name == "dp" and args.dp_inference_steps is not None:
@@ -109,6 +116,11 @@ def run_policy(args: Args, name: str, width: int | None) -> dict:
     return record
 
 
+def _percent(record: dict, category: str) -> str:
+    row = record["per_category"].get(category)
+    return "-" if row is None else f"{100 * row['success']:.1f}"
+
+
 def table(records: dict[str, dict], sizes: dict[str, tuple[int | None, int]]) -> list[str]:
     """Markdown rows: policy, size knob, trainable params, per-category and overall success."""
     cats = list(ML45_CATEGORIES)
@@ -122,7 +134,7 @@ def table(records: dict[str, dict], sizes: dict[str, tuple[int | None, int]]) ->
     for name, rec in records.items():
         width, n = sizes[name]
         knob = "default" if width is None else f"{SIZE_KNOBS[name]}={width}"
-        per_cat = [f"{100 * rec['per_category'][c]['success']:.1f}" for c in cats]
+        per_cat = [_percent(rec, c) for c in cats]
         lines.append(
             f"| {name} | {knob} | {n:,} | {n / disc_params:.2f} | "
             + " | ".join(per_cat)
@@ -130,6 +142,32 @@ def table(records: dict[str, dict], sizes: dict[str, tuple[int | None, int]]) ->
             f" | {rec['eval_seconds'] / 60:.1f} |"
         )
     return lines
+
+
+def plot(records: dict[str, dict], path: Path) -> Path:
+    """Grouped bars: success per category and overall, one colour per policy."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = [*ML45_CATEGORIES, "overall"]
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    width = 0.8 / len(records)
+    for i, (name, rec) in enumerate(records.items()):
+        values = [
+            100 * rec["per_category"].get(c, {"success": 0.0})["success"] for c in ML45_CATEGORIES
+        ]
+        xs = [g + (i - (len(records) - 1) / 2) * width for g in range(len(groups))]
+        ax.bar(xs, [*values, 100 * rec["overall"]], width, label=name)
+    ax.set_xticks(range(len(groups)), groups)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(ncol=len(records), fontsize=8, loc="upper center", bbox_to_anchor=(0.5, 1.16))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def main(argv=None) -> dict:
@@ -186,6 +224,8 @@ def main(argv=None) -> dict:
         f"`{out.with_suffix('')}/<policy>.json` (each records its own commit).",
         "",
     ]
+    chart = plot(records, out.with_suffix(".png"))
+    md[md.index("") + 3 : md.index("") + 3] = ["", f"![success per category]({chart.name})"]
     out.with_suffix(".md").write_text("\n".join(md))
     print("\n".join(md))
     return summary

@@ -178,3 +178,30 @@ def test_recipe_smoke_run_writes_results(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     again = json.loads((tmp_path / "again.json").read_text())
     assert again["per_task"] == record["per_task"]
+
+
+@pytest.mark.slow
+def test_comparison_runner_tabulates_and_resumes(tmp_path):
+    cmd = [
+        sys.executable, str(ROOT / "recipes" / "compare_metaworld.py"),
+        "--policies", "disc", "film", "--tasks", "drawer-open", "button-press", "--demos", "2",
+        "--steps", "2", "--warmup-steps", "1", "--batch-size", "8", "--tasks-per-batch", "2",
+        "--eval-episodes", "1", "--out-dir", str(tmp_path / "runs"),
+        "--results", str(tmp_path / "cmp.json"),
+    ]  # fmt: skip
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((tmp_path / "cmp.json").read_text())
+    assert list(summary["policies"]) == ["disc", "film"]
+    film = summary["policies"]["film"]
+    assert (
+        film["width"]
+        and abs(film["trainable_params"] / summary["policies"]["disc"]["trainable_params"] - 1)
+        < 0.1
+    )
+    assert "--policy film" in film["command"] and f"--width {film['width']}" in film["command"]
+    assert (tmp_path / "cmp.png").stat().st_size > 0
+    assert "| film |" in (tmp_path / "cmp.md").read_text()
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+    assert again.returncode == 0 and again.stdout.count("reusing") == 2, again.stdout[-2000:]
