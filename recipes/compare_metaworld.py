@@ -25,7 +25,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 from disc_modules.cli import arg, parse_dataclass  # noqa: E402
-from disc_modules.envs.metaworld import ML45_CATEGORIES  # noqa: E402
+from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
 from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
@@ -52,6 +52,11 @@ class Args:
     seed: int = arg(0, "training seed, the same for every policy")
     preset: str = arg("cpu", "DISC preset whose trainable count every baseline matches")
     threads: int | None = arg(None, "torch CPU threads per run")
+    reuse: list[str] = arg(
+        list,
+        "POLICY=RESULTS.json: take a policy's result from an earlier bc_metaworld.py run "
+        "(its settings are checked against this comparison's)",
+    )
     out_dir: str = arg("runs/compare", "per-policy logs and checkpoints")
     results: str = arg(
         "results/metaworld_ml45_state_compare.json", "comparison JSON (a .md is written beside)"
@@ -94,8 +99,56 @@ def _same_run(record: dict, cmd: list[str]) -> bool:
     return record.get("comparison_command") == cmd[2:]
 
 
+SHARED_SETTINGS = (
+    "steps",
+    "warmup_steps",
+    "batch_size",
+    "tasks_per_batch",
+    "lr",
+    "eval_episodes",
+    "chunk_mode",
+    "seed",
+    "demos",
+)
+
+
+def reused_record(args: Args, name: str, path: Path) -> dict:
+    """An earlier run's results, after checking it used this comparison's settings.
+
+    Raises:
+        SystemExit: the file is missing, is another policy, or differs in a shared setting.
+    """
+    if not path.exists():
+        raise SystemExit(f"--reuse {name}={path}: no such results file.")
+    record = json.loads(path.read_text())
+    run = record.get("args", {})
+    expected = {k: getattr(args, k) for k in SHARED_SETTINGS}
+    expected.update(
+        policy=name,
+        tasks=sorted(args.tasks or metaworld_tasks("ml45_train")),
+        obs="state",
+        eval_seed_offset=0,
+    )
+    found = {
+        **run,
+        "policy": run.get("policy", record.get("policy")),
+        "tasks": sorted(run.get("tasks", [])),
+    }
+    wrong = {k: (found.get(k), v) for k, v in expected.items() if found.get(k) != v}
+    if wrong:
+        detail = ", ".join(f"{k}: {a!r} there, {b!r} here" for k, (a, b) in wrong.items())
+        raise SystemExit(f"--reuse {name}={path} was run with other settings ({detail}).")
+    record["comparison_command"] = record["command"].split()[1:]
+    record["reused_from"] = str(path)
+    return record
+
+
 def run_policy(args: Args, name: str, width: int | None) -> dict:
     """Train + evaluate one policy (skipped when its results file matches the settings)."""
+    reuse = dict(item.split("=", 1) for item in args.reuse)
+    if name in reuse:
+        print(f"[compare] {name}: reusing {reuse[name]} (settings checked)", flush=True)
+        return reused_record(args, name, Path(reuse[name]))
     result = Path(args.results).with_suffix("") / f"{name}.json"
     cmd = policy_command(args, name, width, result)
     if result.exists():
@@ -176,6 +229,11 @@ def main(argv=None) -> dict:
     unknown = [p for p in args.policies if p not in POLICIES]
     if unknown:
         raise SystemExit(f"Unknown policies {unknown}; choose from {list(POLICIES)}.")
+    bad = [r for r in args.reuse if "=" not in r or r.split("=", 1)[0] not in args.policies]
+    if bad:
+        raise SystemExit(
+            f"--reuse takes POLICY=RESULTS.json with POLICY among --policies; got {bad}."
+        )
     if "disc" not in args.policies:
         raise SystemExit("The comparison needs 'disc' among --policies (it sets the budget).")
     sizes = matched_sizes(args.preset, "metaworld_state")
@@ -196,7 +254,7 @@ def main(argv=None) -> dict:
                 "eval_seconds": rec["eval_seconds"],
                 "git_commit": rec["git_commit"],
                 "command": "python " + " ".join(rec["comparison_command"]),
-                "results_file": str(out.with_suffix("") / f"{name}.json"),
+                "results_file": rec.get("reused_from", str(out.with_suffix("") / f"{name}.json")),
             }
             for name, rec in records.items()
         },
