@@ -138,7 +138,6 @@ def reused_record(args: Args, name: str, path: Path) -> dict:
     if wrong:
         detail = ", ".join(f"{k}: {a!r} there, {b!r} here" for k, (a, b) in wrong.items())
         raise SystemExit(f"--reuse {name}={path} was run with other settings ({detail}).")
-    record["comparison_command"] = record["command"].split()[1:]
     record["reused_from"] = str(path)
     return record
 
@@ -253,7 +252,9 @@ def main(argv=None) -> dict:
                 "train_seconds": rec["train_seconds"],
                 "eval_seconds": rec["eval_seconds"],
                 "git_commit": rec["git_commit"],
-                "command": "python " + " ".join(rec["comparison_command"]),
+                "command": rec["command"]
+                if "reused_from" in rec
+                else "python recipes/bc_metaworld.py " + " ".join(rec["comparison_command"]),
                 "results_file": rec.get("reused_from", str(out.with_suffix("") / f"{name}.json")),
             }
             for name, rec in records.items()
@@ -265,8 +266,8 @@ def main(argv=None) -> dict:
         "# Meta-World ML45 (state): DISC against the baselines, one harness",
         "",
         f"{args.steps} training steps x {args.batch_size} transitions for every policy (seed "
-        f"{args.seed}, AdamW lr {args.lr}, {args.warmup_steps} warm-up, cosine), the same 45 x 100 "
-        f"expert demos, {args.eval_episodes} novel configurations per task (0..{args.eval_episodes - 1}), "
+        f"{args.seed}, AdamW lr {args.lr}, {args.warmup_steps} warm-up, cosine), the same "
+        f"{len(args.tasks) or 45} x {args.demos} expert demos, {args.eval_episodes} novel configurations per task (0..{args.eval_episodes - 1}), "
         f"chunks: {args.chunk_mode}"
         + (
             f"; dp samples with {args.dp_inference_steps} DDIM steps."

@@ -200,6 +200,7 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
         and abs(film["trainable_params"] / summary["policies"]["disc"]["trainable_params"] - 1)
         < 0.1
     )
+    assert film["command"].startswith("python recipes/bc_metaworld.py --policy film")
     assert "--policy film" in film["command"] and f"--width {film['width']}" in film["command"]
     assert (tmp_path / "cmp.png").stat().st_size > 0
     assert "| film |" in (tmp_path / "cmp.md").read_text()
