@@ -27,6 +27,14 @@ def save_policy(policy: DISCPolicy, path: str | Path, build: dict) -> Path:
         build: ``{"policy", "preset", "width", "hyper_overrides", "action_dim", "horizon",
             "text_model"}``; the observation-encoder config is taken from the policy.
     """
+    from torch.nn.utils import parametrize
+
+    if any(parametrize.is_parametrized(m) for m in policy.modules()):
+        raise ValueError(
+            "The policy has parametrized weights (LoRA adapters?); fold them in with "
+            "disc_modules.baselines.merge_lora(policy) before save_policy, so the file "
+            "loads into the plain architecture."
+        )
     path = Path(path)
     meta = dict(build, obs_config=asdict(policy.obs_encoder.config))
     tmp = path.with_name(f".{path.name}.tmp")

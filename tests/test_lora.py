@@ -88,3 +88,23 @@ def test_lora_errors_say_what_to_change(text_encoder):
     with pytest.raises(ValueError, match="No Linear"):
         add_lora(policy, LoRAConfig(rank=1, exclude=tuple(n for n, _ in policy.named_children())))
     assert lora_targets(policy, exclude=("obs_encoder",))
+
+
+def test_adapted_policy_saves_after_merge_and_loads_back(text_encoder, tmp_path):
+    from disc_modules.io import load_policy, save_policy
+
+    torch.manual_seed(0)
+    policy = build_policy("film", text_encoder, metaworld_obs_config(), 4, 8, "cpu", 32).eval()
+    add_lora(policy, LoRAConfig(rank=2))
+    for name, p in policy.named_parameters():
+        if "lora_b" in name:
+            p.data.normal_(std=0.05)
+    build = {"policy": "film", "preset": "cpu", "width": 32, "hyper_overrides": {},
+             "action_dim": 4, "horizon": 8, "text_model": None}  # fmt: skip
+    with pytest.raises(ValueError, match="merge_lora"):
+        save_policy(policy, tmp_path / "p.safetensors", build)
+    td = batch()
+    adapted = chunk(policy, td)
+    save_policy(merge_lora(policy), tmp_path / "p.safetensors", build)
+    loaded = load_policy(tmp_path / "p.safetensors", text_encoder).eval()
+    torch.testing.assert_close(chunk(loaded, td), adapted)
