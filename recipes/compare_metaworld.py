@@ -95,8 +95,16 @@ def policy_command(args: Args, name: str, width: int | None, result: Path) -> li
     return cmd
 
 
+def _settings(cmd: list[str]) -> list[str]:
+    """A command's arguments without ``--threads`` (speed only, not the result)."""
+    if "--threads" not in cmd:
+        return list(cmd)
+    i = cmd.index("--threads")
+    return cmd[:i] + cmd[i + 2 :]
+
+
 def _same_run(record: dict, cmd: list[str]) -> bool:
-    return record.get("comparison_command") == cmd[2:]
+    return _settings(record.get("comparison_command") or []) == _settings(cmd[2:])
 
 
 SHARED_SETTINGS = (
