@@ -51,7 +51,9 @@ class Args:
     )
     seed: int = arg(0, "training seed, the same for every policy")
     preset: str = arg("cpu", "DISC preset whose trainable count every baseline matches")
-    threads: int | None = arg(None, "torch CPU threads per run")
+    threads: int | None = arg(
+        None, "torch CPU threads per run (1 when another job shares a small machine)"
+    )
     reuse: list[str] = arg(
         list,
         "POLICY=RESULTS.json: take a policy's result from an earlier bc_metaworld.py run "
