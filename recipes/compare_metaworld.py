@@ -97,16 +97,28 @@ def policy_command(args: Args, name: str, width: int | None, result: Path) -> li
     return cmd
 
 
-def _settings(cmd: list[str]) -> list[str]:
-    """A command's arguments without ``--threads`` (speed only, not the result)."""
-    if "--threads" not in cmd:
-        return list(cmd)
-    i = cmd.index("--threads")
-    return cmd[:i] + cmd[i + 2 :]
+_SPEED_ONLY = ("threads", "progress", "logger")
+
+
+def _recipe_args(cmd_args: list[str]) -> dict:
+    """``bc_metaworld.py``'s effective settings for a command line (defaults filled in)."""
+    import importlib.util
+
+    recipe = sys.modules.get("_bc_metaworld")
+    if recipe is None:
+        spec = importlib.util.spec_from_file_location("_bc_metaworld", RECIPE)
+        recipe = sys.modules["_bc_metaworld"] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(recipe)
+    return asdict(parse_dataclass(recipe.Args, cmd_args))
 
 
 def _same_run(record: dict, cmd: list[str]) -> bool:
-    return _settings(record.get("comparison_command") or []) == _settings(cmd[2:])
+    """Whether ``record`` (a results file) came from ``cmd``'s settings; thread count aside."""
+    done = record.get("args")
+    if not done or "comparison_command" not in record:
+        return False
+    wanted = _recipe_args(cmd[2:])
+    return all(done.get(k) == v for k, v in wanted.items() if k not in _SPEED_ONLY)
 
 
 SHARED_SETTINGS = (
