@@ -54,6 +54,9 @@ class Args:
     threads: int | None = arg(
         None, "torch CPU threads per run (1 when another job shares a small machine)"
     )
+    table_only: bool = arg(
+        False, "only tabulate finished results; policies without one are listed as not run"
+    )
     reuse: list[str] = arg(
         list,
         "POLICY=RESULTS.json: take a policy's result from an earlier bc_metaworld.py run "
@@ -164,6 +167,15 @@ def reused_record(args: Args, name: str, path: Path) -> dict:
     return record
 
 
+def _finished(args: Args, name: str, width: int | None) -> bool:
+    """Whether ``name`` has a results file for these settings (or a ``--reuse`` entry)."""
+    if any(r.split("=", 1)[0] == name for r in args.reuse):
+        return True
+    result = Path(args.results).with_suffix("") / f"{name}.json"
+    cmd = policy_command(args, name, width, result)
+    return result.exists() and _same_run(json.loads(result.read_text()), cmd)
+
+
 def run_policy(args: Args, name: str, width: int | None) -> dict:
     """Train + evaluate one policy (skipped when its results file matches the settings)."""
     reuse = dict(item.split("=", 1) for item in args.reuse)
@@ -258,12 +270,20 @@ def main(argv=None) -> dict:
     if "disc" not in args.policies:
         raise SystemExit("The comparison needs 'disc' among --policies (it sets the budget).")
     sizes = matched_sizes(args.preset, "metaworld_state")
-    records = {name: run_policy(args, name, sizes[name][0]) for name in args.policies}
+    records, missing = {}, []
+    for name in args.policies:
+        if args.table_only and not _finished(args, name, sizes[name][0]):
+            missing.append(name)
+            continue
+        records[name] = run_policy(args, name, sizes[name][0])
+    if not records:
+        raise SystemExit(f"No finished results under {Path(args.results).with_suffix('')}/ yet.")
     out = Path(args.results)
     summary = {
         **started,
         "benchmark": "Meta-World ML45 (train tasks), state observations",
         "settings": asdict(args),
+        "not_run": missing,
         "seeds": {"train_seed": args.seed, "eval_configurations": f"0..{args.eval_episodes - 1}"},
         "policies": {
             name: {
@@ -300,6 +320,7 @@ def main(argv=None) -> dict:
         "",
         *table(records, sizes),
         "",
+        *([f"Not run under these settings: {', '.join(missing)}.", ""] if missing else []),
         provenance_line(started),
         "Per-policy commands and per-task results: "
         f"`{out.with_suffix('')}/<policy>.json` (each records its own commit).",
