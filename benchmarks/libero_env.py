@@ -68,6 +68,7 @@ def main(argv=None) -> dict:
     finally:
         env.close()
     reset_s, step_s = statistics.median(resets), statistics.median(steps)
+    quart = statistics.quantiles(steps, n=4) if len(steps) > 1 else [step_s] * 3
     episodes = args.eval_tasks * args.eval_episodes
     sim_h = episodes * (reset_s + args.mean_steps * step_s) / 3600
     policy_h = episodes * args.mean_steps * args.policy_ms / 1e3 / 3600
@@ -80,10 +81,7 @@ def main(argv=None) -> dict:
         "build_s": build_s,
         "reset_median_s": reset_s,
         "step_median_ms": 1e3 * step_s,
-        "step_iqr_ms": 1e3
-        * (statistics.quantiles(steps, n=4)[2] - statistics.quantiles(steps, n=4)[0])
-        if len(steps) > 1
-        else 0.0,
+        "step_iqr_ms": 1e3 * (quart[2] - quart[0]),
         "estimate": {
             "episodes": episodes,
             "mean_steps_assumed": args.mean_steps,

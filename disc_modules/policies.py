@@ -185,22 +185,23 @@ def main() -> None:  # pragma: no cover - CLI
     parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
     parser.add_argument("--obs", default="metaworld_state", choices=["metaworld_state", "libero"])
     args = parser.parse_args()
-    sizes = matched_sizes(args.preset, args.obs)
+    text = FrozenTextEncoder.from_config()
+    sizes = matched_sizes(args.preset, args.obs, text)
     disc = sizes["disc"][1]
     print(f"| policy | {'/'.join(SIZE_KNOBS.values())} | trainable params | vs DISC |")
     print("|---|---|---|---|")
     for name, (w, n) in sizes.items():
         knob = "default" if w is None else f"{SIZE_KNOBS[name]}={w}"
         print(f"| {name} | {knob} | {n:,} | {n / disc:.2f} |")
-    lora_budgets(args.preset, args.obs)
+    lora_budgets(args.preset, args.obs, sizes, text)
 
 
-def lora_budgets(preset: str, obs: str) -> None:  # pragma: no cover - CLI
-    """Print the LoRA rank of each entangled baseline matched to DISC's generated target."""
+def lora_budgets(
+    preset: str, obs: str, sizes: dict[str, tuple[int | None, int]], text: FrozenTextEncoder
+) -> None:  # pragma: no cover - CLI
+    """Print the LoRA rank of each entangled baseline (at its ``sizes`` width) matched to DISC's target."""
     from disc_modules.baselines.lora import LoRAConfig, add_lora
 
-    sizes = matched_sizes(preset, obs)
-    text = FrozenTextEncoder.from_config()
     obs_config, action_dim = _obs(obs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -209,7 +210,9 @@ def lora_budgets(preset: str, obs: str) -> None:  # pragma: no cover - CLI
         print("| policy | rank | trainable (adapters) | vs target |")
         print("|---|---|---|---|")
         for name in ("film", "octo", "dp"):
-            policy = build_policy(name, text, _obs(obs)[0], action_dim, 8, preset, sizes[name][0])
+            policy = build_policy(
+                name, text, dataclasses.replace(obs_config), action_dim, 8, preset, sizes[name][0]
+            )
             report = add_lora(policy, LoRAConfig(budget=target))
             print(
                 f"| {name} | {report.rank} | {report.trainable:,} | {report.trainable / target:.2f} |"
