@@ -40,7 +40,14 @@ def parse_dataclass(cls, argv: Sequence[str] | None = None, description: str | N
             continue
         if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
             inner = [t for t in targs if t is not type(None)][0]
-            parser.add_argument(flag, type=_none_or(inner), default=default, help=help_text)
+            choices = f.metadata.get("choices")
+            parser.add_argument(
+                flag,
+                type=_none_or(inner),
+                default=default,
+                choices=None if choices is None else [None, *choices],
+                help=help_text,
+            )
             continue
         choices = f.metadata.get("choices")
         parser.add_argument(flag, type=kind, default=default, choices=choices, help=help_text)

@@ -42,6 +42,7 @@ __all__ = [
     "ACTIVATIONS_KEY",
     "PSEUDO_GRADS_KEY",
     "OBS_FEATURES_KEY",
+    "STEP_SIZE_KEY",
 ]
 
 #: Second camera (wrist / eye-in-hand), stored beside ``IMAGE_KEY``.
@@ -72,3 +73,5 @@ ACTIVATIONS_KEY = (DISC, "activations")
 PSEUDO_GRADS_KEY = (DISC, "pseudo_grads")
 #: Shared observation-encoder features fed to the target policy, ``(N, D_in)``.
 OBS_FEATURES_KEY = (DISC, "obs_features")
+#: Refinement step size ``eta_t`` of the step being run, one value per task, ``(B,)``.
+STEP_SIZE_KEY = (DISC, "step_size")

@@ -20,7 +20,7 @@ from disc_modules.keys import (
     TASK_TOKENS_KEY,
 )
 from disc_modules.language import FrozenTextEncoder
-from disc_modules.target import TargetSpec
+from disc_modules.target import TargetApply, TargetSpec
 from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
 
 __all__ = [
@@ -154,13 +154,14 @@ class DISCPolicy(TensorDictModuleBase):
             )
         self.hyper = hyper
         self.obs_encoder = obs_encoder
+        self.target = TargetApply(spec)
         self.__dict__["text_encoder"] = text_encoder  # frozen, outside the module tree on purpose
         self.action_dim = action_dim
         self.horizon = horizon
         self.instruction_key = instruction_key
         self.in_keys = [instruction_key, *obs_encoder.in_keys]
         self.out_keys = [action_chunk_key, action_key]
-        self._cached: tuple[tuple[str, ...], TensorDictBase] | None = None
+        self._cached: tuple[tuple, TensorDictBase] | None = None
         #: generate one parameter set per *row* instead of per distinct instruction
         #: (what the authors' trainer does; only useful to measure what dedupe saves)
         self.per_sample_generation = False
@@ -187,19 +188,28 @@ class DISCPolicy(TensorDictModuleBase):
         )
         return self.hyper(td).get(PARAMS_KEY)
 
+    def _cache_key(self, instructions: list[str]) -> tuple:
+        """What the cached parameters depend on: the instructions, the device and
+        every hypernetwork parameter's storage and in-place version counter
+        (``load_state_dict`` and an optimizer step bump the version; ``.to()``
+        swaps the storage without bumping it) and the parameters' device and dtype."""
+        first = next(self.hyper.parameters())
+        versions = tuple((p.data_ptr(), p._version) for p in self.hyper.parameters())
+        return (tuple(instructions), first.device, first.dtype, versions)
+
     def params_for(self, instructions: list[str]) -> TensorDictBase:
-        """Generated parameters for distinct ``instructions``, from the eval cache when valid."""
-        key = tuple(instructions)
-        if (
-            not self.training
-            and not torch.is_grad_enabled()
-            and self._cached
-            and self._cached[0] == key
-        ):
+        """Generated parameters for distinct ``instructions``, from the eval cache when valid.
+
+        The cache is used only in eval mode with gradients off ("generate once,
+        act many") and is keyed on :meth:`_cache_key`, so new weights, a new
+        device or new instructions regenerate.
+        """
+        use_cache = not self.training and not torch.is_grad_enabled()
+        key = self._cache_key(instructions) if use_cache else None
+        if use_cache and self._cached is not None and self._cached[0] == key:
             return self._cached[1]
         params = self.generate(instructions)
-        if not self.training:
-            self._cached = (key, params.detach())
+        self._cached = (key, params.detach()) if use_cache else None
         return params
 
     def act(
@@ -207,7 +217,7 @@ class DISCPolicy(TensorDictModuleBase):
     ) -> torch.Tensor:
         """Action chunks ``(N, H, A)`` for a flat batch of observations."""
         features = self.obs_encoder(obs)  # (N, D_in)
-        out = self.spec.apply(params, features, task_index)  # (N, H*A)
+        out = self.target.run(params, features, task_index)  # (N, H*A) fp32
         return out.unflatten(-1, (self.horizon, self.action_dim))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -62,6 +62,10 @@ class Args:
     width: int | None = arg(None, "the baseline's size knob (see python -m disc_modules.policies)")
     preset: str = arg("auto", "model size: cpu, paper, or auto (paper on CUDA, cpu otherwise)")
     num_steps: int | None = arg(None, "refinement steps T (default: the preset's)")
+    share_steps: bool = arg(False, "share one set of refinement blocks over the T steps")
+    step_gate: str | None = arg(
+        None, "refinement step-size gate (default: the preset's)", choices=["sigmoid", "exp"]
+    )
     instruction_style: str = arg(
         "natural", "natural instructions or plain task names", choices=["natural", "name"]
     )
@@ -107,7 +111,11 @@ class Args:
 
 def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
-    overrides = {} if args.num_steps is None else {"num_steps": args.num_steps}
+    overrides = {
+        name: getattr(args, name)
+        for name in ("num_steps", "share_steps", "step_gate")
+        if getattr(args, name) not in (None, False)
+    }
     obs_config = metaworld_obs_config(args.obs == "pixels")
     if args.obs == "pixels":
         warnings.warn(

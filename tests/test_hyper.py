@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from safetensors.torch import load_model, save_model
@@ -134,3 +136,160 @@ def test_mask_shape_mismatch():
     td.set(TASK_MASK_KEY, torch.ones(2, 5, dtype=torch.bool))
     with pytest.raises(ValueError, match="does not match"):
         hyper(td)
+
+
+def test_bf16_autocast_keeps_parameter_arithmetic_in_fp32():
+    """Under bf16 autocast, tasks must still get different theta^0 at init (1 + delta
+    would round to 1 in bf16) and the generated target must match the fp32 one."""
+    hyper = build(1).eval()
+    td = task_batch(2, 6, 16)
+    with torch.no_grad():
+        ref = hyper(td.clone()).get(PARAMS_KEY)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            amp = hyper(td.clone()).get(PARAMS_KEY)
+    obs, index = torch.randn(8, 6), torch.arange(8) % 2
+    for key, value in amp.items(True, True):
+        assert value.dtype == torch.float32, key
+        assert (value[0] - value[1]).abs().max() > 0, f"{key}: both tasks got the same weights"
+        spread = (ref.get(key)[0] - ref.get(key)[1]).abs().max()
+        # bf16 only in the hypernetwork's activations: error well below the per-task spread
+        assert (value - ref.get(key)).abs().max() < 0.5 * spread, key
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = hyper.spec.apply(amp, obs, index)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, hyper.spec.apply(ref, obs, index), atol=2e-2, rtol=2e-2)
+
+
+def test_long_row_chunks_are_decoded_independently():
+    """A row split into chunks must not come out as near-copies of one chunk."""
+    from disc_modules.hyper import RowDecoder
+
+    spec = TargetSpec.from_module(nn.Sequential(nn.Linear(1280, 16), nn.ReLU(), nn.Linear(16, 2)))
+    lay = spec.layers[0]
+    assert lay.num_chunks == 3
+    dec = RowDecoder(lay, 32)
+    tokens = torch.randn(4, lay.out_features, 32)
+    rows = dec(tokens)  # (4, 16, 3, 427)
+    cos = nn.functional.cosine_similarity(rows[:, :, 0], rows[:, :, 1], dim=-1)
+    # independent random projections: |cos| ~ 1/sqrt(427) ~ 0.05; a shared one gives ~1
+    assert cos.abs().mean() < 0.3, cos.abs().mean()
+    rows[:, :, 2].sum().backward()  # only the last chunk's output weights get a gradient
+    grad = dec.proj.weight.grad.view(3, lay.chunk_size, 32)
+    assert grad[2].abs().sum() > 0
+    assert grad[0].abs().sum() == 0 and grad[1].abs().sum() == 0
+
+
+def test_row_tokens_see_the_row_scale():
+    from disc_modules.hyper import ParamTokenizer
+    from disc_modules.keys import PARAM_TOKENS_KEY
+
+    spec = small_spec()
+    tok = ParamTokenizer(spec, 32)
+    params = spec.init_params(1)
+    doubled = params.apply(lambda t: 2 * t)
+    a = tok(TensorDict({PARAMS_KEY: params}, [])).get(PARAM_TOKENS_KEY)
+    b = tok(TensorDict({PARAMS_KEY: doubled}, [])).get(PARAM_TOKENS_KEY)
+    for key in a.keys():
+        assert (a[key] - b[key]).abs().max() > 1e-3, f"layer {key}: tokens blind to scale"
+
+
+def test_hyper_policy_is_a_sequential_declaring_every_written_key():
+    from tensordict.nn import TensorDictSequential
+
+    from disc_modules.keys import (
+        ACTIVATIONS_KEY,
+        PARAM_TOKENS_KEY,
+        PSEUDO_GRADS_KEY,
+        STEP_SIZE_KEY,
+        TASK_EMBED_KEY,
+    )
+
+    hyper = build(2)
+    assert isinstance(hyper, TensorDictSequential)
+    assert all(isinstance(s, TensorDictSequential) for s in hyper.steps)
+    out = hyper(task_batch(2, 6, 16))
+    written = {k for k in out.keys(True) if k not in (TASK_TOKENS_KEY, TASK_MASK_KEY)}
+    written = {k for k in written if isinstance(k, tuple) and len(k) == 2}
+    assert written <= set(hyper.out_keys)
+    for key in (
+        TASK_EMBED_KEY,
+        PARAMS_KEY,
+        PARAM_TOKENS_KEY,
+        ACTIVATIONS_KEY,
+        PSEUDO_GRADS_KEY,
+        STEP_SIZE_KEY,
+    ):
+        assert key in hyper.out_keys, key
+
+
+def test_custom_meta_update_written_here_drops_into_a_step_and_trains():
+    from tensordict.nn import TensorDictModuleBase
+
+    from disc_modules.hyper import (
+        BackwardSimulator,
+        ForwardSimulator,
+        ParamTokenizer,
+        RefinementStep,
+    )
+    from disc_modules.keys import PSEUDO_GRADS_KEY, STEP_SIZE_KEY
+
+    spec = small_spec()
+
+    class LinearMetaUpdate(TensorDictModuleBase):
+        """Reads the documented keys; one linear map per layer from grad tokens to rows."""
+
+        in_keys = [PSEUDO_GRADS_KEY, PARAMS_KEY, STEP_SIZE_KEY]
+        out_keys = [PARAMS_KEY]
+
+        def __init__(self):
+            super().__init__()
+            self.maps = nn.ModuleList([nn.Linear(32, lay.row_len) for lay in spec.layers])
+
+        def forward(self, td):
+            grads, params, eta = td.get(PSEUDO_GRADS_KEY), td.get(PARAMS_KEY), td.get(STEP_SIZE_KEY)
+            rows = [
+                (eta.view(-1, 1, 1) * m(grads.get(str(i)))).unsqueeze(-2)
+                for i, m in enumerate(self.maps)
+            ]
+            td.set(PARAMS_KEY, params + spec.from_rows(rows))
+            return td
+
+    upd = LinearMetaUpdate()
+    step = RefinementStep(
+        ParamTokenizer(spec, 32),
+        ForwardSimulator(spec, 32, 4),
+        BackwardSimulator(spec, 32, 4),
+        upd,
+        0.5,
+    )
+    reference = build(1)
+    hyper = HyperPolicy(spec, 16, reference.task_projection, reference.win, [step])
+    td, obs, target = task_batch(2, 6, 16), torch.randn(8, 6), torch.randn(8, 2)
+    opt = torch.optim.Adam(hyper.parameters(), 1e-2)
+    losses = []
+    for _ in range(30):
+        params = hyper(td.clone()).get(PARAMS_KEY)
+        loss = (hyper.spec.apply(params, obs, torch.arange(8) % 2) - target).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        if not losses:
+            dead = [n for n, p in upd.named_parameters() if p.grad is None or not p.grad.any()]
+            assert not dead, dead
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.7 * losses[0]
+
+
+@pytest.mark.parametrize("gate", ["sigmoid", "exp"])
+def test_step_gate_scales_the_update(gate):
+    hyper = build(1, step_gate=gate)
+    upd = hyper.steps[0].meta_update
+    expected = torch.sigmoid(torch.zeros(1)) if gate == "sigmoid" else torch.ones(1)
+    torch.testing.assert_close(upd.layer_gates()[:1], expected)
+    with torch.no_grad():
+        upd.step_logit.fill_(3.0)
+    gates = upd.layer_gates()
+    if gate == "sigmoid":  # capped at eta_t
+        assert (gates < 1.0).all() and (gates > 0.9).all()
+    else:  # uncapped
+        torch.testing.assert_close(gates, torch.full_like(gates, math.exp(3.0)))

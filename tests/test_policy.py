@@ -144,3 +144,49 @@ def test_resnet_weights_file_loads_without_pickle(tmp_path):
     torch.save({"foo": torch.zeros(1)}, tmp_path / "bad.pth")
     with pytest.raises(ValueError, match="not a ResNet-18"):
         resnet18_groupnorm(weights_path=str(tmp_path / "bad.pth"))
+
+
+def _eval_actions(policy, text="open the drawer"):
+    policy.eval()
+    torch.manual_seed(1)
+    with torch.no_grad():
+        return policy(state_batch([text] * 2))[ACTION_CHUNK_KEY]
+
+
+def test_eval_cache_invalidated_by_load_state_dict(cpu_policy, text_encoder):
+    other = build_disc_policy("cpu", text_encoder, metaworld_obs_config(), action_dim=4)
+    before = _eval_actions(cpu_policy)
+    cpu_policy.load_state_dict(other.state_dict())
+    after = _eval_actions(cpu_policy)
+    torch.testing.assert_close(after, _eval_actions(other))
+    assert not torch.allclose(before, after)
+
+
+def test_eval_cache_invalidated_by_optimizer_step(cpu_policy):
+    before = _eval_actions(cpu_policy)
+    opt = torch.optim.SGD(cpu_policy.hyper.parameters(), lr=1.0)
+    for p in cpu_policy.hyper.parameters():
+        p.grad = torch.ones_like(p) * 1e-2
+    opt.step()  # in eval mode: no train() call resets the cache
+    after = _eval_actions(cpu_policy)
+    fresh = cpu_policy.generate(["open the drawer"])
+    assert not torch.allclose(before, after)
+    with torch.no_grad():
+        cached = cpu_policy.params_for(["open the drawer"])
+    for key, value in fresh.items(True, True):
+        torch.testing.assert_close(cached.get(key), value.detach())
+
+
+def test_eval_cache_follows_tensor_swaps_as_done_by_to(cpu_policy):
+    """``module.to(device)`` replaces each parameter's ``.data`` without bumping its
+    version; the cache must notice (emulated on CPU by the same swap)."""
+    before = _eval_actions(cpu_policy)
+    for p in cpu_policy.hyper.parameters():
+        p.data = p.data.clone() * 1.5
+    after = _eval_actions(cpu_policy)
+    assert not torch.allclose(before, after)
+    with torch.no_grad():
+        fresh = cpu_policy.generate(["open the drawer"])
+        cached = cpu_policy.params_for(["open the drawer"])
+    for key, value in fresh.items(True, True):
+        torch.testing.assert_close(cached.get(key), value)

@@ -58,8 +58,69 @@ def test_apply_matches_module_with_loaded_params(make):
 
 
 def test_apply_fast_path_is_taken_for_mlp_only():
-    assert TargetSpec.from_module(mlp())._mlp_plan is not None
-    assert TargetSpec.from_module(Residual())._mlp_plan is None
+    assert TargetSpec.from_module(mlp()).mlp_plan is not None
+    assert TargetSpec.from_module(Residual()).mlp_plan is None
+
+
+def test_fast_path_equals_functional_call_forward_and_backward():
+    spec = TargetSpec.from_module(mlp())
+    base = spec.init_params(3).apply(lambda t: torch.randn_like(t) * 0.5)
+    obs = torch.randn(3, 7, 5)
+    outs, grads = [], []
+    for fast in (True, False):
+        params = base.apply(lambda t: t.clone().requires_grad_())
+        out = spec.apply_grouped(params, obs, fast=fast)
+        out.pow(2).sum().backward()
+        outs.append(out.detach())
+        grads.append(params.apply(lambda t: t.grad))
+    torch.testing.assert_close(outs[0], outs[1])
+    for key, grad in grads[0].items(True, True):
+        torch.testing.assert_close(grad, grads[1].get(key))
+
+
+def test_bare_linear_target():
+    target = nn.Linear(5, 3)
+    spec = TargetSpec.from_module(target)
+    assert spec.layers[0].key == ()
+    params = spec.init_params(2).apply(lambda t: torch.randn_like(t))
+    obs = torch.randn(4, 5)
+    out = spec.apply(params, obs, torch.tensor([0, 1, 1, 0]))
+    torch.testing.assert_close(
+        out[1], nn.functional.linear(obs[1], params[1]["weight"], params[1]["bias"])
+    )
+    assert set(spec.from_rows(spec.to_rows(params)).keys()) == {"weight", "bias"}
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_dropout_target_follows_train_and_eval(fast):
+    from disc_modules.target import TargetApply
+
+    net = nn.Sequential(nn.Linear(5, 64), nn.ReLU(), nn.Dropout(0.5), nn.Linear(64, 2))
+    runner = TargetApply(TargetSpec.from_module(net), fast_inference=fast)
+    params = runner.spec.init_params(2)
+    obs, index = torch.randn(6, 5), torch.tensor([0, 0, 0, 1, 1, 1])
+    holder = nn.Module()
+    holder.target = runner  # a parent module's train()/eval() must reach the target
+    holder.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(runner.run(params, obs, index), runner.run(params, obs, index))
+    holder.train()
+    with torch.no_grad():
+        a, b = runner.run(params, obs, index), runner.run(params, obs, index)
+    assert not torch.allclose(a, b), "dropout inactive in train mode"
+
+
+def test_target_runs_in_fp32_under_bf16_autocast():
+    spec = TargetSpec.from_module(mlp())
+    params = spec.init_params(2).apply(lambda t: torch.randn_like(t) * 0.5)
+    obs, index = torch.randn(6, 5), torch.tensor([0, 1, 0, 1, 0, 1])
+    ref = spec.apply(params, obs, index)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = spec.apply(params, obs.bfloat16(), index)
+    assert out.dtype == torch.float32
+    # the only bf16 rounding left is the input's (relative 2^-8)
+    torch.testing.assert_close(out, spec.apply(params, obs.bfloat16().float(), index))
+    assert (out - ref).abs().max() < 0.05 * ref.abs().max()
 
 
 def test_apply_without_task_index():

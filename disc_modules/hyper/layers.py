@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from disc_modules.target import LinearLayout
@@ -17,12 +18,19 @@ class CrossAttention(nn.Module):
 
     ``out = q + Attn(LN(q), LN(k), LN(v)); out = out + FFN(LN(out))``.
 
+    The attention is written on ``F.scaled_dot_product_attention`` with one
+    fused key/value projection rather than ``nn.MultiheadAttention``: the
+    latter transposes batch-first inputs to sequence-first and back and splits
+    its packed projection on every call, which cost ~2,000 tensor copies per
+    DISC training step (profiled, docs/benchmarks.md).
+
     Args:
         d_model: token width d.
         num_heads: attention heads (d must divide by it).
         ffn_mult: hidden width of the feed-forward block, in multiples of d.
         separate_value: values come from a different sequence than keys (used
-            by the backward simulator's chain rule); gets its own LayerNorm.
+            by the backward simulator's chain rule); gets its own LayerNorm and
+            projection.
         dropout: attention / FFN dropout.
     """
 
@@ -37,10 +45,20 @@ class CrossAttention(nn.Module):
         super().__init__()
         if d_model % num_heads:
             raise ValueError(f"d_model={d_model} is not divisible by num_heads={num_heads}.")
+        self.num_heads = num_heads
+        self.dropout = dropout
         self.norm_q = nn.LayerNorm(d_model)
         self.norm_k = nn.LayerNorm(d_model)
-        self.norm_v = nn.LayerNorm(d_model) if separate_value else None
-        self.attn = nn.MultiheadAttention(d_model, num_heads, dropout=dropout, batch_first=True)
+        self.q_proj = nn.Linear(d_model, d_model)
+        if separate_value:
+            self.norm_v = nn.LayerNorm(d_model)
+            self.k_proj = nn.Linear(d_model, d_model)
+            self.v_proj = nn.Linear(d_model, d_model)
+            self.kv_proj = None
+        else:
+            self.norm_v = self.k_proj = self.v_proj = None
+            self.kv_proj = nn.Linear(d_model, 2 * d_model)
+        self.out_proj = nn.Linear(d_model, d_model)
         self.norm_ff = nn.LayerNorm(d_model)
         self.ffn = nn.Sequential(
             nn.Linear(d_model, ffn_mult * d_model),
@@ -67,18 +85,24 @@ class CrossAttention(nn.Module):
         Returns:
             ``(B, Q, d)``.
         """
-        k = self.norm_k(key)
-        if self.norm_v is not None:
+        b, q_len, d = query.shape
+        s_len, h = key.shape[1], self.num_heads
+        q = self.q_proj(self.norm_q(query)).view(b, q_len, h, d // h).transpose(1, 2)
+        if self.kv_proj is not None:
+            kv = self.kv_proj(self.norm_k(key)).view(b, s_len, 2, h, d // h)
+            k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)  # 2 x (B, H, S, d/H)
+        else:
             if value is None:
                 raise ValueError(
                     "This CrossAttention was built with separate_value=True: pass value."
                 )
-            v = self.norm_v(value)
-        else:
-            v = k
-        pad = None if key_mask is None else ~key_mask
-        attended, _ = self.attn(self.norm_q(query), k, v, key_padding_mask=pad, need_weights=False)
-        x = query + attended
+            k = self.k_proj(self.norm_k(key)).view(b, s_len, h, d // h).transpose(1, 2)
+            v = self.v_proj(self.norm_v(value)).view(b, s_len, h, d // h).transpose(1, 2)
+        mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, S)
+        attended = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )  # (B, H, Q, d/H)
+        x = query + self.out_proj(attended.transpose(1, 2).reshape(b, q_len, d))
         return x + self.ffn(self.norm_ff(x))
 
 
@@ -86,7 +110,10 @@ class RowEncoder(nn.Module):
     """Encodes a layer's parameter rows into one token per row (output neuron).
 
     Rows are scaled by ``sqrt(in_features)`` so that default-initialised weights
-    reach the encoder at unit scale, embedded chunk by chunk, and merged.
+    reach the encoder at unit scale, embedded chunk by chunk, merged and
+    normalised. The LayerNorm makes the token blind to the row's overall
+    scale, so the log of the row's RMS is added back as a feature: the
+    refinement can tell a row that grew from one that shrank.
 
     Args:
         layout: the layer's token layout.
@@ -96,28 +123,35 @@ class RowEncoder(nn.Module):
     def __init__(self, layout: LinearLayout, d_model: int):
         super().__init__()
         self.scale = math.sqrt(layout.in_features)
+        self.row_len = layout.row_len
         self.embed = nn.Linear(layout.chunk_size, d_model)
         self.merge = (
             nn.Linear(layout.num_chunks * d_model, d_model) if layout.num_chunks > 1 else None
         )
         self.norm = nn.LayerNorm(d_model)
+        self.scale_embed = nn.Linear(1, d_model)
 
     def forward(self, rows: torch.Tensor) -> torch.Tensor:
         """``(B, out, chunks, chunk_size)`` rows -> ``(B, out, d)`` tokens."""
-        tokens = self.embed(rows * self.scale)  # (B, out, chunks, d)
+        scaled = rows * self.scale
+        tokens = self.embed(scaled)  # (B, out, chunks, d)
         if self.merge is not None:
             tokens = self.merge(tokens.flatten(-2))
         else:
             tokens = tokens.squeeze(-2)
-        return self.norm(tokens)
+        # zero padding of the last chunk does not count towards the RMS
+        rms = scaled.float().pow(2).sum((-1, -2)).div(self.row_len).add(1e-12).sqrt()  # (B, out)
+        return self.norm(tokens) + self.scale_embed(rms.log().unsqueeze(-1).to(tokens.dtype))
 
 
 class RowDecoder(nn.Module):
     """Decodes one token per row into the row's values (the inverse of :class:`RowEncoder`).
 
-    Each row token is expanded into ``num_chunks`` tokens with a learned chunk
-    embedding, normalised and projected to ``chunk_size`` values; the result is
-    divided by ``sqrt(in_features)`` so unit-scale outputs are weight-scale.
+    The normalised row token is projected to all ``num_chunks * chunk_size``
+    values at once, so every chunk of a long row has its own output weights
+    (a shared projection would make chunks ``j, j+c, j+2c`` near-copies); the
+    result is divided by ``sqrt(in_features)`` so unit-scale outputs are
+    weight-scale.
 
     Args:
         layout: the layer's token layout.
@@ -129,23 +163,16 @@ class RowDecoder(nn.Module):
     def __init__(self, layout: LinearLayout, d_model: int, init_scale: float = 1.0):
         super().__init__()
         self.scale = 1.0 / math.sqrt(layout.in_features)
-        self.chunk_embed = (
-            nn.Parameter(torch.randn(layout.num_chunks, d_model) * 0.02)
-            if layout.num_chunks > 1
-            else None
-        )
+        self.chunks = (layout.num_chunks, layout.chunk_size)
         self.norm = nn.LayerNorm(d_model)
-        self.proj = nn.Linear(d_model, layout.chunk_size)
+        self.proj = nn.Linear(d_model, layout.num_chunks * layout.chunk_size)
         with torch.no_grad():
             self.proj.weight.mul_(init_scale)
             self.proj.bias.mul_(init_scale)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """``(B, out, d)`` tokens -> ``(B, out, chunks, chunk_size)`` rows."""
-        x = tokens.unsqueeze(-2)  # (B, out, 1, d)
-        if self.chunk_embed is not None:
-            x = x + self.chunk_embed  # (B, out, chunks, d)
-        return self.proj(self.norm(x)) * self.scale
+        return (self.proj(self.norm(tokens)) * self.scale).unflatten(-1, self.chunks)
 
 
 def check_task_inputs(tokens: torch.Tensor, mask: torch.Tensor, task_dim: int) -> None:

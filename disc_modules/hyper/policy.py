@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 
 from disc_modules.hyper.layers import check_task_inputs
+from disc_modules.hyper.meta_update import STEP_GATES
 from disc_modules.hyper.refine import RefinementStep, cosine_step_sizes
 from disc_modules.hyper.win import WeightInitNetwork
-from disc_modules.keys import PARAMS_KEY, TASK_EMBED_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
+from disc_modules.keys import TASK_EMBED_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
 from disc_modules.target import TargetSpec
 
-__all__ = ["HyperConfig", "HyperPolicy", "TaskProjection"]
+__all__ = ["HyperConfig", "HyperPolicy", "TaskInputCheck", "TaskProjection"]
 
 
 @dataclass
@@ -34,6 +36,13 @@ class HyperConfig:
         win_self_attention: row queries of the WIN attend to each other.
         step_size_max: first refinement step size of the cosine schedule (authors: 1e-2).
         step_size_min: last refinement step size (authors: 1e-4).
+        step_gate: how the meta-update's learned per-layer step size scales
+            the update: ``"sigmoid"`` (the authors' code: at most ``eta_t``) or
+            ``"exp"`` (uncapped, starts at ``eta_t``); see
+            :class:`~disc_modules.hyper.meta_update.MetaUpdate`.
+        win_init_scale: scale of the WIN decoders' initial output projection
+            (the first generated parameters differ from the base by about this
+            fraction of the default initialisation).
         dropout: dropout inside the attention blocks.
     """
 
@@ -47,6 +56,8 @@ class HyperConfig:
     win_self_attention: bool = True
     step_size_max: float = 1e-2
     step_size_min: float = 1e-4
+    step_gate: str = "sigmoid"
+    win_init_scale: float = 0.1
     dropout: float = 0.0
 
 
@@ -73,7 +84,36 @@ class TaskProjection(TensorDictModule):
         super().__init__(net, in_keys=[task_tokens_key], out_keys=[task_embed_key])
 
 
-class HyperPolicy(TensorDictModuleBase):
+class TaskInputCheck(TensorDictModuleBase):
+    """Raises a clear error for malformed task tokens / mask; writes nothing.
+
+    Args:
+        task_dim: the text-feature width the hypernetwork was built for.
+
+    Keyword Args:
+        task_tokens_key, task_mask_key: the inputs checked.
+    """
+
+    def __init__(
+        self,
+        task_dim: int,
+        *,
+        task_tokens_key: NestedKey = TASK_TOKENS_KEY,
+        task_mask_key: NestedKey = TASK_MASK_KEY,
+    ):
+        super().__init__()
+        self.task_dim = task_dim
+        self.in_keys = [task_tokens_key, task_mask_key]
+        self.out_keys = []
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        check_task_inputs(
+            tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]), self.task_dim
+        )
+        return tensordict
+
+
+class HyperPolicy(TensorDictSequential):
     """The DISC hypernetwork: instruction tokens in, every target parameter out.
 
     ::
@@ -89,15 +129,19 @@ class HyperPolicy(TensorDictModuleBase):
                                                               │
                                                    params θ⁽ᵀ⁾ ──> TargetSpec.apply
 
+    A plain ``tensordict.nn.TensorDictSequential`` of ``TaskInputCheck``,
+    the projection, the WIN and the steps: ``out_keys`` lists every key it
+    writes (the intermediates of the last step included).
+
     Args:
         spec: the target layout.
         task_dim: text feature width (checked on every call).
         task_projection: module writing ``task_embed`` from ``task_tokens``.
         win: initialisation network writing ``params``.
-        steps: refinement steps (may repeat the same module to share weights).
+        steps: refinement steps (may repeat the same blocks to share weights).
 
     Keyword Args:
-        task_tokens_key, task_mask_key: inputs. params_key: output.
+        task_tokens_key, task_mask_key: inputs checked before the projection.
 
     Examples:
         >>> target = nn.Sequential(nn.Linear(39, 64), nn.ReLU(), nn.Linear(64, 4))
@@ -114,16 +158,32 @@ class HyperPolicy(TensorDictModuleBase):
         *,
         task_tokens_key: NestedKey = TASK_TOKENS_KEY,
         task_mask_key: NestedKey = TASK_MASK_KEY,
-        params_key: NestedKey = PARAMS_KEY,
     ):
-        super().__init__()
+        modules = OrderedDict(
+            inputs=TaskInputCheck(
+                task_dim, task_tokens_key=task_tokens_key, task_mask_key=task_mask_key
+            ),
+            task_projection=task_projection,
+            win=win,
+        )
+        for t, step in enumerate(steps):
+            modules[f"step_{t}"] = step
+        super().__init__(modules, inplace=True)
         self.spec = spec
         self.task_dim = task_dim
-        self.task_projection = task_projection
-        self.win = win
-        self.steps = nn.ModuleList(steps)
-        self.in_keys = [task_tokens_key, task_mask_key]
-        self.out_keys = [params_key]
+        self.num_steps = len(steps)
+
+    @property
+    def task_projection(self) -> TensorDictModuleBase:
+        return self.module["task_projection"]
+
+    @property
+    def win(self) -> TensorDictModuleBase:
+        return self.module["win"]
+
+    @property
+    def steps(self) -> list[TensorDictModuleBase]:
+        return [self.module[f"step_{t}"] for t in range(self.num_steps)]
 
     @classmethod
     def build(
@@ -155,12 +215,22 @@ class HyperPolicy(TensorDictModuleBase):
             raise ValueError(f"num_steps must be >= 0, got {c.num_steps}.")
         if c.d_model % c.num_heads:
             raise ValueError(f"d_model={c.d_model} is not divisible by num_heads={c.num_heads}.")
+        if c.step_gate not in STEP_GATES:
+            raise ValueError(f"step_gate must be one of {STEP_GATES}, got {c.step_gate!r}.")
         sizes = cosine_step_sizes(c.num_steps, c.step_size_max, c.step_size_min)
         win = WeightInitNetwork(
-            spec, c.d_model, c.num_heads, c.win_layers, c.ffn_mult, c.win_self_attention, c.dropout
+            spec,
+            c.d_model,
+            c.num_heads,
+            c.win_layers,
+            c.ffn_mult,
+            c.win_self_attention,
+            c.dropout,
+            init_scale=c.win_init_scale,
         )
+        block_args = (spec, c.d_model, c.num_heads, c.ffn_mult, c.dropout)
         if c.share_steps and c.num_steps:
-            shared = RefinementStep.build(spec, c.d_model, c.num_heads, c.ffn_mult, c.dropout)
+            shared = RefinementStep.build(*block_args, gate=c.step_gate)
             steps = [
                 RefinementStep(
                     shared.tokenizer, shared.forward_sim, shared.backward_sim, shared.meta_update, s
@@ -169,23 +239,8 @@ class HyperPolicy(TensorDictModuleBase):
             ]
         else:
             steps = [
-                RefinementStep.build(spec, c.d_model, c.num_heads, c.ffn_mult, c.dropout, s)
-                for s in sizes
+                RefinementStep.build(*block_args, step_size=s, gate=c.step_gate) for s in sizes
             ]
         policy = cls(spec, c.task_dim, TaskProjection(c.task_dim, c.d_model), win, steps)
         policy.config = c
         return policy
-
-    @property
-    def num_steps(self) -> int:
-        return len(self.steps)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        check_task_inputs(
-            tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]), self.task_dim
-        )
-        tensordict = self.task_projection(tensordict)
-        tensordict = self.win(tensordict)
-        for step in self.steps:
-            tensordict = step(tensordict)
-        return tensordict

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
 
@@ -14,10 +15,10 @@ from disc_modules.hyper.backward_sim import BackwardSimulator
 from disc_modules.hyper.forward_sim import ForwardSimulator
 from disc_modules.hyper.layers import RowEncoder
 from disc_modules.hyper.meta_update import MetaUpdate
-from disc_modules.keys import PARAM_TOKENS_KEY, PARAMS_KEY
+from disc_modules.keys import PARAM_TOKENS_KEY, PARAMS_KEY, STEP_SIZE_KEY
 from disc_modules.target import TargetSpec
 
-__all__ = ["ParamTokenizer", "RefinementStep", "cosine_step_sizes"]
+__all__ = ["ParamTokenizer", "RefinementStep", "StepSize", "cosine_step_sizes"]
 
 
 def cosine_step_sizes(
@@ -74,39 +75,103 @@ class ParamTokenizer(TensorDictModuleBase):
         return tensordict
 
 
-class RefinementStep(TensorDictModuleBase):
-    """``theta^(t+1) = theta^(t) + f(theta^(t), e_l)`` as four TensorDict modules.
+class StepSize(TensorDictModuleBase):
+    """Writes the schedule value ``eta_t`` of one refinement step, ``(B,)``.
 
-    The blocks can be swapped for custom ones with the same keys, or shared
-    between steps (pass the same instances to several steps).
+    Keeping ``eta_t`` in the tensordict (rather than as an argument of the
+    meta-update) lets several steps share one meta-update module and lets a
+    replacement meta-update read it like any other key.
+
+    Args:
+        value: ``eta_t``.
+
+    Keyword Args:
+        step_size_key: output key.
+        reference_key: an input with batch ``[B]`` whose size and device the
+            output copies (the current parameters).
+    """
+
+    def __init__(
+        self,
+        value: float,
+        *,
+        step_size_key: NestedKey = STEP_SIZE_KEY,
+        reference_key: NestedKey = PARAMS_KEY,
+    ):
+        super().__init__()
+        self.value = float(value)
+        self.in_keys = [reference_key]
+        self.out_keys = [step_size_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        ref = tensordict.get(self.in_keys[0])
+        tensordict.set(
+            self.out_keys[0], torch.full(ref.batch_size[:1], self.value, device=ref.device)
+        )
+        return tensordict
+
+    def extra_repr(self) -> str:
+        return f"value={self.value:g}"
+
+
+class RefinementStep(TensorDictSequential):
+    """``theta^(t+1) = theta^(t) + f(theta^(t), e_l)`` as a plain ``TensorDictSequential``.
+
+    ``StepSize(eta_t) -> ParamTokenizer -> ForwardSimulator -> BackwardSimulator
+    -> MetaUpdate``. Any block can be swapped for a module with the same keys,
+    or shared between steps (pass the same instances to several steps); the
+    step's own schedule value travels as ``("disc", "step_size")``.
 
     Args:
         tokenizer: :class:`ParamTokenizer` (params -> row tokens).
         forward_sim: :class:`ForwardSimulator` (row tokens -> pseudo-activations).
         backward_sim: :class:`BackwardSimulator` (-> pseudo-gradients).
         meta_update: :class:`MetaUpdate` (-> updated params).
-        step_size: schedule value ``eta_t`` handed to the meta-update.
+        step_size: schedule value ``eta_t`` of this step.
     """
 
     def __init__(
         self,
-        tokenizer: ParamTokenizer,
-        forward_sim: ForwardSimulator,
-        backward_sim: BackwardSimulator,
-        meta_update: MetaUpdate,
+        tokenizer: TensorDictModuleBase,
+        forward_sim: TensorDictModuleBase,
+        backward_sim: TensorDictModuleBase,
+        meta_update: TensorDictModuleBase,
         step_size: float = 1e-2,
     ):
-        super().__init__()
-        self.tokenizer = tokenizer
-        self.forward_sim = forward_sim
-        self.backward_sim = backward_sim
-        self.meta_update = meta_update
-        self.step_size = step_size
-        needed, produced = [], []
-        for block in (tokenizer, forward_sim, backward_sim, meta_update):
-            needed += [k for k in block.in_keys if k not in produced and k not in needed]
-            produced += [k for k in block.out_keys if k not in produced]
-        self.in_keys, self.out_keys = needed, produced
+        params_key = tokenizer.in_keys[0]
+        step_key = STEP_SIZE_KEY
+        if isinstance(meta_update, MetaUpdate):
+            step_key = meta_update.in_keys[2]
+        super().__init__(
+            OrderedDict(
+                step_size=StepSize(step_size, step_size_key=step_key, reference_key=params_key),
+                tokenizer=tokenizer,
+                forward_sim=forward_sim,
+                backward_sim=backward_sim,
+                meta_update=meta_update,
+            ),
+            inplace=True,
+        )
+
+    @property
+    def step_size(self) -> float:
+        return self.module["step_size"].value
+
+    @property
+    def tokenizer(self) -> TensorDictModuleBase:
+        return self.module["tokenizer"]
+
+    @property
+    def forward_sim(self) -> TensorDictModuleBase:
+        return self.module["forward_sim"]
+
+    @property
+    def backward_sim(self) -> TensorDictModuleBase:
+        return self.module["backward_sim"]
+
+    @property
+    def meta_update(self) -> TensorDictModuleBase:
+        return self.module["meta_update"]
 
     @classmethod
     def build(
@@ -117,18 +182,13 @@ class RefinementStep(TensorDictModuleBase):
         ffn_mult: int = 2,
         dropout: float = 0.0,
         step_size: float = 1e-2,
+        gate: str = "sigmoid",
     ) -> RefinementStep:
         """A step with freshly initialised blocks and default keys."""
         return cls(
             ParamTokenizer(spec, d_model),
             ForwardSimulator(spec, d_model, num_heads, ffn_mult, dropout),
             BackwardSimulator(spec, d_model, num_heads, ffn_mult, dropout),
-            MetaUpdate(spec, d_model),
+            MetaUpdate(spec, d_model, gate=gate),
             step_size=step_size,
         )
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict = self.tokenizer(tensordict)
-        tensordict = self.forward_sim(tensordict)
-        tensordict = self.backward_sim(tensordict)
-        return self.meta_update(tensordict, step_size=self.step_size)

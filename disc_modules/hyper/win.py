@@ -22,7 +22,7 @@ class WeightInitNetwork(TensorDictModuleBase):
     embedding) goes through a ``num_layers`` transformer decoder whose
     cross-attention reads the task tokens; each row token is decoded to its
     row values ``delta``. The parameters are a learned base modulated
-    element-wise: ``theta0 = base * (1 + delta)`` (the authors multiply the
+    element-wise, in fp32: ``theta0 = base * (1 + delta)`` (the authors multiply the
     generated weights by a learned base; the ``1 +`` keeps the first
     generations at the target's default initialisation).
 
@@ -36,6 +36,7 @@ class WeightInitNetwork(TensorDictModuleBase):
             transformer decoder). ``False`` keeps only cross-attention, which
             is cheaper for targets with thousands of rows.
         dropout: dropout inside the decoder.
+        init_scale: scale of the decoders' initial output projection.
 
     Keyword Args:
         task_embed_key: input ``(B, L, d)`` task embedding.
@@ -52,6 +53,7 @@ class WeightInitNetwork(TensorDictModuleBase):
         ffn_mult: int = 2,
         self_attention: bool = True,
         dropout: float = 0.0,
+        init_scale: float = 0.1,
         *,
         task_embed_key: NestedKey = TASK_EMBED_KEY,
         task_mask_key: NestedKey = TASK_MASK_KEY,
@@ -87,7 +89,7 @@ class WeightInitNetwork(TensorDictModuleBase):
             )
         self.out_norm = nn.LayerNorm(d_model)
         self.decoders = nn.ModuleList(
-            [RowDecoder(lay, d_model, init_scale=0.1) for lay in spec.layers]
+            [RowDecoder(lay, d_model, init_scale=init_scale) for lay in spec.layers]
         )
         base = spec.init_params(1)[0]
         self.base = nn.ParameterList(
@@ -122,8 +124,11 @@ class WeightInitNetwork(TensorDictModuleBase):
                 self.decoders, x.split([lay.out_features for lay in self.spec.layers], 1)
             )
         ]
-        delta = self.spec.from_rows(rows)  # TensorDict [B]
-        for key, base in zip(self._param_keys(), self.base):
-            delta.set(key, base * (1.0 + delta.get(key)))
+        # Parameter arithmetic in fp32 whatever the autocast context: in bf16,
+        # 1 + delta rounds to 1 for |delta| < 2^-8 and every task would start alike.
+        with torch.autocast(embed.device.type, enabled=False):
+            delta = self.spec.from_rows([r.float() for r in rows])  # TensorDict [B]
+            for key, base in zip(self._param_keys(), self.base):
+                delta.set(key, base * (1.0 + delta.get(key)))
         tensordict.set(self.out_keys[0], delta)
         return tensordict

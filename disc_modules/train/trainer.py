@@ -223,8 +223,12 @@ class BCTrainer:
         if self.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.model = nn.parallel.DistributedDataParallel(self.loss_module, device_ids=ids)
+        # The fused kernel updates all parameters in one pass: on 2 CPU cores it took
+        # 7 ms per step against 26 ms (foreach) for DISC's 444 tensors (docs/benchmarks.md).
         self.optimizer = torch.optim.AdamW(
-            _param_groups(self.loss_module, config.weight_decay), lr=config.lr
+            _param_groups(self.loss_module, config.weight_decay),
+            lr=config.lr,
+            fused=self.device.type in ("cpu", "cuda"),
         )
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.progress = _Progress()
@@ -237,6 +241,13 @@ class BCTrainer:
             rng=self.rng,
         )
         self.logger = self._make_logger() if self.is_main else None
+        self.monitor = None
+        if hasattr(policy, "hyper") and hasattr(policy.hyper, "steps"):
+            from disc_modules.hyper.diagnostics import UpdateMonitor
+
+            self.monitor = UpdateMonitor(policy.hyper)
+        #: diagnostics of the hypernetwork, one dict per logging window
+        self.diagnostics: list[dict] = []
 
     # ----------------------------------------------------------- schedule
     def _lr_factor(self, step: int) -> float:
@@ -322,6 +333,8 @@ class BCTrainer:
         try:
             while self.progress.step < c.steps:
                 self.rng.snapshot = GlobalRNGState().state_dict()
+                if self.monitor is not None:
+                    self.monitor.active = (self.progress.step + 1) % c.log_every == 0
                 loss = self.train_step(self.sample())
                 self.progress.step += 1
                 self.rng.snapshot = None  # at a step boundary: the live state is the right one
@@ -335,7 +348,12 @@ class BCTrainer:
                         loss=window_loss / window_n,
                         samples_per_s=window_n * c.batch_size / max(dt, 1e-9),
                     )
+                    records = self.monitor.pop() if self.monitor is not None else {}
+                    if records:
+                        self.diagnostics.append({"step": step, **records})
                     if self.logger is not None:
+                        for name, value in records.items():
+                            self.logger.log_scalar(name, value, step=step)
                         self.logger.log_scalar("loss_bc", stats["loss"], step=step)
                         self.logger.log_scalar("lr", self.scheduler.get_last_lr()[0], step=step)
                         self.logger.log_scalar("samples_per_s", stats["samples_per_s"], step=step)
@@ -403,6 +421,8 @@ def fit_and_save(
         return None
     path = save_policy(policy, Path(out_dir) / "policy.safetensors", build)
     (Path(out_dir) / "train_stats.json").write_text(
-        json.dumps({**stats, "config": asdict(config)}, indent=1)
+        json.dumps(
+            {**stats, "config": asdict(config), "diagnostics": trainer.diagnostics}, indent=1
+        )
     )
     return path

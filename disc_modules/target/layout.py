@@ -1,4 +1,4 @@
-"""Target-network description and functional application of generated parameters.
+"""Target-network layout: which parameters are generated, and their row tokens.
 
 A :class:`TargetSpec` describes any ``nn.Module`` whose parameters all belong to
 ``nn.Linear`` layers (activations, reshapes and other parameter-free code may
@@ -8,14 +8,11 @@ sit anywhere). It knows
 * the row-wise token layout used by the hypernetwork: one token per output row
   (the weight row plus its bias), a row longer than ``max_row_chunk`` values
   split into several equal chunks;
-* how to run a *batch of per-task parameters* on a batch of observations, each
-  observation picking its task's parameters through ``task_index``.
+* the module's own initial parameters (the base the WIN modulates).
 
-Application never gathers a full parameter set per sample. Observations are
-grouped by task into a padded ``(K, M, D)`` block; plain MLPs (``nn.Sequential``
-of ``Linear`` and element-wise activations) then run as one ``torch.baddbmm``
-per layer, any other module through ``torch.func.functional_call`` under
-``torch.func.vmap`` over tasks.
+Running the target with per-task parameters lives in
+:mod:`disc_modules.target.apply` (``TargetSpec.apply`` is a shortcut to it) and
+packing a flat batch by task in :mod:`disc_modules.target.grouping`.
 
 Example:
     >>> target = nn.Sequential(nn.Linear(39, 64), nn.ReLU(), nn.Linear(64, 4))
@@ -36,7 +33,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-__all__ = ["LinearLayout", "TargetSpec", "UnsupportedTargetError", "group_by_task"]
+__all__ = ["LinearLayout", "TargetSpec", "UnsupportedTargetError"]
 
 # Parameter-free modules that act element-wise (or as identity): an
 # ``nn.Sequential`` made only of these and ``nn.Linear`` takes the bmm fast path.
@@ -51,6 +48,7 @@ _ELEMENTWISE = (
     nn.Mish,
     nn.Softplus,
     nn.Identity,
+    nn.Dropout,  # element-wise too; follows train()/eval() through TargetApply
 )
 
 
@@ -94,40 +92,18 @@ class LinearLayout:
 
     @property
     def key(self) -> tuple[str, ...]:
-        """Nested TensorDict key prefix of this layer (``("head", "fc")``)."""
-        return tuple(self.name.split("."))
-
-
-def group_by_task(
-    task_index: torch.Tensor, num_tasks: int
-) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """Slot positions that pack rows into a padded per-task block.
-
-    Args:
-        task_index: ``(N,)`` int64, task of each row, values in ``[0, num_tasks)``.
-        num_tasks: K, the number of parameter sets.
-
-    Returns:
-        ``(task, slot, max_rows)``: row ``n`` goes to ``block[task[n], slot[n]]``
-        of a ``(K, max_rows, ...)`` block (``task`` is ``task_index`` itself).
-    """
-    counts = torch.bincount(task_index, minlength=num_tasks)  # (K,)
-    order = torch.argsort(task_index, stable=True)  # (N,)
-    starts = torch.cumsum(counts, 0) - counts  # (K,)
-    slot_sorted = (
-        torch.arange(task_index.numel(), device=task_index.device) - starts[task_index[order]]
-    )
-    slot = torch.empty_like(slot_sorted)
-    slot[order] = slot_sorted
-    return task_index, slot, int(counts.max().item()) if task_index.numel() else 0
+        """Nested TensorDict key prefix of this layer (``("head", "fc")``; ``()`` for a bare Linear)."""
+        return tuple(self.name.split(".")) if self.name else ()
 
 
 class TargetSpec:
     """Parameter layout of a target network and its functional application.
 
-    Build it with :meth:`from_module`. The spec keeps a private copy of the
-    module (used only as the function to call; its own parameters are never
-    trained through the spec).
+    Build it with :meth:`from_module`. The spec keeps a private, frozen copy of
+    the module: the function ``torch.func.functional_call`` runs and the source
+    of :meth:`init_params`; its own weights are never trained or saved. The
+    copy is outside any module tree; :class:`~disc_modules.target.apply.TargetApply`
+    passes ``train()`` / ``eval()`` on to it.
 
     Args:
         module: the target network.
@@ -139,7 +115,7 @@ class TargetSpec:
         self.module = module
         self.layers = layers
         self.max_row_chunk = max_row_chunk
-        self._mlp_plan = _mlp_plan(module)
+        self.mlp_plan = _mlp_plan(module)
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -266,85 +242,33 @@ class TargetSpec:
         params: TensorDictBase,
         obs: torch.Tensor,
         task_index: torch.Tensor | None = None,
+        fast: bool = True,
     ) -> torch.Tensor:
-        """Run the target with per-task parameters.
+        """Shortcut to :func:`disc_modules.target.apply.apply_per_task`.
 
         Args:
             params: generated parameters, TensorDict with batch ``[K]``.
             obs: ``(N, in_features)`` observation features.
             task_index: ``(N,)`` int, row ``n`` uses ``params[task_index[n]]``.
-                ``None`` means one row per task (``N == K``) or, when ``K == 1``,
-                the same parameters for every row.
+            fast: allow the measured MLP fast path.
 
         Returns:
-            ``(N, out_features)``.
+            ``(N, out_features)`` fp32.
         """
-        num_tasks = params.batch_size[0] if params.batch_dims else 0
-        if params.batch_dims != 1:
-            raise ValueError(
-                f"params must have one batch dim [K], got batch_size={params.batch_size}."
-            )
-        self._check_obs(obs)
-        n = obs.shape[0]
-        if task_index is None:
-            if n == num_tasks:
-                return self.apply_grouped(params, obs.unsqueeze(1)).squeeze(1)
-            if num_tasks == 1:
-                return self.apply_grouped(params, obs.unsqueeze(0)).squeeze(0)
-            raise ValueError(
-                f"task_index is required when obs has {n} rows and params hold {num_tasks} tasks."
-            )
-        task_index = task_index.to(device=obs.device, dtype=torch.long).reshape(-1)
-        if task_index.numel() != n:
-            raise ValueError(
-                f"task_index has {task_index.numel()} entries for {n} observation rows."
-            )
-        if n and (int(task_index.min()) < 0 or int(task_index.max()) >= num_tasks):
-            raise IndexError(
-                f"task_index values must lie in [0, {num_tasks}), got {task_index.tolist()[:8]}..."
-            )
-        task, slot, max_rows = group_by_task(task_index, num_tasks)
-        block = obs.new_zeros(num_tasks, max_rows, obs.shape[-1])  # (K, M, D)
-        block[task, slot] = obs
-        out = self.apply_grouped(params, block)  # (K, M, out)
-        return out[task, slot]
+        from disc_modules.target.apply import apply_per_task
 
-    def apply_grouped(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
-        """Run task ``k``'s parameters on ``obs[k]``.
+        return apply_per_task(self, params, obs, task_index, fast)
 
-        Args:
-            params: TensorDict with batch ``[K]``.
-            obs: ``(K, M, in_features)``.
+    def apply_grouped(
+        self, params: TensorDictBase, obs: torch.Tensor, fast: bool = True
+    ) -> torch.Tensor:
+        """Shortcut to :func:`disc_modules.target.apply.apply_grouped`: ``(K, M, D) -> (K, M, out)``."""
+        from disc_modules.target.apply import apply_grouped
 
-        Returns:
-            ``(K, M, out_features)``.
-        """
-        self._check_obs(obs)
-        if obs.shape[0] != params.batch_size[0]:
-            raise ValueError(f"obs has {obs.shape[0]} task groups, params {params.batch_size[0]}.")
-        if self._mlp_plan is not None:
-            return self._apply_mlp(params, obs)
-        flat = dict(params.flatten_keys(".").items())
+        return apply_grouped(self, params, obs, fast)
 
-        def call(p: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-            return torch.func.functional_call(self.module, p, (x,))
-
-        return torch.func.vmap(call)(flat, obs)
-
-    def _apply_mlp(self, params: TensorDictBase, h: torch.Tensor) -> torch.Tensor:
-        for step in self._mlp_plan:
-            if isinstance(step, LinearLayout):
-                w = params.get((*step.key, "weight")).to(h.dtype)  # (K, out, in)
-                if step.bias:
-                    b = params.get((*step.key, "bias")).to(h.dtype).unsqueeze(1)  # (K, 1, out)
-                    h = torch.baddbmm(b, h, w.transpose(1, 2))  # (K, M, out)
-                else:
-                    h = torch.bmm(h, w.transpose(1, 2))
-            else:
-                h = step(h)
-        return h
-
-    def _check_obs(self, obs: torch.Tensor) -> None:
+    def check_features(self, obs: torch.Tensor) -> None:
+        """Raise a clear error when ``obs`` does not have the target's input width."""
         if obs.shape[-1] != self.in_features:
             raise ValueError(
                 f"Target expects {self.in_features} input features, got obs of shape "
