@@ -7,7 +7,7 @@ import dataclasses
 import typing
 from collections.abc import Sequence
 
-__all__ = ["parse_dataclass", "arg"]
+__all__ = ["parse_dataclass", "arg", "recipe_args"]
 
 
 def arg(default, help: str, **kwargs):  # noqa: A002 - mirrors argparse
@@ -60,3 +60,22 @@ def _none_or(kind):
 
     convert.__name__ = kind.__name__
     return convert
+
+
+def recipe_args(recipe_path, argv: Sequence[str]) -> dict:
+    """A recipe script's effective settings for ``argv`` (its ``Args`` with defaults filled in).
+
+    Used by runners that reuse an earlier run's results file only when it was
+    made with the same settings.
+    """
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    name = "_recipe_" + Path(recipe_path).stem
+    module = sys.modules.get(name)
+    if module is None:
+        spec = importlib.util.spec_from_file_location(name, recipe_path)
+        module = sys.modules[name] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    return dataclasses.asdict(parse_dataclass(module.Args, list(argv)))

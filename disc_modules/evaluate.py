@@ -37,7 +37,12 @@ class TemporalEnsemble(TensorDictModuleBase):
 
     Args:
         policy: writes ``("vla_action","chunk")``.
-        decay: the weight exponent m (ACT / the authors: 0.01).
+        decay: the weight exponent m (ACT / the authors: 0.01). A positive m
+            weights the *oldest* prediction highest; a negative one the newest
+            (``-0.5``: the newest chunk weighs ``e^3.5 ~ 33`` times the oldest at
+            H = 8). Meta-World's handle tasks need the latter: their experts
+            alternate lift and back-off every few steps, and near-uniform
+            weights average the cycle to zero (docs/metaworld.md).
 
     Keyword Args:
         chunk_key, action_key, init_key: TensorDict keys.
@@ -100,7 +105,7 @@ class EvalConfig:
         max_steps: step limit of an episode (Meta-World: 500; LIBERO-90: 400).
         chunk_mode: ``"ensemble"`` (temporal ensembling, as the authors) or
             ``"first"`` (each step's first chunk action).
-        ensemble_decay: the ensembling weight exponent.
+        ensemble_decay: the ensembling weight exponent (see :class:`TemporalEnsemble`).
         num_workers: ``1`` steps all tasks' envs in this process
             (``SerialEnv``); more uses a ``ParallelEnv`` with one process per task.
     """
@@ -129,7 +134,8 @@ def evaluate_tasks(
         config: :class:`EvalConfig`.
 
     Returns:
-        ``{"per_task": {task: {"success", "episodes", "mean_length"}}, "seconds"}``.
+        ``{"per_task": {task: {"success", "episodes", "mean_length", "outcomes"}}, "seconds"}``
+        (``outcomes``: 1/0 per episode, in configuration order).
     """
     from torchrl.collectors import Evaluator
     from tqdm.auto import tqdm
@@ -171,6 +177,8 @@ def evaluate_tasks(
             "success": float(success[:, i].mean()),
             "episodes": int(success.shape[0]),
             "mean_length": float(length[:, i].mean()),
+            # per-episode outcome in configuration order: paired tests across policies
+            "outcomes": success[:, i].int().tolist(),
         }
         for i, task in enumerate(tasks)
     }

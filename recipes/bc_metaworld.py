@@ -86,6 +86,11 @@ class Args:
     chunk_mode: str = arg(
         "ensemble", "chunk execution at evaluation", choices=["ensemble", "first"]
     )
+    ensemble_decay: float = arg(
+        -0.5,
+        "temporal-ensembling weight exponent: > 0 weights old chunks (ACT, the authors: 0.01), "
+        "< 0 the newest (Meta-World's cyclic experts need it; docs/metaworld.md)",
+    )
     dp_inference_steps: int | None = arg(
         None, "DDIM steps at evaluation for --policy dp (default: the model's, 100 as the paper)"
     )
@@ -162,6 +167,12 @@ def train(
     return path
 
 
+def _train_diagnostics(args: Args) -> list[dict] | None:
+    """The trainer's hypernetwork diagnostics (WIN spread, refinement update ratios)."""
+    stats = Path(args.out_dir) / "train_stats.json"
+    return json.loads(stats.read_text()).get("diagnostics") if stats.exists() else None
+
+
 def write_results(
     args: Args, result: dict, checkpoint: Path, train_seconds: float | None, started: dict
 ) -> Path:
@@ -189,6 +200,7 @@ def write_results(
         "args": asdict(args),
         "eval_seconds": result["seconds"],
         "train_seconds": train_seconds,
+        "train_diagnostics": _train_diagnostics(args) if train_seconds is not None else None,
         **summary,
         "per_task": result["per_task"],
     }
@@ -242,6 +254,7 @@ def main(argv=None) -> dict:
         EvalConfig(
             episodes_per_task=args.eval_episodes,
             chunk_mode=args.chunk_mode,
+            ensemble_decay=args.ensemble_decay,
             num_workers=args.eval_workers,
         ),
         progress=args.progress,

@@ -24,7 +24,7 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-from disc_modules.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.cli import arg, parse_dataclass, recipe_args  # noqa: E402
 from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
 from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
@@ -105,14 +105,7 @@ _SPEED_ONLY = ("threads", "progress", "logger")
 
 def _recipe_args(cmd_args: list[str]) -> dict:
     """``bc_metaworld.py``'s effective settings for a command line (defaults filled in)."""
-    import importlib.util
-
-    recipe = sys.modules.get("_bc_metaworld")
-    if recipe is None:
-        spec = importlib.util.spec_from_file_location("_bc_metaworld", RECIPE)
-        recipe = sys.modules["_bc_metaworld"] = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(recipe)
-    return asdict(parse_dataclass(recipe.Args, cmd_args))
+    return recipe_args(RECIPE, cmd_args)
 
 
 def _same_run(record: dict, cmd: list[str]) -> bool:

@@ -34,6 +34,7 @@ from disc_modules.envs.metaworld import (
     MetaWorldConfig,
     config_seed,
     expert_policy,
+    expert_version,
     make_gym_env,
     metaworld_tasks,
     render_image,
@@ -154,7 +155,12 @@ def collect_demos(
     manifest = open_store(
         root, {"demos_per_task": config.demos_per_task, "env": asdict(config.env)}
     )
-    done = set(finished_tasks(root, manifest))
+    # a task collected with another version of its scripted expert is collected again
+    done = {
+        t
+        for t in finished_tasks(root, manifest)
+        if manifest["tasks"][t].get("expert", "metaworld") == expert_version(t)
+    }
     todo = [t for t in config.tasks if t not in done]
     jobs = [
         (
@@ -184,7 +190,12 @@ def collect_demos(
         )
     try:
         for task, info in results:
-            record_task(root, manifest, task, {"instruction": task_instruction(task), **info})
+            record_task(
+                root,
+                manifest,
+                task,
+                {"instruction": task_instruction(task), "expert": expert_version(task), **info},
+            )
             bar.set_postfix(task=task, failed=len(info["failed_seeds"]))
             bar.update()
     finally:

@@ -151,11 +151,58 @@ def render_image(env) -> np.ndarray:
     return np.ascontiguousarray(frame)
 
 
+#: Tasks whose scripted expert this library replaces, with the replacement's version
+#: (recorded per task in a demo store, so a store made with another expert re-collects it).
+EXPERT_VERSIONS: dict[str, str] = {"peg-insert-side": "grasp-hysteresis-v1"}
+
+
+def expert_version(task: str) -> str:
+    """``"metaworld"`` for Meta-World's own expert, else the replacement's version."""
+    return EXPERT_VERSIONS.get(task, "metaworld")
+
+
 def expert_policy(task: str):
-    """Meta-World's scripted expert for ``task`` (``get_action(obs) -> (4,)``)."""
+    """The scripted expert for ``task`` (``get_action(obs) -> (4,)``).
+
+    Meta-World's own, except for the tasks in :data:`EXPERT_VERSIONS`:
+
+    * ``peg-insert-side``: Meta-World's expert, while carrying the peg, puts it
+      back down whenever ``|hand_z - peg_z| > 0.025``; with the peg held that
+      offset sits at 0.025 (median; 74% of carrying steps within 1.5 mm), so
+      the expert flips between carrying and putting down on sub-millimetre
+      noise: demos of 58-387 steps with up to 30 switches, 2/30 failures. Once
+      the gripper is closed on a lifted peg the test uses 0.04 instead (30/30
+      successes, at most 119 steps, on the same 30 demo seeds). Diagnosis in
+      docs/metaworld.md.
+    """
     from metaworld.policies import ENV_POLICY_MAP
 
-    return ENV_POLICY_MAP[f"{_check_task(task)}-v3"]()
+    task = _check_task(task)
+    if task == "peg-insert-side":
+        return _peg_insert_side_expert()
+    return ENV_POLICY_MAP[f"{task}-v3"]()
+
+
+def _peg_insert_side_expert():
+    from metaworld.policies.sawyer_peg_insertion_side_v3_policy import (
+        SawyerPegInsertionSideV3Policy,
+    )
+
+    class PegInsertSideWithGraspHysteresis(SawyerPegInsertionSideV3Policy):
+        @staticmethod
+        def _desired_pos(o_d):
+            hand, peg = o_d["hand_pos"], o_d["peg_pos"]
+            hole = np.array([-0.35, o_d["goal_pos"][1], 0.16])
+            holding = o_d["gripper_distance_apart"] < 0.45 and peg[2] > 0.05
+            if np.linalg.norm(hand[:2] - peg[:2]) > 0.04:
+                return peg + np.array([0.0, 0.0, 0.3])
+            if abs(hand[2] - peg[2]) > (0.04 if holding else 0.025):
+                return peg
+            if np.linalg.norm(peg[1:] - hole[1:]) > 0.03:
+                return hole + np.array([0.4, 0.0, 0.0])
+            return hole
+
+    return PegInsertSideWithGraspHysteresis()
 
 
 def make_torchrl_env(

@@ -1,0 +1,229 @@
+"""Does DISC's refinement do anything? WIN only against T refinement steps, on ML45 state.
+
+    python recipes/ablate_refinement.py                       # the main budget, ~4 h on 2 CPU cores
+    python recipes/ablate_refinement.py --variants win_only t1_sigmoid --table-only
+
+Each variant is one ``recipes/bc_metaworld.py`` run (own subprocess, same demos,
+seed, steps, schedule and evaluation configurations); only the hypernetwork's
+refinement settings differ:
+
+============  ===  ===========  =============================================
+variant       T    step gate    blocks
+============  ===  ===========  =============================================
+win_only      0    -            the WIN alone
+t1_sigmoid    1    sigmoid      the authors' gate: update <= eta_t x decoded
+t1_exp        1    exp          uncapped learned scale, starts at eta_t
+t3_shared     3    exp          one set of blocks for the three steps
+t3_separate   3    exp          own blocks per step
+============  ===  ===========  =============================================
+
+A variant whose results file exists with the same settings is not rerun. The
+table gives success with a 95% bootstrap interval over the 900 episodes,
+paired differences against ``win_only`` on the shared configurations
+(``torchrl.collectors.paired_comparison``), the training time, and the
+refinement's last logged ``||delta theta|| / ||theta||`` per layer with the
+WIN's per-task spread (``disc_modules.hyper.diagnostics``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+import torch  # noqa: E402
+
+from disc_modules.cli import arg, parse_dataclass, recipe_args  # noqa: E402
+from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+
+RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
+
+#: variant -> bc_metaworld.py flags that define it
+VARIANTS: dict[str, list[str]] = {
+    "win_only": ["--num-steps", "0"],
+    "t1_sigmoid": [],  # the preset's own settings: bc_metaworld.py's default run
+    "t1_exp": ["--num-steps", "1", "--step-gate", "exp"],
+    "t3_shared": ["--num-steps", "3", "--step-gate", "exp", "--share-steps"],
+    "t3_separate": ["--num-steps", "3", "--step-gate", "exp"],
+}
+
+
+@dataclass
+class Args:
+    """Train and evaluate DISC with and without refinement on ML45 (state); tabulate."""
+
+    variants: list[str] = arg(lambda: list(VARIANTS), f"variants to run, from {list(VARIANTS)}")
+    steps: int = arg(10_000, "training steps (the main run's budget)")
+    warmup_steps: int = arg(500, "linear warm-up steps")
+    eval_episodes: int = arg(20, "evaluation configurations per task")
+    seed: int = arg(0, "training seed")
+    threads: int | None = arg(None, "torch CPU threads per run (1 when two jobs share 2 cores)")
+    table_only: bool = arg(False, "only tabulate finished variants")
+    reuse: list[str] = arg(
+        list,
+        "VARIANT=RESULTS.json: take a variant from an earlier bc_metaworld.py run (e.g. the "
+        "default run for t1_sigmoid) after checking its settings",
+    )
+    out_dir: str = arg("runs/ablation", "per-variant logs and checkpoints")
+    results: str = arg(
+        "results/metaworld_ml45_state_refinement.json", "summary JSON (a .md is written beside)"
+    )
+
+
+def variant_command(args: Args, name: str) -> list[str]:
+    """The ``bc_metaworld.py`` argument list of one variant."""
+    cmd = [
+        "--steps", str(args.steps),
+        "--warmup-steps", str(args.warmup_steps),
+        "--eval-episodes", str(args.eval_episodes),
+        "--seed", str(args.seed),
+        "--no-progress",
+        "--out-dir", str(Path(args.out_dir) / name),
+        "--results", str(result_path(args, name)),
+        *VARIANTS[name],
+    ]  # fmt: skip
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    return cmd
+
+
+def result_path(args: Args, name: str) -> Path:
+    return Path(args.results).with_suffix("") / f"{name}.json"
+
+
+#: settings that say where a run writes or how fast it goes, not what it computes
+_NOT_SETTINGS = ("threads", "progress", "out_dir", "results", "logger")
+
+
+def _same_settings(record: dict, cmd: list[str]) -> bool:
+    wanted = recipe_args(RECIPE, cmd)
+    done = record.get("args", {})
+    return all(done.get(k) == v for k, v in wanted.items() if k not in _NOT_SETTINGS)
+
+
+def run_variant(args: Args, name: str) -> dict | None:
+    """Run (or reuse) one variant; ``None`` when ``--table-only`` and it has not run."""
+    path, cmd = result_path(args, name), variant_command(args, name)
+    reuse = dict(item.split("=", 1) for item in args.reuse)
+    if name in reuse:
+        record = json.loads(Path(reuse[name]).read_text())
+        if not _same_settings(record, cmd):
+            raise SystemExit(f"--reuse {name}={reuse[name]} was run with other settings.")
+        return {**record, "reused_from": reuse[name]}
+    if path.exists() and _same_settings(json.loads(path.read_text()), cmd):
+        return json.loads(path.read_text())
+    if args.table_only:
+        return None
+    log = Path(args.out_dir) / f"{name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"[ablation] {name}: python {RECIPE.name} {' '.join(cmd)} (log: {log})", flush=True)
+    with open(log, "a") as out:
+        done = subprocess.run([sys.executable, str(RECIPE), *cmd], stdout=out, stderr=out)
+    if done.returncode != 0:
+        raise SystemExit(f"{name} failed with exit code {done.returncode}; see {log}.")
+    return json.loads(path.read_text())
+
+
+def outcomes(record: dict) -> torch.Tensor:
+    """All episodes' 0/1 outcomes, task by task in a fixed (sorted) order."""
+    per_task = record["per_task"]
+    return torch.tensor([o for t in sorted(per_task) for o in per_task[t]["outcomes"]]).float()
+
+
+def diagnostics(record: dict) -> dict:
+    """The last logged refinement/WIN diagnostics of a variant's training run."""
+    history = record.get("train_diagnostics") or [{}]
+    return history[-1]
+
+
+def main(argv=None) -> dict:
+    from torchrl.collectors import bootstrap_estimate, paired_comparison
+
+    started = provenance()
+    args = parse_dataclass(Args, argv)
+    unknown = [v for v in args.variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"Unknown variants {unknown}; choose from {list(VARIANTS)}.")
+    records = {n: r for n in args.variants if (r := run_variant(args, n)) is not None}
+    if not records:
+        raise SystemExit(f"No finished variant under {Path(args.results).with_suffix('')}/ yet.")
+    gen = torch.Generator().manual_seed(0)
+    base = "win_only" if "win_only" in records else None
+    rows, summary = [], {}
+    for name, rec in records.items():
+        wins = outcomes(rec)
+        est = bootstrap_estimate(wins, statistic="mean", generator=gen)
+        entry = {
+            "overall": rec["overall"],
+            "ci95": [float(est["ci_low"]), float(est["ci_high"])],
+            "train_seconds": rec["train_seconds"],
+            "command": rec["command"],
+            "results_file": rec.get("reused_from", str(result_path(args, name))),
+            "git_commit": rec["git_commit"],
+            "diagnostics": diagnostics(rec),
+        }
+        diff = ""
+        if base and name != base:
+            paired = paired_comparison(wins, outcomes(records[base]), generator=gen)
+            entry["vs_win_only"] = {
+                "difference": float(paired["estimate"]),
+                "ci95": [float(paired["ci_low"]), float(paired["ci_high"])],
+            }
+            diff = (
+                f"{100 * float(paired['estimate']):+.1f} "
+                f"[{100 * float(paired['ci_low']):+.1f}, {100 * float(paired['ci_high']):+.1f}]"
+            )
+        ratios = [
+            v for k, v in sorted(entry["diagnostics"].items()) if k.startswith("update_ratio")
+        ]
+        spread = [v for k, v in sorted(entry["diagnostics"].items()) if k.startswith("win_spread")]
+        rows.append(
+            f"| {name} | {100 * rec['overall']:.1f} [{100 * entry['ci95'][0]:.1f}, "
+            f"{100 * entry['ci95'][1]:.1f}] | {diff or '-'} | {rec['train_seconds'] / 60:.0f} | "
+            + (" ".join(f"{100 * r:.1f}" for r in ratios) or "-")
+            + " | "
+            + (" ".join(f"{100 * s:.0f}" for s in spread) or "-")
+            + " |"
+        )
+        summary[name] = entry
+    out = Path(args.results)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    record = {
+        **started,
+        "settings": asdict(args),
+        "seeds": {"train_seed": args.seed},
+        "variants": summary,
+    }
+    out.write_text(json.dumps(record, indent=2))
+    md = [
+        "# Meta-World ML45 (state): does the refinement help?",
+        "",
+        f"DISC `cpu` preset, {args.steps} steps x 256, seed {args.seed}, 45 x 100 demos, "
+        f"{args.eval_episodes} novel configurations per task, temporal ensembling. Success in % "
+        "with a 95% bootstrap interval over episodes (one training seed: the interval covers "
+        "evaluation noise only). Paired difference against `win_only` on the same "
+        "configurations. Update ratio: last logged `||delta theta|| / ||theta||` of each "
+        "refinement step, per layer (%); WIN spread: per-task distance of theta^(0) from the "
+        "task mean, relative to the mean's norm, per layer (%).",
+        "",
+        "| variant | success | vs win_only | train min | update ratio per layer | WIN spread per layer |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+        provenance_line(started),
+        f"Per-variant commands and per-task results: `{out.with_suffix('')}/<variant>.json`.",
+        "",
+    ]
+    out.with_suffix(".md").write_text("\n".join(md))
+    print("\n".join(md))
+    return record
+
+
+if __name__ == "__main__":
+    main()
