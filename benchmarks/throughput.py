@@ -1,19 +1,26 @@
-"""Training throughput: samples/s and peak memory of one BC step, by generation scheme.
+"""Training throughput: step time, FLOPs, achieved fraction of the matmul rate, peak memory.
 
     python benchmarks/throughput.py [--device cpu|cuda] [--preset cpu|paper] [--obs state|libero]
+    python benchmarks/throughput.py --baseline-rev f2496fa     # adds the same step on older code
 
-Same batch size (256) over 45 tasks, synthetic observations, one optimiser step
-per measurement (forward, backward, AdamW):
+Same batch size (256) over the 45 ML45 instructions, synthetic observations,
+one optimiser step per measurement (forward, backward, AdamW):
 
 * ``disc/per_sample``  - one weight generation per sample (the authors' scheme);
 * ``disc/unique``      - uniform batch, one generation per distinct instruction;
-* ``disc/grouped``     - K tasks x M samples, one generation per task, grouped apply;
-* ``film``, ``octo``, ``dp`` - entangled baselines sized to DISC's trainable count.
+* ``disc/grouped_k8``  - K = 8 tasks x 32 samples (the recipe's default), one generation per task;
+* ``disc/grouped_k16`` - K = 16 tasks x 16 samples;
+* ``film``, ``octo``, ``dp`` - entangled baselines sized to DISC's trainable count;
+* ``target/functional_call`` and ``target/baddbmm`` - the generated target alone
+  (K = 8 x 32, fwd + bwd, and forward without gradients), the two executors of
+  :mod:`disc_modules.target.apply`.
 
-Memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the process's
-peak-RSS growth, which only the first configuration can show (the peak never
-falls), so every row also reports the bytes autograd saves for backward in one
-step (activation memory, measured with ``saved_tensors_hooks`` on any device).
+Every configuration runs in its own process, so the peak resident memory
+(``ru_maxrss``) is that configuration's. FLOPs per step: matmul FLOPs from
+``torch.profiler(with_flops=True)`` plus attention (``scaled_dot_product_attention``,
+which the profiler does not count: ``4 B H Q S d_h`` forward, twice that
+backward). The fp32 matmul rate (2048^3) is measured in the same process just
+before the configuration, and ``fraction`` = achieved FLOP/s / that rate.
 """
 
 from __future__ import annotations
@@ -23,7 +30,9 @@ import json
 import os
 import resource
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -31,162 +40,332 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
+# A baseline revision's code is put first on the path by the parent (--baseline-rev).
+ROOT = Path(os.environ.get("DISC_BENCH_ROOT", Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(ROOT))
+
 import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from disc_modules.envs.metaworld import metaworld_tasks, task_instruction  # noqa: E402
-from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, STATE_KEY  # noqa: E402
-from disc_modules.language import FrozenTextEncoder  # noqa: E402
-from disc_modules.policies import build_policy, count_trainable, match_width  # noqa: E402
-from disc_modules.presets import libero_obs_config, metaworld_obs_config  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.train.trainer import BCTrainer, TrainConfig  # noqa: E402
-
-TASKS = [task_instruction(t) for t in metaworld_tasks("ml45_train")]
-
-
-def batch(args, grouped: bool, obs_cfg, action_dim: int) -> TensorDict:
-    n = args.batch_size
-    if grouped:
-        k = args.tasks_per_batch
-        chosen = torch.randperm(len(TASKS))[:k]
-        ids = chosen.repeat_interleave(n // k)
-    else:
-        ids = torch.randint(0, len(TASKS), (n,))
-    data = {
-        INSTRUCTION_KEY: [TASKS[i] for i in ids.tolist()],
-        STATE_KEY: torch.randn(n, obs_cfg.state_dim),
-        ACTION_CHUNK_KEY: torch.rand(n, 8, action_dim) * 2 - 1,
-        ACTION_IS_PAD_KEY: torch.zeros(n, 8, dtype=torch.bool),
-    }
-    for key in obs_cfg.image_keys:
-        data[key] = torch.randint(
-            0, 255, (n, args.image_size, args.image_size, 3), dtype=torch.uint8
-        )
-    return TensorDict(data, batch_size=[n])
+CONFIGS = (
+    "disc/per_sample",
+    "disc/unique",
+    "disc/grouped_k8",
+    "disc/grouped_k16",
+    "film",
+    "octo",
+    "dp",
+    "target/functional_call",
+    "target/baddbmm",
+)
 
 
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def measure(policy, args, grouped: bool, obs_cfg, action_dim: int, steps: int, tmp: Path) -> dict:
-    device = torch.device(args.device)
-    cfg = TrainConfig(
-        steps=steps, batch_size=args.batch_size, device=str(device), logger="none", progress=False
-    )
-    trainer = BCTrainer(policy, buffer=None, instructions=TASKS, config=cfg, out_dir=tmp)
-    policy.train()
-    batches = [batch(args, grouped, obs_cfg, action_dim).to(device) for _ in range(2)]
-    trainer.train_step(batches[0])  # warm-up
+# ----------------------------------------------------------------------------- child
+def matmul_gflops(device: torch.device, n: int = 2048, reps: int = 5) -> float:
+    """fp32 ``n x n`` matmul rate of this process, GFLOP/s."""
+    a = torch.randn(n, n, device=device)
+    a @ a
     if device.type == "cuda":
         torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-    rss0 = peak_rss_mb()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        a @ a
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return 2 * n**3 * reps / (time.perf_counter() - t0) / 1e9
+
+
+def _sdpa_flops(event) -> float:
+    """FLOPs of one attention op from its recorded input shapes.
+
+    Forward inputs are ``(query, key, ...)``; backward ones ``(grad_out, query, key, ...)``,
+    all ``(B, H, L, d_h)``.
+    """
+    backward = "backward" in event.name
+    shapes = event.input_shapes[1:] if backward else event.input_shapes
+    if len(shapes) < 2 or len(shapes[0]) != 4 or len(shapes[1]) != 4:
+        return 0.0
+    b, h, q, d = shapes[0]
+    s = shapes[1][2]
+    forward = 4.0 * b * h * q * s * d
+    return 2 * forward if backward else forward
+
+
+def step_flops(fn) -> float:
+    """FLOPs of one call of ``fn``: profiler matmul FLOPs + attention."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], with_flops=True, record_shapes=True) as prof:
+        fn()
+    events = prof.events()
+    matmul = sum(e.flops or 0 for e in events)
+    attention = sum(
+        _sdpa_flops(e)
+        for e in events
+        if e.name.startswith("aten::_scaled_dot_product") and "attention" in e.name
+    )
+    return float(matmul + attention)
+
+
+def _timed(fn, steps: int, device: torch.device) -> float:
+    fn()  # warm-up
     times = []
-    for i in range(steps):
+    for _ in range(steps):
         t0 = time.perf_counter()
-        trainer.train_step(batches[i % 2])
+        fn()
         if device.type == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
-    step_s = statistics.median(times)
-    peak = (
-        torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else peak_rss_mb() - rss0
+    return statistics.median(times)
+
+
+def measure_one(name: str, args) -> dict:
+    """One configuration in this process (the child side of the benchmark)."""
+    from tensordict import TensorDict
+
+    from disc_modules.envs.metaworld import metaworld_tasks, task_instruction
+    from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, STATE_KEY
+    from disc_modules.language import FrozenTextEncoder
+    from disc_modules.policies import build_policy, count_trainable
+    from disc_modules.presets import libero_obs_config, metaworld_obs_config
+    from disc_modules.train.trainer import BCTrainer, TrainConfig
+
+    torch.manual_seed(0)
+    device = torch.device(args.device)
+    tasks = [task_instruction(t) for t in metaworld_tasks("ml45_train")]
+    text = FrozenTextEncoder.from_config()
+    text.encode(tasks)
+    obs_cfg, action_dim = (
+        (metaworld_obs_config(), 4) if args.obs == "state" else (libero_obs_config(), 7)
     )
+    n = args.batch_size
+    rate = matmul_gflops(device)
+
+    def batch(grouped_k: int | None) -> TensorDict:
+        if grouped_k:
+            ids = torch.randperm(len(tasks))[:grouped_k].repeat_interleave(n // grouped_k)
+        else:
+            ids = torch.randint(0, len(tasks), (n,))
+        data = {
+            INSTRUCTION_KEY: [tasks[i] for i in ids.tolist()],
+            STATE_KEY: torch.randn(n, obs_cfg.state_dim),
+            ACTION_CHUNK_KEY: torch.rand(n, 8, action_dim) * 2 - 1,
+            ACTION_IS_PAD_KEY: torch.zeros(n, 8, dtype=torch.bool),
+        }
+        for key in obs_cfg.image_keys:
+            data[key] = torch.randint(
+                0, 255, (n, args.image_size, args.image_size, 3), dtype=torch.uint8
+            )
+        return TensorDict(data, batch_size=[n]).to(device)
+
+    family = name.split("/")[0]
+    width = args.widths.get(family)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        policy = build_policy(
+            "disc" if family == "target" else family,
+            text,
+            obs_cfg,
+            action_dim,
+            8,
+            args.preset,
+            width,
+        ).to(device)
+    row: dict = {"trainable_params": count_trainable(policy)}
+    if family == "target":
+        return {**row, **_measure_target(name, policy, args, device, rate)}
+    if family == "disc":
+        policy.per_sample_generation = name == "disc/per_sample"
+    grouped_k = {"disc/grouped_k8": 8, "disc/grouped_k16": 16}.get(name)
+    if args.tiny and grouped_k:
+        grouped_k = 4
+    cfg = TrainConfig(steps=1, batch_size=n, device=str(device), logger="none", progress=False)
+    trainer = BCTrainer(policy, buffer=None, instructions=tasks, config=cfg, out_dir=args.scratch)
+    policy.train()
+    batches = [batch(grouped_k) for _ in range(2)]
+    counter = iter(range(10**9))
+    step = lambda: trainer.train_step(batches[next(counter) % 2])  # noqa: E731
+    steps = args.per_sample_steps if name == "disc/per_sample" else args.steps
+    step_s = _timed(step, steps, device)
+    flops = step_flops(step)
     saved = [0]
 
-    def pack(t: torch.Tensor) -> torch.Tensor:  # bytes autograd keeps for backward, any device
+    def pack(t: torch.Tensor) -> torch.Tensor:  # bytes autograd keeps for backward
         saved[0] += t.numel() * t.element_size()
         return t
 
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-        trainer.train_step(batches[0])
+        step()
+    peak = (
+        torch.cuda.max_memory_allocated() / 2**20
+        if device.type == "cuda"
+        else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    )
+    return {
+        **row,
+        "samples_per_s": n / step_s,
+        "step_ms": 1e3 * step_s,
+        "steps": steps,
+        "gflop_per_step": flops / 1e9,
+        "matmul_gflops": rate,
+        "fraction_of_matmul_rate": flops / step_s / 1e9 / rate,
+        "peak_memory_mb": peak,
+        "saved_for_backward_mb": saved[0] / 2**20,
+        **({"width": width} if width is not None else {}),
+        **({"tasks_per_batch": grouped_k} if grouped_k else {}),
+    }
+
+
+def _measure_target(name: str, policy, args, device: torch.device, rate: float) -> dict:
+    """The generated target alone: both executors, K = 8 x 32, train step and inference."""
+    from disc_modules.target import apply_grouped
+
+    spec = policy.spec
+    k, m = 8, args.batch_size // 8
+    params = spec.init_params(k).to(device).apply(lambda t: t.requires_grad_())
+    obs = torch.randn(k, m, spec.in_features, device=device)
+    fast = name == "target/baddbmm"
+
+    def train_step():
+        apply_grouped(spec, params, obs, fast=fast).pow(2).mean().backward()
+
+    def inference():
+        with torch.no_grad():
+            apply_grouped(spec, params, obs, fast=fast)
+
+    step_s = _timed(train_step, max(args.steps, 20), device)
+    infer_s = _timed(inference, max(args.steps, 20), device)
+    flops = step_flops(train_step)
     return {
         "samples_per_s": args.batch_size / step_s,
         "step_ms": 1e3 * step_s,
-        "steps": steps,
-        "peak_memory_mb": peak,
-        "saved_for_backward_mb": saved[0] / 2**20,
-        "trainable_params": count_trainable(policy),
+        "inference_ms": 1e3 * infer_s,
+        "steps": max(args.steps, 20),
+        "gflop_per_step": flops / 1e9,
+        "matmul_gflops": rate,
+        "fraction_of_matmul_rate": flops / step_s / 1e9 / rate,
+        "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "saved_for_backward_mb": 0.0,
     }
+
+
+# ---------------------------------------------------------------------------- parent
+def run_child(name: str, args, argv: list[str], root: Path | None = None) -> dict:
+    """Measure ``name`` in a fresh process (optionally on another checkout's code)."""
+    env = dict(os.environ)
+    if root is not None:
+        env["DISC_BENCH_ROOT"] = str(root)
+        env["PYTHONPATH"] = str(root)
+    cmd = [sys.executable, str(Path(__file__).resolve()), *argv, "--one", name]
+    cmd += ["--widths-json", json.dumps(args.widths)]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if done.returncode != 0:
+        raise SystemExit(f"{name} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def baseline_checkout(rev: str) -> Path:
+    """A temporary worktree of ``rev`` (removed by the caller)."""
+    path = Path(tempfile.mkdtemp(prefix="disc_bench_")) / "tree"
+    subprocess.run(
+        ["git", "worktree", "add", "--detach", str(path), rev],
+        check=True,
+        cwd=ROOT,
+        capture_output=True,
+    )
+    return path
+
+
+def matched_widths(args) -> dict:
+    """Baseline widths matched to DISC's trainable count (fixed small ones in tiny mode)."""
+    if args.tiny:
+        return {"disc": 16, "film": 32, "octo": 32, "dp": 8}
+    from disc_modules.policies import matched_sizes
+
+    sizes = matched_sizes(args.preset, "metaworld_state" if args.obs == "state" else "libero")
+    return {name: width for name, (width, _) in sizes.items() if name in ("film", "octo", "dp")}
 
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--preset", default="cpu", choices=["paper", "cpu"])
-    parser.add_argument("--obs", default="state", choices=["state", "libero"])
-    parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--tasks-per-batch", type=int, default=16)
+    parser.add_argument(
+        "--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda"
+    )
+    parser.add_argument(
+        "--preset", default="cpu", choices=["paper", "cpu"], help="DISC size preset"
+    )
+    parser.add_argument(
+        "--obs", default="state", choices=["state", "libero"], help="observation layout"
+    )
+    parser.add_argument("--batch-size", type=int, default=256, help="transitions per step")
     parser.add_argument("--steps", type=int, default=5, help="measured steps per configuration")
     parser.add_argument(
         "--per-sample-steps", type=int, default=2, help="measured steps of the slow per-sample mode"
     )
-    parser.add_argument("--image-size", type=int, default=128)
-    parser.add_argument("--tiny", action="store_true", help="tiny models, batch 32 (tests)")
-    parser.add_argument("--output", default=None)
-    args = parser.parse_args(argv)
-    if args.tiny:
-        (
-            args.batch_size,
-            args.tasks_per_batch,
-            args.steps,
-            args.per_sample_steps,
-            args.image_size,
-        ) = 32, 4, 1, 1, 32
-    torch.manual_seed(0)
-    text = FrozenTextEncoder.from_config()
-    text.encode(TASKS)
-    obs_cfg, action_dim = (
-        (metaworld_obs_config(), 4) if args.obs == "state" else (libero_obs_config(), 7)
+    parser.add_argument("--image-size", type=int, default=128, help="camera size for --obs libero")
+    parser.add_argument(
+        "--configs", nargs="*", default=list(CONFIGS), help=f"subset of {list(CONFIGS)}"
     )
+    parser.add_argument(
+        "--baseline-rev", default=None,
+        help="also measure disc/grouped_k8 on this git revision's code (e.g. the previous release)",
+    )  # fmt: skip
+    parser.add_argument("--tiny", action="store_true", help="tiny models, batch 32 (tests)")
+    parser.add_argument("--output", default=None, help="results JSON (a .md is written beside)")
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--widths-json", default=None, help=argparse.SUPPRESS)
+    raw = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(raw)
+    if args.tiny:
+        args.batch_size, args.steps, args.per_sample_steps, args.image_size = 32, 1, 1, 32
+    args.scratch = Path(tempfile.gettempdir()) / "disc_throughput"
+    if args.one:  # child: one configuration, JSON on the last stdout line
+        args.widths = json.loads(args.widths_json)
+        print(json.dumps(measure_one(args.one, args)))
+        return {}
+    unknown = [c for c in args.configs if c not in CONFIGS]
+    if unknown:
+        raise SystemExit(f"Unknown configurations {unknown}; choose from {list(CONFIGS)}.")
+    from disc_modules.provenance import provenance, provenance_line
 
-    def build(name, width=None):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            width = width if width is not None else (16 if args.tiny and name == "disc" else None)
-            return build_policy(name, text, obs_cfg, action_dim, 8, args.preset, width).to(
-                args.device
-            )
-
-    tmp = Path(os.environ.get("TMPDIR", "/tmp")) / "disc_throughput"
+    args.widths = matched_widths(args)
+    child_argv = [
+        "--device", args.device, "--preset", args.preset, "--obs", args.obs,
+        "--batch-size", str(args.batch_size), "--steps", str(args.steps),
+        "--per-sample-steps", str(args.per_sample_steps), "--image-size", str(args.image_size),
+    ]  # fmt: skip
+    if args.tiny:
+        child_argv.append("--tiny")
     rows: dict = {}
-    for mode in ("per_sample", "unique", "grouped"):
-        policy = build("disc")
-        policy.per_sample_generation = mode == "per_sample"
-        steps = args.per_sample_steps if mode == "per_sample" else args.steps
-        rows[f"disc/{mode}"] = measure(
-            policy, args, mode == "grouped", obs_cfg, action_dim, steps, tmp
-        )
-    budget = rows["disc/grouped"]["trainable_params"]
-    for name in ("film", "octo", "dp"):
-        width = (
-            {"film": 32, "octo": 32, "dp": 8}[name]
-            if args.tiny
-            else match_width(name, budget, build, step=8)
-        )
-        rows[name] = {
-            **measure(build(name, width), args, False, obs_cfg, action_dim, args.steps, tmp),
-            "width": width,
-        }
-    speedup = rows["disc/grouped"]["samples_per_s"] / rows["disc/per_sample"]["samples_per_s"]
+    for name in args.configs:
+        print(f"[throughput] {name}", flush=True)
+        rows[name] = run_child(name, args, child_argv)
+    if args.baseline_rev:
+        tree = baseline_checkout(args.baseline_rev)
+        try:
+            print(f"[throughput] disc/grouped_k8 at {args.baseline_rev}", flush=True)
+            rows[f"disc/grouped_k8@{args.baseline_rev}"] = run_child(
+                "disc/grouped_k8", args, child_argv, tree
+            )
+        finally:
+            subprocess.run(
+                ["git", "worktree", "remove", "--force", str(tree)], cwd=ROOT, capture_output=True
+            )
     record = {
         **provenance(),
         "device": args.device,
         "preset": args.preset,
         "obs": args.obs,
         "batch_size": args.batch_size,
-        "tasks_per_batch": args.tasks_per_batch,
-        "num_tasks": len(TASKS),
+        "num_tasks": 45,
         "seed": 0,
         "rows": rows,
-        "grouped_over_per_sample": speedup,
     }
+    if "disc/grouped_k8" in rows and "disc/per_sample" in rows:
+        record["grouped_over_per_sample"] = (
+            rows["disc/grouped_k8"]["samples_per_s"] / rows["disc/per_sample"]["samples_per_s"]
+        )
     out = Path(
         args.output or f"results/throughput_{torch.device(args.device).type}_{args.obs}.json"
     )
@@ -195,22 +374,34 @@ def main(argv=None) -> dict:
     lines = [
         f"# Training throughput ({args.device}, preset {args.preset}, obs {args.obs}, batch {args.batch_size})",
         "",
-        "| configuration | samples/s | step ms | peak memory MB | saved for backward MB | trainable params |",
-        "|---|---|---|---|---|---|",
+        "| configuration | samples/s | step ms | GFLOP / step | matmul GFLOP/s | fraction | peak RSS MB | saved for backward MB | trainable params |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         lines.append(
-            f"| {name} | {r['samples_per_s']:.0f} | {r['step_ms']:.0f} | {r['peak_memory_mb']:.0f} | "
-            f"{r['saved_for_backward_mb']:.0f} | "
-            f"{r['trainable_params']:,} |"
+            f"| {name} | {r['samples_per_s']:.0f} | {r['step_ms']:.1f} | {r['gflop_per_step']:.2f} | "
+            f"{r['matmul_gflops']:.0f} | {100 * r['fraction_of_matmul_rate']:.0f}% | {r['peak_memory_mb']:.0f} | "
+            f"{r['saved_for_backward_mb']:.0f} | {r['trainable_params']:,} |"
         )
-    lines += [
-        "",
-        f"Task-grouped / per-sample generation: {speedup:.1f}x samples/s.",
-        "",
-        provenance_line(record),
-        "",
-    ]
+    notes = []
+    if "grouped_over_per_sample" in record:
+        notes.append(
+            f"Task-grouped (K = 8) / per-sample generation: {record['grouped_over_per_sample']:.1f}x samples/s."
+        )
+    if "target/functional_call" in rows and "target/baddbmm" in rows:
+        fc, bm = rows["target/functional_call"], rows["target/baddbmm"]
+        notes.append(
+            f"Target executors (K = 8 x {args.batch_size // 8}): baddbmm / vmap(functional_call) speed-up "
+            f"{fc['step_ms'] / bm['step_ms']:.2f}x for a training step, "
+            f"{fc['inference_ms'] / bm['inference_ms']:.2f}x for a forward pass without gradients."
+        )
+    if args.baseline_rev and "disc/grouped_k8" in rows:
+        old = rows[f"disc/grouped_k8@{args.baseline_rev}"]
+        notes.append(
+            f"disc/grouped_k8 against {args.baseline_rev}: {old['step_ms'] / rows['disc/grouped_k8']['step_ms']:.2f}x faster "
+            f"({old['step_ms']:.0f} -> {rows['disc/grouped_k8']['step_ms']:.0f} ms)."
+        )
+    lines += ["", *notes, "", provenance_line(record), ""]
     out.with_suffix(".md").write_text("\n".join(lines))
     print("\n".join(lines))
     return record

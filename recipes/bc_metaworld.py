@@ -32,10 +32,10 @@ from disc_modules.envs.metaworld import (  # noqa: E402
     ML45_CATEGORIES,
     MetaWorldConfig,
     config_seed,
-    make_torchrl_env,
     metaworld_tasks,
     task_category,
 )
+from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
 from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
 from disc_modules.io import load_policy  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
@@ -119,7 +119,8 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     overrides = {
         name: getattr(args, name)
         for name in ("num_steps", "share_steps", "step_gate")
-        if getattr(args, name) not in (None, False)
+        # `is` tests: num_steps=0 (WIN only) is a setting, though 0 == False
+        if getattr(args, name) is not None and getattr(args, name) is not False
     }
     obs_config = metaworld_obs_config(args.obs == "pixels")
     if args.obs == "pixels":

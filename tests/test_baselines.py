@@ -1,7 +1,8 @@
 import pytest
 import torch
 
-from disc_modules.envs.metaworld import config_seed, make_torchrl_env
+from disc_modules.envs.metaworld import config_seed
+from disc_modules.envs.torchrl_metaworld import make_torchrl_env
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY
 from disc_modules.policies import POLICIES, build_policy, count_trainable, match_width
 from disc_modules.presets import metaworld_obs_config

@@ -64,12 +64,42 @@ def test_throughput_tiny(tmp_path):
     assert set(r["rows"]) == {
         "disc/per_sample",
         "disc/unique",
-        "disc/grouped",
+        "disc/grouped_k8",
+        "disc/grouped_k16",
         "film",
         "octo",
         "dp",
+        "target/functional_call",
+        "target/baddbmm",
     }
-    for row in r["rows"].values():
-        assert row["samples_per_s"] > 0 and row["trainable_params"] > 0 and "peak_memory_mb" in row
-        assert row["saved_for_backward_mb"] > 0
+    for name, row in r["rows"].items():
+        assert row["samples_per_s"] > 0 and row["trainable_params"] > 0, name
+        assert row["gflop_per_step"] > 0 and row["matmul_gflops"] > 0, name
+        assert 0 < row["fraction_of_matmul_rate"], name
+        assert row["peak_memory_mb"] > 0, name  # each configuration in its own process
+    for name in ("disc/per_sample", "disc/grouped_k8", "octo"):
+        assert r["rows"][name]["saved_for_backward_mb"] > 0, name
+    assert r["rows"]["target/baddbmm"]["inference_ms"] > 0
     assert r["grouped_over_per_sample"] > 0 and "command" in r
+
+
+def test_attention_flops_follow_the_op_signatures():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "throughput", ROOT / "benchmarks" / "throughput.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    class Event:
+        def __init__(self, name, shapes):
+            self.name, self.input_shapes = name, shapes
+
+    q, k = [2, 4, 10, 16], [2, 4, 30, 16]
+    fwd = module._sdpa_flops(Event("aten::_scaled_dot_product_flash_attention_for_cpu", [q, k, k]))
+    assert fwd == 4 * 2 * 4 * 10 * 30 * 16
+    bwd = module._sdpa_flops(
+        Event("aten::_scaled_dot_product_flash_attention_for_cpu_backward", [q, q, k, k])
+    )
+    assert bwd == 2 * fwd

@@ -11,7 +11,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import check_env_specs
 
-from disc_modules.envs.metaworld import config_seed, expert_policy, make_torchrl_env, task_category
+from disc_modules.envs.metaworld import config_seed, expert_policy, task_category
+from disc_modules.envs.torchrl_metaworld import make_torchrl_env
 from disc_modules.evaluate import EvalConfig, TemporalEnsemble, evaluate_tasks, summarize
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
 

@@ -8,7 +8,6 @@ from functools import lru_cache
 from importlib import resources
 
 import numpy as np
-import torch
 
 __all__ = [
     "MetaWorldConfig",
@@ -18,7 +17,6 @@ __all__ = [
     "ML45_CATEGORIES",
     "config_seed",
     "make_gym_env",
-    "make_torchrl_env",
     "expert_policy",
     "DEMO_SEED_BASE",
     "EVAL_SEED_BASE",
@@ -203,35 +201,3 @@ def _peg_insert_side_expert():
             return hole
 
     return PegInsertSideWithGraspHysteresis()
-
-
-def make_torchrl_env(
-    task: str,
-    seeds: list[int],
-    config: MetaWorldConfig | None = None,
-    instruction_style: str = "natural",
-    device: str | torch.device = "cpu",
-):
-    """A TorchRL env of ``task`` that cycles through the given configuration seeds.
-
-    Observations: ``("observation","state")`` (39, float32), for pixels also
-    ``("observation","image")`` (S, S, 3 uint8); ``"language_instruction"``;
-    ``"success"`` (bool, from ``info["success"]``). Episodes stop at the step
-    limit or at the first success (success "at any step" is then the last step's).
-
-    Args:
-        task: Meta-World task name.
-        seeds: configuration seeds for successive resets (cycled).
-        config: observation settings.
-        instruction_style: ``"natural"`` or ``"name"``.
-        device: device of the env's tensors.
-    """
-    from disc_modules.envs.torchrl_metaworld import MetaWorldTorchRLEnv
-
-    return MetaWorldTorchRLEnv(
-        task,
-        seeds,
-        config or MetaWorldConfig(),
-        task_instruction(task, instruction_style),
-        device=device,
-    )

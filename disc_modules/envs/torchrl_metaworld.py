@@ -10,11 +10,16 @@ from torchrl.envs import GymWrapper, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.transforms import Compose, InitTracker, RenameTransform
 
-from disc_modules.envs.metaworld import MetaWorldConfig, make_gym_env, render_image
+from disc_modules.envs.metaworld import (
+    MetaWorldConfig,
+    make_gym_env,
+    render_image,
+    task_instruction,
+)
 from disc_modules.envs.transforms import InstructionTransform
 from disc_modules.keys import IMAGE_KEY, STATE_KEY
 
-__all__ = ["SeededMetaWorld", "MetaWorldTorchRLEnv"]
+__all__ = ["SeededMetaWorld", "MetaWorldTorchRLEnv", "make_torchrl_env"]
 
 
 class SeededMetaWorld(gym.Env):
@@ -101,4 +106,34 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
             InstructionTransform(instruction),
             InitTracker(),  # "is_init" marks episode starts (temporal ensembling resets on it)
         ),
+    )
+
+
+def make_torchrl_env(
+    task: str,
+    seeds: list[int],
+    config: MetaWorldConfig | None = None,
+    instruction_style: str = "natural",
+    device: str | torch.device = "cpu",
+):
+    """A TorchRL env of ``task`` that cycles through the given configuration seeds.
+
+    Observations: ``("observation","state")`` (39, float32), for pixels also
+    ``("observation","image")`` (S, S, 3 uint8); ``"language_instruction"``;
+    ``"success"`` (bool, from ``info["success"]``). Episodes stop at the step
+    limit or at the first success (success "at any step" is then the last step's).
+
+    Args:
+        task: Meta-World task name.
+        seeds: configuration seeds for successive resets (cycled).
+        config: observation settings.
+        instruction_style: ``"natural"`` or ``"name"``.
+        device: device of the env's tensors.
+    """
+    return MetaWorldTorchRLEnv(
+        task,
+        seeds,
+        config or MetaWorldConfig(),
+        task_instruction(task, instruction_style),
+        device=device,
     )
