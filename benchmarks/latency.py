@@ -224,6 +224,9 @@ def markdown(r: dict) -> str:
         row("  action head on features: Octo-style transformer", "head_octo"),
         row("  action head on features: Diffusion Policy", "head_dp"),
         "",
+        f"Weight generation per instruction: {r['generation_1']['median_ms']:.1f} ms alone, "
+        f"{r['generation_90']['median_ms'] / 90:.1f} ms in a batch of 90.",
+        "",
         f"DISC trainable params: {r['sizes']['disc']:,}. Control-step ratios: DISC/Octo = "
         f"{r['ratios']['disc_over_octo']:.3f}, DISC/DP = {r['ratios']['disc_over_dp']:.4f}. "
         f"Action-head ratios: DISC/Octo = {r['ratios']['head_disc_over_octo']:.4f}, "

@@ -165,6 +165,8 @@ class DISCPolicy(TensorDictModuleBase):
         #: generate one parameter set per *row* instead of per distinct instruction
         #: (what the authors' trainer does; only useful to measure what dedupe saves)
         self.per_sample_generation = False
+        #: instructions generated per call when gradients are off (see :meth:`generate`)
+        self.generation_chunk = 8
 
     @property
     def spec(self) -> TargetSpec:
@@ -179,7 +181,21 @@ class DISCPolicy(TensorDictModuleBase):
         return super().train(mode)
 
     def generate(self, instructions: list[str]) -> TensorDictBase:
-        """Target parameters for each instruction: TensorDict with batch ``[K]``."""
+        """Target parameters for each instruction: TensorDict with batch ``[K]``.
+
+        Without gradients, many instructions are generated ``generation_chunk``
+        at a time: one batch of 90 through the paper preset's self-attention WIN
+        cost 163 ms per instruction on 2 CPU cores against 90 ms for one
+        (``benchmarks/latency.py``, generation rows), the working set of a large
+        batch falling out of cache. Training batches (K <= 16) are one call.
+        """
+        chunk = self.generation_chunk
+        if not torch.is_grad_enabled() and len(instructions) > chunk:
+            parts = [
+                self.generate(instructions[i : i + chunk])
+                for i in range(0, len(instructions), chunk)
+            ]
+            return torch.cat(parts, 0)
         tokens, mask = self.text_encoder.encode(instructions)
         device = self.device
         td = TensorDict(

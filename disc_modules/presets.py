@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from disc_modules.augment import AugmentConfig
 from disc_modules.hyper.policy import HyperConfig
 from disc_modules.keys import IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
 from disc_modules.language import FrozenTextEncoder
@@ -41,14 +42,20 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-def libero_obs_config(pretrained_weights: str | None = None) -> ObsEncoderConfig:
-    """Agentview + eye-in-hand ResNet-18 (512 each) + proprio 8 -> 256: 1280 features."""
+def libero_obs_config(
+    pretrained_weights: str | None = None, augment: bool = True
+) -> ObsEncoderConfig:
+    """Agentview + eye-in-hand ResNet-18 (512 each) + proprio 8 -> 256: 1280 features.
+
+    ``augment``: random resized crop + colour jitter in training (the paper's).
+    """
     return ObsEncoderConfig(
         image_keys=(IMAGE_KEY, WRIST_IMAGE_KEY),
         state_key=STATE_KEY,
         state_dim=8,
         state_proj_dim=256,
         pretrained_weights=pretrained_weights,
+        augment=AugmentConfig() if augment else None,
     )
 
 

@@ -10,6 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from disc_modules.augment import AugmentConfig, ImageAugmentation
 from disc_modules.keys import STATE_KEY
 
 __all__ = ["ObsEncoderConfig", "ObservationEncoder", "resnet18_groupnorm"]
@@ -36,6 +37,9 @@ class ObsEncoderConfig:
             backbone from; BatchNorm affine weights map onto GroupNorm. ``None``
             = random init (a warning says so when cameras are used).
         groups: GroupNorm groups replacing each BatchNorm.
+        augment: random resized crop + colour jitter of the camera images in
+            train mode (:mod:`disc_modules.augment`); ``None`` = no augmentation.
+            On for LIBERO by default (as the paper), off for states.
     """
 
     image_keys: tuple[NestedKey, ...] = ()
@@ -44,6 +48,7 @@ class ObsEncoderConfig:
     state_proj_dim: int | None = None
     pretrained_weights: str | None = None
     groups: int = 16
+    augment: AugmentConfig | None = None
 
 
 def resnet18_groupnorm(groups: int = 16, weights_path: str | None = None) -> nn.Module:
@@ -104,6 +109,11 @@ class ObservationEncoder(nn.Module):
                 for _ in config.image_keys
             ]
         )
+        self.augment = (
+            ImageAugmentation(config.augment)
+            if config.augment is not None and config.image_keys
+            else None
+        )
         self.register_buffer(
             "image_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
         )
@@ -141,6 +151,8 @@ class ObservationEncoder(nn.Module):
         if image.shape[-1] == 3 and image.shape[-3] != 3:
             image = image.movedim(-1, -3)
         image = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        if self.augment is not None:
+            image = self.augment(image)  # identity in eval mode
         return self.backbones[index]((image - self.image_mean) / self.image_std)
 
     def forward(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -190,3 +190,46 @@ def test_eval_cache_follows_tensor_swaps_as_done_by_to(cpu_policy):
         cached = cpu_policy.params_for(["open the drawer"])
     for key, value in fresh.items(True, True):
         torch.testing.assert_close(cached.get(key), value)
+
+
+def test_image_augmentation_per_sample_in_train_only():
+    from disc_modules.augment import AugmentConfig, ImageAugmentation
+    from disc_modules.vision import ObservationEncoder, ObsEncoderConfig
+
+    aug = ImageAugmentation(AugmentConfig(crop_scale=(0.5, 0.6)))
+    images = torch.rand(1, 3, 24, 24).expand(6, -1, -1, -1).contiguous()
+    out = aug.train()(images)
+    assert out.shape == images.shape and 0 <= out.min() and out.max() <= 1
+    # the same image gets different crops / colours per sample
+    assert not torch.allclose(out[0], out[1])
+    assert torch.equal(aug.eval()(images), images)
+    assert libero_obs_config().augment is not None and metaworld_obs_config().augment is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        enc = ObservationEncoder(
+            ObsEncoderConfig(
+                image_keys=(("observation", "image"),), state_key=None, augment=AugmentConfig()
+            )
+        )
+    frame = torch.randint(0, 255, (1, 24, 24, 3), dtype=torch.uint8).expand(2, -1, -1, -1)
+    enc.eval()
+    with torch.no_grad():
+        a, b = enc.encode_image(0, frame), enc.encode_image(0, frame)
+    torch.testing.assert_close(a, b)
+    enc.train()
+    with torch.no_grad():
+        c = enc.encode_image(0, frame)
+    assert not torch.allclose(c[0], c[1])
+
+
+def test_chunked_generation_matches_one_batch(cpu_policy):
+    texts = [f"task number {i}" for i in range(11)]
+    cpu_policy.eval()
+    with torch.no_grad():
+        cpu_policy.generation_chunk = 4
+        chunked = cpu_policy.generate(texts)
+        cpu_policy.generation_chunk = 64
+        whole = cpu_policy.generate(texts)
+    assert chunked.batch_size == torch.Size([11])
+    for key, value in whole.items(True, True):
+        torch.testing.assert_close(chunked.get(key), value, atol=1e-5, rtol=1e-4)

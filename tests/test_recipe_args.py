@@ -1,0 +1,42 @@
+"""Recipe flags reach the model they build (no simulator, no training)."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from disc_modules.cli import parse_dataclass
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _recipe(name: str):
+    spec = importlib.util.spec_from_file_location(f"_test_{name}", ROOT / "recipes" / f"{name}.py")
+    module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)  # dataclasses look their module up in sys.modules
+    return module
+
+
+@pytest.mark.parametrize("num_steps", [0, 1, 3])
+def test_refinement_flags_reach_the_hypernetwork(text_encoder, num_steps):
+    import torch
+
+    recipe = _recipe("bc_metaworld")
+    flags = ["--num-steps", str(num_steps), "--step-gate", "exp", "--share-steps"]
+    args = parse_dataclass(recipe.Args, flags)
+    policy, build = recipe.make_policy(args, text_encoder, torch.device("cpu"))
+    assert policy.hyper.num_steps == num_steps
+    assert build["hyper_overrides"]["num_steps"] == num_steps
+    if num_steps:
+        assert policy.hyper.steps[0].meta_update.gate == "exp"
+        assert len({id(s.forward_sim) for s in policy.hyper.steps}) == 1
+
+
+def test_ablation_variants_are_distinct_commands():
+    ablation = _recipe("ablate_refinement")
+    args = parse_dataclass(ablation.Args, [])
+    commands = {tuple(ablation.variant_command(args, v)) for v in ablation.VARIANTS}
+    assert len(commands) == len(ablation.VARIANTS)
+    settings = ablation.recipe_args(ablation.RECIPE, ablation.variant_command(args, "win_only"))
+    assert settings["num_steps"] == 0
