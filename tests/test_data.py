@@ -126,3 +126,40 @@ def test_pixel_demos_have_upright_camera_images(tmp_path):
     images = data[IMAGE_KEY]
     assert images.shape == (data.batch_size[0], 32, 32, 3) and images.dtype == torch.uint8
     assert images.float().std() > 1  # a rendered scene
+
+
+class _Payload:
+    """Stands in for an object a hostile store would unpickle."""
+
+
+def test_store_with_pickled_entry_is_refused(tmp_path):
+    from tensordict import NonTensorData
+
+    from disc_modules.data.storage import open_store, read_store, record_task, write_task
+
+    manifest = open_store(tmp_path, {"demos_per_task": 1})
+    td = TensorDict(
+        {STATE_KEY: torch.zeros(3, 39), EPISODE_KEY: torch.zeros(3, dtype=torch.long)}, [3]
+    )
+    td["payload"] = NonTensorData(_Payload(), batch_size=[3])
+    write_task(tmp_path, "reach", td)
+    record_task(tmp_path, manifest, "reach", {"instruction": "reach"})
+    with pytest.raises(ValueError, match="pickled"):
+        read_store(tmp_path)
+
+
+def test_peg_insert_expert_is_versioned_and_store_recollects_it(tmp_path):
+    from disc_modules.envs.metaworld import expert_policy, expert_version
+
+    assert (
+        expert_version("peg-insert-side") != "metaworld" and expert_version("reach") == "metaworld"
+    )
+    assert type(expert_policy("peg-insert-side")).__name__ == "PegInsertSideWithGraspHysteresis"
+    root = tmp_path / "store"
+    config = DemoConfig(tasks=["reach"], demos_per_task=1, workers=1)
+    manifest = collect_demos(root, config, progress=False)
+    assert manifest["tasks"]["reach"]["expert"] == "metaworld"
+    manifest["tasks"]["reach"]["expert"] = "some-older-expert"  # as a store from another version
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    again = collect_demos(root, config, progress=False)
+    assert again["tasks"]["reach"]["expert"] == "metaworld"

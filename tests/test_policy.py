@@ -194,7 +194,7 @@ def test_eval_cache_follows_tensor_swaps_as_done_by_to(cpu_policy):
 
 def test_image_augmentation_per_sample_in_train_only():
     from disc_modules.augment import AugmentConfig, ImageAugmentation
-    from disc_modules.vision import ObservationEncoder, ObsEncoderConfig
+    from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
 
     aug = ImageAugmentation(AugmentConfig(crop_scale=(0.5, 0.6)))
     images = torch.rand(1, 3, 24, 24).expand(6, -1, -1, -1).contiguous()

@@ -110,9 +110,18 @@ def read_store(
         )
     parts, offset = [], 0
     for i, task in enumerate(tasks):
-        td = TensorDict.load_memmap(
-            root / "tasks" / task
-        ).clone()  # into RAM, detached from the files
+        path = root / "tasks" / task
+        try:  # never unpickle: a pickled entry in a store could run code on load
+            td = TensorDict.load_memmap(path, allow_pickle=False)
+        except RuntimeError as err:
+            raise ValueError(
+                f"{path} holds a pickled (non-tensor) entry, which this library never writes; "
+                "refusing to load it. Re-collect or re-import this task."
+            ) from err
+        unknown = [k for k in td.keys(True, True) if not isinstance(td.get(k), torch.Tensor)]
+        if unknown:
+            raise ValueError(f"{path} holds non-tensor entries {unknown}; re-collect this task.")
+        td = td.clone()  # into RAM, detached from the files
         td[TASK_ID_KEY] = torch.full_like(td[EPISODE_KEY], i)
         td[EPISODE_KEY] = td[EPISODE_KEY] + offset
         offset = int(td[EPISODE_KEY].max()) + 1
