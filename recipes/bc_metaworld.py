@@ -98,6 +98,12 @@ class Args:
     eval_seed_offset: int = arg(
         0, "first evaluation configuration index (use another to re-evaluate on new seeds)"
     )
+    videos: int = arg(
+        0, "episodes saved as MP4 in <out-dir>/videos: one per task, the first N tasks"
+    )
+    video_tasks: list[str] = arg(
+        list, "film these tasks instead of the first --videos ones (e.g. the failing ones)"
+    )
     eval_workers: int = arg(1, "1 = all envs in this process; >1 = one process per task")
     seed: int = arg(0, "training seed")
     device: str = arg("auto", "auto, cpu or cuda")
@@ -204,8 +210,32 @@ def write_results(
         "train_diagnostics": _train_diagnostics(args) if train_seconds is not None else None,
         **summary,
         "per_task": result["per_task"],
+        "videos": result.get("videos", []),
     }
     return write_report(results, record, ML45_CATEGORIES, task_category)
+
+
+def record_videos(args: Args, policy, env_config: MetaWorldConfig, device) -> list[dict]:
+    """One filmed episode per chosen task, on its first evaluation configuration."""
+    from disc_modules.evaluate import TemporalEnsemble
+    from disc_modules.video import record_episode
+
+    videos = []
+    for task in args.video_tasks or args.tasks[: args.videos]:
+        seed = config_seed(task, args.eval_seed_offset, "eval")
+        env = make_torchrl_env(task, [seed], env_config, args.instruction_style, device, video=True)
+        actor = (
+            TemporalEnsemble(policy, args.ensemble_decay)
+            if args.chunk_mode == "ensemble"
+            else policy
+        )
+        try:
+            path = Path(args.out_dir) / "videos" / f"{task}.mp4"
+            videos.append({"task": task, **record_episode(actor, env, path, env_config.max_steps)})
+        finally:
+            env.close()
+        print(f"video: {videos[-1]}", flush=True)
+    return videos
 
 
 def main(argv=None) -> dict:
@@ -220,6 +250,13 @@ def main(argv=None) -> dict:
         raise SystemExit(
             f"Unknown Meta-World tasks {unknown}; choose from {metaworld_tasks('all')}."
         )
+    bad_video = [t for t in args.video_tasks if t not in args.tasks]
+    if bad_video:
+        raise SystemExit(f"--video-tasks {bad_video} are not among --tasks.")
+    if args.videos or args.video_tasks:
+        from disc_modules.video import check_video_writer
+
+        check_video_writer()  # fail before training, not after
     device = resolve_device(args.device)
     env_config = MetaWorldConfig(obs_mode=args.obs, camera=args.camera)
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
@@ -260,6 +297,7 @@ def main(argv=None) -> dict:
         ),
         progress=args.progress,
     )
+    result["videos"] = record_videos(args, policy, env_config, device)
     path = write_results(args, result, checkpoint, train_seconds, started)
     summary = json.loads(path.read_text())
     print(path.with_suffix(".md").read_text())

@@ -169,6 +169,10 @@ def test_recipe_smoke_run_writes_results(tmp_path):
             "--no-progress",
             "--threads",
             "1",
+            "--video-tasks",
+            "button-press",
+            "--out-dir",
+            str(tmp_path / "again"),
         ],
         capture_output=True,
         text=True,
@@ -179,6 +183,14 @@ def test_recipe_smoke_run_writes_results(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     again = json.loads((tmp_path / "again.json").read_text())
     assert again["per_task"] == record["per_task"]
+    # the filmed episode is the first evaluation episode of that task: same length
+    (video,) = again["videos"]
+    assert video["task"] == "button-press" and Path(video["path"]).exists()
+    assert video["steps"] == int(again["per_task"]["button-press"]["mean_length"])
+    import av
+
+    with av.open(video["path"]) as container:
+        assert sum(1 for _ in container.decode(video=0)) == video["steps"] + 1
 
 
 @pytest.mark.slow

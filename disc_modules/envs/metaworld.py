@@ -108,18 +108,19 @@ def _fast_render(env) -> None:
     model.vis.quality.offsamples = 0
 
 
-def make_gym_env(task: str, config: MetaWorldConfig | None = None):
+def make_gym_env(task: str, config: MetaWorldConfig | None = None, render: bool = False):
     """A goal-observable Meta-World env whose configuration is drawn from its seed.
 
     Call ``env.seed(config_seed(...))`` before ``reset()`` to choose the
-    configuration (object and goal positions). With pixels, ``env.render()``
-    returns an upright ``(S, S, 3)`` uint8 image.
+    configuration (object and goal positions). With pixels (or ``render=True``,
+    for videos of state-based runs), ``env.render()`` returns a
+    ``(S, S, 3)`` uint8 image of ``config.camera``.
     """
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
     config = config or MetaWorldConfig()
     task = _check_task(task)
-    pixels = config.obs_mode == "pixels"
+    pixels = config.obs_mode == "pixels" or render
     if config.obs_mode not in ("state", "pixels"):
         raise ValueError(f"obs_mode must be 'state' or 'pixels', got {config.obs_mode!r}.")
     env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](

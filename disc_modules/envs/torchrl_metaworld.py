@@ -34,25 +34,33 @@ class SeededMetaWorld(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, task: str, seeds: list[int], config: MetaWorldConfig):
+    def __init__(self, task: str, seeds: list[int], config: MetaWorldConfig, video: bool = False):
         if not seeds:
             raise ValueError("SeededMetaWorld needs at least one configuration seed.")
-        self.env = make_gym_env(task, config)
+        self.env = make_gym_env(task, config, render=video)
         self.seeds = list(seeds)
         self.config = config
+        self.video = video
         self._episode = 0
         self._steps = 0
         spaces = {"mw_state": gym.spaces.Box(-np.inf, np.inf, (39,), np.float32)}
         if config.obs_mode == "pixels":
             s = config.image_size
             spaces["mw_image"] = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
+        if video:
+            s = config.image_size
+            spaces["mw_pixels"] = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
         self.observation_space = gym.spaces.Dict(spaces)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
 
     def _obs(self, state: np.ndarray) -> dict:
         obs = {"mw_state": state.astype(np.float32)}
-        if self.config.obs_mode == "pixels":
-            obs["mw_image"] = render_image(self.env)
+        if self.config.obs_mode == "pixels" or self.video:
+            image = render_image(self.env)
+            if self.config.obs_mode == "pixels":
+                obs["mw_image"] = image
+            if self.video:
+                obs["mw_pixels"] = image
         return obs
 
     def reset(self, seed=None, options=None):
@@ -85,9 +93,14 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
     config: MetaWorldConfig,
     instruction: str,
     device: str | torch.device = "cpu",
+    video: bool = False,
 ) -> TransformedEnv:
-    """``GymWrapper(SeededMetaWorld)`` with VLA keys, the success flag and the instruction."""
-    base = GymWrapper(SeededMetaWorld(task, seeds, config), device=device)
+    """``GymWrapper(SeededMetaWorld)`` with VLA keys, the success flag and the instruction.
+
+    ``video=True`` adds the camera frame as ``"pixels"`` (HWC uint8) for
+    :func:`disc_modules.video.record_episode`.
+    """
+    base = GymWrapper(SeededMetaWorld(task, seeds, config, video), device=device)
     # reads info["success"]; the spec is given so that no dummy rollout (which
     # would consume a configuration seed) is needed to discover it
     base.set_info_dict_reader(
@@ -99,6 +112,9 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
     if config.obs_mode == "pixels":
         in_keys.append("mw_image")
         out_keys.append(IMAGE_KEY)
+    if video:
+        in_keys.append("mw_pixels")
+        out_keys.append("pixels")
     return TransformedEnv(
         base,
         Compose(
@@ -115,6 +131,7 @@ def make_torchrl_env(
     config: MetaWorldConfig | None = None,
     instruction_style: str = "natural",
     device: str | torch.device = "cpu",
+    video: bool = False,
 ):
     """A TorchRL env of ``task`` that cycles through the given configuration seeds.
 
@@ -129,6 +146,7 @@ def make_torchrl_env(
         config: observation settings.
         instruction_style: ``"natural"`` or ``"name"``.
         device: device of the env's tensors.
+        video: also render the camera as ``"pixels"`` (for episode videos).
     """
     return MetaWorldTorchRLEnv(
         task,
@@ -136,4 +154,5 @@ def make_torchrl_env(
         config or MetaWorldConfig(),
         task_instruction(task, instruction_style),
         device=device,
+        video=video,
     )
