@@ -90,12 +90,15 @@ def _sdpa_flops(event) -> float:
     return 2 * forward if backward else forward
 
 
-def step_flops(fn) -> float:
-    """FLOPs of one call of ``fn``: profiler matmul FLOPs + attention."""
+def step_flops(fn, top: int = 0) -> tuple[float, list[dict]]:
+    """FLOPs of one call of ``fn`` (profiler matmul FLOPs + attention), and its ``top``
+    ops by self time."""
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU], with_flops=True, record_shapes=True) as prof:
         fn()
+    ops = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:top]
+    top_ops = [{"op": e.key, "self_ms": e.self_cpu_time_total / 1e3, "calls": e.count} for e in ops]
     events = prof.events()
     matmul = sum(e.flops or 0 for e in events)
     attention = sum(
@@ -103,7 +106,7 @@ def step_flops(fn) -> float:
         for e in events
         if e.name.startswith("aten::_scaled_dot_product") and "attention" in e.name
     )
-    return float(matmul + attention)
+    return float(matmul + attention), top_ops
 
 
 def _timed(fn, steps: int, device: torch.device) -> float:
@@ -186,7 +189,7 @@ def measure_one(name: str, args) -> dict:
     step = lambda: trainer.train_step(batches[next(counter) % 2])  # noqa: E731
     steps = args.per_sample_steps if name == "disc/per_sample" else args.steps
     step_s = _timed(step, steps, device)
-    flops = step_flops(step)
+    flops, top_ops = step_flops(step, top=12 if args.profile else 0)
     saved = [0]
 
     def pack(t: torch.Tensor) -> torch.Tensor:  # bytes autograd keeps for backward
@@ -212,6 +215,7 @@ def measure_one(name: str, args) -> dict:
         "saved_for_backward_mb": saved[0] / 2**20,
         **({"width": width} if width is not None else {}),
         **({"tasks_per_batch": grouped_k} if grouped_k else {}),
+        **({"top_ops": top_ops} if top_ops else {}),
     }
 
 
@@ -234,7 +238,7 @@ def _measure_target(name: str, policy, args, device: torch.device, rate: float) 
 
     step_s = _timed(train_step, max(args.steps, 20), device)
     infer_s = _timed(inference, max(args.steps, 20), device)
-    flops = step_flops(train_step)
+    flops, _ = step_flops(train_step)
     return {
         "samples_per_s": args.batch_size / step_s,
         "step_ms": 1e3 * step_s,
@@ -311,6 +315,9 @@ def main(argv=None) -> dict:
         "--baseline-rev", default=None,
         help="also measure disc/grouped_k8 on this git revision's code (e.g. the previous release)",
     )  # fmt: skip
+    parser.add_argument(
+        "--profile", action="store_true", help="record each training row's top ops by self time"
+    )
     parser.add_argument("--tiny", action="store_true", help="tiny models, batch 32 (tests)")
     parser.add_argument("--output", default=None, help="results JSON (a .md is written beside)")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
@@ -337,6 +344,8 @@ def main(argv=None) -> dict:
     ]  # fmt: skip
     if args.tiny:
         child_argv.append("--tiny")
+    if args.profile:
+        child_argv.append("--profile")
     rows: dict = {}
     for name in args.configs:
         print(f"[throughput] {name}", flush=True)
@@ -401,6 +410,11 @@ def main(argv=None) -> dict:
             f"disc/grouped_k8 against {args.baseline_rev}: {old['step_ms'] / rows['disc/grouped_k8']['step_ms']:.2f}x faster "
             f"({old['step_ms']:.0f} -> {rows['disc/grouped_k8']['step_ms']:.0f} ms)."
         )
+    for name, r in rows.items():
+        if r.get("top_ops"):
+            notes += ["", f"Top ops of `{name}` by self time (one step):", "",
+                      "| op | self ms | calls |", "|---|---|---|"]  # fmt: skip
+            notes += [f"| `{o['op']}` | {o['self_ms']:.1f} | {o['calls']} |" for o in r["top_ops"]]
     lines += ["", *notes, "", provenance_line(record), ""]
     out.with_suffix(".md").write_text("\n".join(lines))
     print("\n".join(lines))
