@@ -163,3 +163,21 @@ def test_peg_insert_expert_is_versioned_and_store_recollects_it(tmp_path):
     (root / "manifest.json").write_text(json.dumps(manifest))
     again = collect_demos(root, config, progress=False)
     assert again["tasks"]["reach"]["expert"] == "metaworld"
+
+
+@pytest.mark.slow
+def test_peg_insert_expert_succeeds_on_demo_seeds():
+    import numpy as np
+
+    from disc_modules.envs.metaworld import config_seed, expert_policy, make_gym_env
+
+    env, expert, wins = make_gym_env("peg-insert-side"), expert_policy("peg-insert-side"), 0
+    for k in range(8):
+        env.seed(config_seed("peg-insert-side", k, "demo"))
+        obs, _ = env.reset()
+        for _ in range(200):
+            obs, _, _, _, info = env.step(np.clip(expert.get_action(obs), -1, 1))
+            if info["success"]:
+                wins += 1
+                break
+    assert wins == 8
