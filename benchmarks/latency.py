@@ -94,6 +94,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--dp-runs", type=int, default=None, help="runs for DP (default: --runs)")
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--compile", action="store_true", help="torch.compile the control steps")
+    parser.add_argument(
+        "--generation-only",
+        action="store_true",
+        help="only DISC weight generation: 1 instruction, 90 in chunks (the default) and in one batch",
+    )
     parser.add_argument("--tiny", action="store_true", help="tiny models and 3 runs (tests)")
     parser.add_argument(
         "--output", default=None, help="JSON path (default: results/latency_<device>.json)"
@@ -115,6 +120,8 @@ def main(argv=None) -> dict:
             return build_policy(name, text, obs_cfg, 7, 8, args.preset, width).to(device).eval()
 
     disc = build("disc")
+    if args.generation_only:
+        return generation_only(args, disc, device)
     budget = count_trainable(disc)
     widths = {}
     if args.tiny:
@@ -191,6 +198,53 @@ def main(argv=None) -> dict:
     out.write_text(json.dumps(record, indent=1))
     out.with_suffix(".md").write_text(markdown(record))
     print(markdown(record))
+    return record
+
+
+def generation_only(args, disc, device: torch.device) -> dict:
+    """Weight generation per instruction: alone, 90 chunked (``disc.generation_chunk``), 90 at once."""
+    one, many = INSTRUCTIONS[:1], (INSTRUCTIONS * 2)[:90]
+    chunk = disc.generation_chunk
+    results = {}
+    with torch.inference_mode():
+        results["generation_1"] = timeit(lambda: disc.generate(one), args.runs, args.warmup, device)
+        runs = max(3, args.runs // 10)
+        results["generation_90"] = timeit(lambda: disc.generate(many), runs, 1, device)
+        disc.generation_chunk = len(many)
+        results["generation_90_one_batch"] = timeit(lambda: disc.generate(many), runs, 1, device)
+        disc.generation_chunk = chunk
+    record = {
+        **provenance(),
+        "device": str(device),
+        "preset": args.preset,
+        "generation_chunk": chunk,
+        "seed": None,
+        **results,
+        "per_instruction_ms": {
+            "alone": results["generation_1"]["median_ms"],
+            f"90 in chunks of {chunk}": results["generation_90"]["median_ms"] / 90,
+            "90 in one batch": results["generation_90_one_batch"]["median_ms"] / 90,
+        },
+    }
+    out = Path(args.output or f"results/latency_{device.type}_generation.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1))
+    lines = [
+        f"# DISC weight generation ({device}, preset {args.preset})",
+        "",
+        "| instructions | median ms (whole call) | ms per instruction |",
+        "|---|---|---|",
+        f"| 1 | {results['generation_1']['median_ms']:.1f} | {results['generation_1']['median_ms']:.1f} |",
+        f"| 90, in chunks of {chunk} | {results['generation_90']['median_ms']:.0f} | "
+        f"{results['generation_90']['median_ms'] / 90:.1f} |",
+        f"| 90, one batch | {results['generation_90_one_batch']['median_ms']:.0f} | "
+        f"{results['generation_90_one_batch']['median_ms'] / 90:.1f} |",
+        "",
+        provenance_line(record),
+        "",
+    ]
+    out.with_suffix(".md").write_text("\n".join(lines))
+    print("\n".join(lines))
     return record
 
 
