@@ -37,10 +37,9 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-import torch  # noqa: E402
-
 from disc_modules.cli import arg, parse_dataclass, recipe_args  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.stats import paired_difference, success_interval  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
 
@@ -130,12 +129,6 @@ def run_variant(args: Args, name: str) -> dict | None:
     return json.loads(path.read_text())
 
 
-def outcomes(record: dict) -> torch.Tensor:
-    """All episodes' 0/1 outcomes, task by task in a fixed (sorted) order."""
-    per_task = record["per_task"]
-    return torch.tensor([o for t in sorted(per_task) for o in per_task[t]["outcomes"]]).float()
-
-
 def diagnostics(record: dict) -> dict:
     """The last logged refinement/WIN diagnostics of a variant's training run."""
     history = record.get("train_diagnostics") or [{}]
@@ -143,8 +136,6 @@ def diagnostics(record: dict) -> dict:
 
 
 def main(argv=None) -> dict:
-    from torchrl.collectors import bootstrap_estimate, paired_comparison
-
     started = provenance()
     args = parse_dataclass(Args, argv)
     unknown = [v for v in args.variants if v not in VARIANTS]
@@ -153,15 +144,12 @@ def main(argv=None) -> dict:
     records = {n: r for n in args.variants if (r := run_variant(args, n)) is not None}
     if not records:
         raise SystemExit(f"No finished variant under {Path(args.results).with_suffix('')}/ yet.")
-    gen = torch.Generator().manual_seed(0)
     base = "win_only" if "win_only" in records else None
     rows, summary = [], {}
     for name, rec in records.items():
-        wins = outcomes(rec)
-        est = bootstrap_estimate(wins, statistic="mean", generator=gen)
         entry = {
             "overall": rec["overall"],
-            "ci95": [float(est["ci_low"]), float(est["ci_high"])],
+            "ci95": success_interval(rec)["ci95"],
             "train_seconds": rec["train_seconds"],
             "command": rec["command"],
             "results_file": rec.get("reused_from", str(result_path(args, name))),
@@ -170,14 +158,10 @@ def main(argv=None) -> dict:
         }
         diff = ""
         if base and name != base:
-            paired = paired_comparison(wins, outcomes(records[base]), generator=gen)
-            entry["vs_win_only"] = {
-                "difference": float(paired["estimate"]),
-                "ci95": [float(paired["ci_low"]), float(paired["ci_high"])],
-            }
+            paired = entry["vs_win_only"] = paired_difference(rec, records[base])
             diff = (
-                f"{100 * float(paired['estimate']):+.1f} "
-                f"[{100 * float(paired['ci_low']):+.1f}, {100 * float(paired['ci_high']):+.1f}]"
+                f"{100 * paired['difference']:+.1f} "
+                f"[{100 * paired['ci95'][0]:+.1f}, {100 * paired['ci95'][1]:+.1f}]"
             )
         ratios = [
             v for k, v in sorted(entry["diagnostics"].items()) if k.startswith("update_ratio")
