@@ -113,6 +113,14 @@ class DISCPolicy(TensorDictModuleBase):
     once, act many"); in train mode they are regenerated on every call so the
     hypernetwork receives gradients.
 
+    The two halves are keyed modules of their own: ``hyper`` (a
+    ``TensorDictSequential`` on a ``[K]`` tensordict of distinct instructions) and
+    ``target`` (:class:`~disc_modules.target.TargetApply`) after the observation
+    encoder on the ``[N]`` observations. They are joined here in code rather than
+    in one ``TensorDictSequential`` because a tensordict cannot hold the ``[K]``
+    parameters beside ``[N]`` observations (nested batch sizes must share a
+    prefix), and ``K`` is known only after the instructions are de-duplicated.
+
     Args:
         hyper: the hypernetwork (its spec's output must be ``horizon * action_dim``).
         obs_encoder: shared observation encoder (its ``feature_dim`` must equal
