@@ -97,7 +97,7 @@ def result_path(args: Args, name: str) -> Path:
 
 
 #: settings that say where a run writes or how fast it goes, not what it computes
-_NOT_SETTINGS = ("threads", "progress", "out_dir", "results", "logger")
+_NOT_SETTINGS = ("threads", "progress", "out_dir", "results", "logger", "videos", "video_tasks")
 
 
 def _same_settings(record: dict, cmd: list[str]) -> bool:

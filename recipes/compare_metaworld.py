@@ -100,7 +100,8 @@ def policy_command(args: Args, name: str, width: int | None, result: Path) -> li
     return cmd
 
 
-_SPEED_ONLY = ("threads", "progress", "logger")
+# settings that change how fast a run goes or what it films, not what it computes
+_SPEED_ONLY = ("threads", "progress", "logger", "videos", "video_tasks")
 
 
 def _recipe_args(cmd_args: list[str]) -> dict:
