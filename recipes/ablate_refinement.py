@@ -64,6 +64,11 @@ class Args:
     seed: int = arg(0, "training seed")
     threads: int | None = arg(None, "torch CPU threads per run (1 when two jobs share 2 cores)")
     table_only: bool = arg(False, "only tabulate finished variants")
+    curves: bool = arg(
+        False,
+        "only tabulate training curves (loss, update ratio) at equal steps from each variant's CSV "
+        "logs, finished or not (also for an interrupted variant)",
+    )
     reuse: list[str] = arg(
         list,
         "VARIANT=RESULTS.json: take a variant from an earlier bc_metaworld.py run (e.g. the "
@@ -135,9 +140,83 @@ def diagnostics(record: dict) -> dict:
     return history[-1]
 
 
+def _scalars(run_dir: Path, name: str) -> dict[int, float]:
+    import csv
+
+    path = run_dir / "train" / "scalars" / f"{name}.csv"
+    if not path.exists():
+        return {}
+    with open(path) as f:
+        return {int(row[0]): float(row[1]) for row in csv.reader(f)}
+
+
+def training_curves(args: Args, started: dict) -> dict:
+    """Loss and update ratio of every variant at equal steps, from the CSV logs."""
+    reuse = dict(item.split("=", 1) for item in args.reuse)
+    dirs = {}
+    for name in args.variants:
+        if name in reuse:
+            dirs[name] = Path(json.loads(Path(reuse[name]).read_text())["args"]["out_dir"])
+        else:
+            dirs[name] = Path(args.out_dir) / name
+    loss = {n: _scalars(d, "loss_bc") for n, d in dirs.items()}
+    loss = {n: v for n, v in loss.items() if v}
+    if not loss:
+        raise SystemExit("No training logs found under the variants' out-dirs.")
+    last = {n: max(v) for n, v in loss.items()}
+    steps = [s for s in range(1000, args.steps + 1, 1000) if all(s <= m for m in last.values())]
+
+    def window(series: dict[int, float], step: int) -> float:  # mean of 5 logged windows
+        values = [series[t] for t in range(step - 400, step + 1, 100) if t in series]
+        return sum(values) / len(values)
+
+    rows = []
+    for step in steps:
+        row = {"step": step}
+        for n, d in dirs.items():
+            if n not in loss:
+                continue
+            row[f"loss/{n}"] = window(loss[n], step)
+            ratios = [_scalars(d, f"update_ratio/step0/layer{i}").get(step) for i in range(8)]
+            row[f"update_ratio/{n}"] = [r for r in ratios if r is not None]
+        rows.append(row)
+    record = {**started, "settings": asdict(args), "last_logged_step": last, "rows": rows}
+    out = Path(args.results).with_name(Path(args.results).stem + "_curves.json")
+    out.write_text(json.dumps(record, indent=1))
+    names = list(loss)
+    md = [
+        "# Refinement ablation: training curves at equal steps",
+        "",
+        "Training loss (mean of the 5 logged 100-step windows ending at the step) and "
+        "the first refinement step's `||delta theta|| / ||theta||` per layer (%). Last "
+        "logged step: " + ", ".join(f"{n} {s}" for n, s in last.items()) + ".",
+        "",
+        "| step | "
+        + " | ".join(f"loss {n}" for n in names)
+        + " | "
+        + " | ".join(f"update ratio {n}" for n in names if n != "win_only")
+        + " |",
+        "|---|" + "---|" * (2 * len(names) - ("win_only" in names)),
+    ]
+    for row in rows:
+        cells = [f"{row[f'loss/{n}']:.4f}" for n in names]
+        cells += [
+            " ".join(f"{100 * r:.1f}" for r in row[f"update_ratio/{n}"]) or "-"
+            for n in names
+            if n != "win_only"
+        ]
+        md.append(f"| {row['step']} | " + " | ".join(cells) + " |")
+    md += ["", provenance_line(started), ""]
+    out.with_suffix(".md").write_text("\n".join(md))
+    print("\n".join(md))
+    return record
+
+
 def main(argv=None) -> dict:
     started = provenance()
     args = parse_dataclass(Args, argv)
+    if args.curves:
+        return training_curves(args, started)
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"Unknown variants {unknown}; choose from {list(VARIANTS)}.")
