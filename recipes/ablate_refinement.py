@@ -134,10 +134,24 @@ def run_variant(args: Args, name: str) -> dict | None:
     return json.loads(path.read_text())
 
 
-def diagnostics(record: dict) -> dict:
-    """The last logged refinement/WIN diagnostics of a variant's training run."""
-    history = record.get("train_diagnostics") or [{}]
-    return history[-1]
+def diagnostics(record: dict, results_file: str) -> dict:
+    """The last logged refinement/WIN diagnostics of a variant's training run.
+
+    A result evaluated apart from its training (``--eval-only``) has none of its own;
+    the training run's ``train_stats.json`` is then read from beside the results file
+    (``<stem>_train_stats.json``) or from the run's out-dir.
+    """
+    history = record.get("train_diagnostics")
+    if not history:
+        path = Path(results_file)
+        for stats in (
+            path.with_name(path.stem + "_train_stats.json"),
+            Path(record["args"]["out_dir"]) / "train_stats.json",
+        ):
+            if stats.exists():
+                history = json.loads(stats.read_text()).get("diagnostics")
+                break
+    return (history or [{}])[-1]
 
 
 def _scalars(run_dir: Path, name: str) -> dict[int, float]:
@@ -212,6 +226,11 @@ def training_curves(args: Args, started: dict) -> dict:
     return record
 
 
+def _minutes(seconds: float | None) -> str:
+    """Training minutes, or ``-`` for a result evaluated apart from its training run."""
+    return "-" if seconds is None else f"{seconds / 60:.0f}"
+
+
 def main(argv=None) -> dict:
     started = provenance()
     args = parse_dataclass(Args, argv)
@@ -233,7 +252,7 @@ def main(argv=None) -> dict:
             "command": rec["command"],
             "results_file": rec.get("reused_from", str(result_path(args, name))),
             "git_commit": rec["git_commit"],
-            "diagnostics": diagnostics(rec),
+            "diagnostics": diagnostics(rec, rec.get("reused_from", str(result_path(args, name)))),
         }
         diff = ""
         if base and name != base:
@@ -248,7 +267,7 @@ def main(argv=None) -> dict:
         spread = [v for k, v in sorted(entry["diagnostics"].items()) if k.startswith("win_spread")]
         rows.append(
             f"| {name} | {100 * rec['overall']:.1f} [{100 * entry['ci95'][0]:.1f}, "
-            f"{100 * entry['ci95'][1]:.1f}] | {diff or '-'} | {rec['train_seconds'] / 60:.0f} | "
+            f"{100 * entry['ci95'][1]:.1f}] | {diff or '-'} | {_minutes(rec.get('train_seconds'))} | "
             + (" ".join(f"{100 * r:.1f}" for r in ratios) or "-")
             + " | "
             + (" ".join(f"{100 * s:.0f}" for s in spread) or "-")
