@@ -72,7 +72,8 @@ class Args:
     reuse: list[str] = arg(
         list,
         "VARIANT=RESULTS.json: take a variant from an earlier bc_metaworld.py run (e.g. the "
-        "default run for t1_sigmoid) after checking its settings",
+        "default run for t1_sigmoid) after checking its settings; with --curves, "
+        "VARIANT=RUN_DIR reads that run's logs",
     )
     out_dir: str = arg("runs/ablation", "per-variant logs and checkpoints")
     results: str = arg(
@@ -105,10 +106,29 @@ def result_path(args: Args, name: str) -> Path:
 _NOT_SETTINGS = ("threads", "progress", "out_dir", "results", "logger", "videos", "video_tasks")
 
 
-def _same_settings(record: dict, cmd: list[str]) -> bool:
+#: training settings checked in an eval-only result's ``<stem>_train_stats.json``
+_TRAIN_SETTINGS = ("steps", "batch_size", "lr", "warmup_steps", "tasks_per_batch", "seed")
+
+
+def _same_settings(record: dict, cmd: list[str], results_file: str | None = None) -> bool:
+    """Whether ``record`` came from ``cmd``'s settings.
+
+    An ``--eval-only`` result (a checkpoint evaluated apart from its training run)
+    matches when its evaluation settings do and the training run's own
+    ``<stem>_train_stats.json`` beside it records the same training settings.
+    """
     wanted = recipe_args(RECIPE, cmd)
     done = record.get("args", {})
-    return all(done.get(k) == v for k, v in wanted.items() if k not in _NOT_SETTINGS)
+    skip = set(_NOT_SETTINGS)
+    if done.get("eval_only") and results_file:
+        stats = Path(results_file).with_name(Path(results_file).stem + "_train_stats.json")
+        if not stats.exists():
+            return False
+        config = json.loads(stats.read_text())["config"]
+        if any(config.get(k) != wanted[k] for k in _TRAIN_SETTINGS):
+            return False
+        skip |= {"eval_only", "checkpoint", *_TRAIN_SETTINGS}
+    return all(done.get(k) == v for k, v in wanted.items() if k not in skip)
 
 
 def run_variant(args: Args, name: str) -> dict | None:
@@ -117,7 +137,7 @@ def run_variant(args: Args, name: str) -> dict | None:
     reuse = dict(item.split("=", 1) for item in args.reuse)
     if name in reuse:
         record = json.loads(Path(reuse[name]).read_text())
-        if not _same_settings(record, cmd):
+        if not _same_settings(record, cmd, reuse[name]):
             raise SystemExit(f"--reuse {name}={reuse[name]} was run with other settings.")
         return {**record, "reused_from": reuse[name]}
     if path.exists() and _same_settings(json.loads(path.read_text()), cmd):
@@ -169,7 +189,9 @@ def training_curves(args: Args, started: dict) -> dict:
     reuse = dict(item.split("=", 1) for item in args.reuse)
     dirs = {}
     for name in args.variants:
-        if name in reuse:
+        if name in reuse and Path(reuse[name]).is_dir():  # VARIANT=RUN_DIR: its logs
+            dirs[name] = Path(reuse[name])
+        elif name in reuse:
             dirs[name] = Path(json.loads(Path(reuse[name]).read_text())["args"]["out_dir"])
         else:
             dirs[name] = Path(args.out_dir) / name
