@@ -109,10 +109,13 @@ class ObservationEncoder(nn.Module):
                 for _ in config.image_keys
             ]
         )
+        augment = config.augment
+        if isinstance(augment, dict):  # a config read back from a checkpoint's JSON metadata
+            augment = AugmentConfig(
+                **{k: tuple(v) if isinstance(v, list) else v for k, v in augment.items()}
+            )
         self.augment = (
-            ImageAugmentation(config.augment)
-            if config.augment is not None and config.image_keys
-            else None
+            ImageAugmentation(augment) if augment is not None and config.image_keys else None
         )
         self.register_buffer(
             "image_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False
