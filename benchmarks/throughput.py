@@ -16,7 +16,7 @@ one optimiser step per measurement (forward, backward, AdamW):
   :mod:`disc_modules.target.apply`.
 
 Every configuration runs in its own process, so the peak resident memory
-(``ru_maxrss``) is that configuration's. FLOPs per step: matmul FLOPs from
+(``VmHWM``) is that configuration's. FLOPs per step: matmul FLOPs from
 ``torch.profiler(with_flops=True)`` plus attention (``scaled_dot_product_attention``,
 which the profiler does not count: ``4 B H Q S d_h`` forward, twice that
 backward). The fp32 matmul rate (2048^3) is measured in the same process just
@@ -72,6 +72,22 @@ def matmul_gflops(device: torch.device, n: int = 2048, reps: int = 5) -> float:
     if device.type == "cuda":
         torch.cuda.synchronize()
     return 2 * n**3 * reps / (time.perf_counter() - t0) / 1e9
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory, MB.
+
+    ``VmHWM`` belongs to the process's own address space, which ``exec`` starts
+    afresh; ``ru_maxrss`` (the fallback off Linux) is carried over from the parent
+    across ``fork`` + ``exec`` and would report the parent's peak.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _sdpa_flops(event) -> float:
@@ -198,11 +214,7 @@ def measure_one(name: str, args) -> dict:
 
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
         step()
-    peak = (
-        torch.cuda.max_memory_allocated() / 2**20
-        if device.type == "cuda"
-        else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    )
+    peak = torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else peak_rss_mb()
     return {
         **row,
         "samples_per_s": n / step_s,
@@ -247,7 +259,7 @@ def _measure_target(name: str, policy, args, device: torch.device, rate: float) 
         "gflop_per_step": flops / 1e9,
         "matmul_gflops": rate,
         "fraction_of_matmul_rate": flops / step_s / 1e9 / rate,
-        "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_memory_mb": peak_rss_mb(),
         "saved_for_backward_mb": 0.0,
     }
 

@@ -7,10 +7,10 @@ Two executors compute the same function (``tests/test_target.py`` checks it):
 * :func:`apply_mlp_fast` - one ``torch.baddbmm`` per layer for plain MLPs
   (``nn.Sequential`` of ``Linear``, element-wise activations and ``Dropout``).
   ``benchmarks/throughput.py`` measures it against the general path
-  (docs/benchmarks.md): on 2 CPU cores it is no faster for a training step
-  (forward + backward), and 1.5-1.9x faster for a forward pass without
-  gradients, so :class:`TargetApply` uses it only when gradients are off
-  (acting in an environment).
+  (docs/benchmarks.md): on 2 CPU cores it was 1.02-1.5x faster for a training
+  step and 1.2-2.1x for a forward pass without gradients across runs, short of
+  a steady 1.5x, so it is off by default (``TargetApply(fast_inference=True)``
+  uses it when gradients are off).
 
 Both run in fp32 whatever the autocast context: the generated parameters are
 fp32 and casting them to bf16 would quantise the per-task differences that the
@@ -146,9 +146,9 @@ class TargetApply(TensorDictModuleBase):
 
     Args:
         spec: the target layout.
-        fast_inference: use the MLP fast path when gradients are disabled, the
-            case where it measured faster (see :mod:`disc_modules.target.apply`);
-            ``vmap(functional_call)`` otherwise.
+        fast_inference: use the MLP fast path when gradients are disabled (see
+            :mod:`disc_modules.target.apply`); ``vmap(functional_call)`` otherwise
+            and by default.
 
     Keyword Args:
         params_key: ``[K]`` parameter TensorDict (read from the input).
@@ -160,7 +160,7 @@ class TargetApply(TensorDictModuleBase):
     def __init__(
         self,
         spec: TargetSpec,
-        fast_inference: bool = True,
+        fast_inference: bool = False,
         *,
         params_key: NestedKey = PARAMS_KEY,
         features_key: NestedKey = OBS_FEATURES_KEY,
