@@ -420,9 +420,8 @@ def fit_and_save(
     if not trainer.is_main:
         return None
     path = save_policy(policy, Path(out_dir) / "policy.safetensors", build)
-    (Path(out_dir) / "train_stats.json").write_text(
-        json.dumps(
-            {**stats, "config": asdict(config), "diagnostics": trainer.diagnostics}, indent=1
-        )
-    )
+    from disc_modules.provenance import provenance
+
+    record = {**provenance(), **stats, "config": asdict(config), "diagnostics": trainer.diagnostics}
+    (Path(out_dir) / "train_stats.json").write_text(json.dumps(record, indent=1))
     return path
