@@ -7,9 +7,9 @@ Two executors compute the same function (``tests/test_target.py`` checks it):
 * :func:`apply_mlp_fast` - one ``torch.baddbmm`` per layer for plain MLPs
   (``nn.Sequential`` of ``Linear``, element-wise activations and ``Dropout``).
   ``benchmarks/throughput.py`` measures it against the general path
-  (docs/benchmarks.md): on 2 CPU cores it was 1.02-1.5x faster for a training
-  step and 1.2-2.1x for a forward pass without gradients across runs, short of
-  a steady 1.5x, so it is off by default (``TargetApply(fast_inference=True)``
+  (docs/benchmarks.md): on 2 CPU cores it was 1.02x faster for a training step
+  and 1.21x for a forward pass without gradients, short of 1.5x, so it is off
+  by default (``TargetApply(fast_inference=True)``
   uses it when gradients are off).
 
 Both run in fp32 whatever the autocast context: the generated parameters are
