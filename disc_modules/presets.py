@@ -60,18 +60,22 @@ def libero_obs_config(
 
 
 def metaworld_obs_config(
-    pixels: bool = False, pretrained_weights: str | None = None
+    pixels: bool = False, pretrained_weights: str | None = None, state_dim: int = 39
 ) -> ObsEncoderConfig:
-    """Meta-World: the 39-dim state (normalised, passed through), or one camera + the state."""
+    """Meta-World: the state (normalised, passed through), or one camera + the state.
+
+    ``state_dim``: 39 on Meta-World, 59 in the shared scene
+    (:data:`disc_modules.envs.shared_scene.STATE_DIM`).
+    """
     if pixels:
         return ObsEncoderConfig(
             image_keys=(IMAGE_KEY,),
             state_key=STATE_KEY,
-            state_dim=39,
+            state_dim=state_dim,
             state_proj_dim=256,
             pretrained_weights=pretrained_weights,
         )
-    return ObsEncoderConfig(image_keys=(), state_key=STATE_KEY, state_dim=39)
+    return ObsEncoderConfig(image_keys=(), state_key=STATE_KEY, state_dim=state_dim)
 
 
 def build_disc_policy(

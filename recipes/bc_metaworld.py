@@ -41,6 +41,11 @@ from disc_modules.envs.metaworld import (  # noqa: E402
     metaworld_tasks,
     task_category,
 )
+from disc_modules.envs.shared_scene import (  # noqa: E402
+    SHARED_SCENE_CATEGORIES,
+    STATE_DIM,
+    is_shared_scene_task,
+)
 from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
 from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
 from disc_modules.guards import (  # noqa: E402
@@ -135,10 +140,18 @@ class Args:
     eval_workers: int = arg(
         1, "evaluation processes: 1 = all envs in this process; N = N workers, tasks divided"
     )
+    confusion_episodes: int = arg(
+        0,
+        "shared-scene tasks only: scenes of the language-swap confusion matrix (every "
+        "instruction run from each scene; 0 = none)",
+    )
     seed: int = arg(0, "training seed")
     device: str = arg("auto", "auto, cpu or cuda")
     threads: int | None = arg(None, "torch CPU threads (default: all cores)")
-    data_dir: str | None = arg(None, "demo directory (default: data/metaworld/<obs>_d<demos>)")
+    data_dir: str | None = arg(
+        None,
+        "demo directory (default: data/metaworld/<obs>_d<demos>; shared scene: data/shared_scene/...)",
+    )
     out_dir: str = arg("runs/bc_metaworld", "logs and checkpoints")
     checkpoint_every: int = arg(1000, "training steps between checkpoints")
     results: str | None = arg(
@@ -163,7 +176,9 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
         # `is` tests: num_steps=0 (WIN only) is a setting, though 0 == False
         if getattr(args, name) is not None and getattr(args, name) is not False
     }
-    obs_config = metaworld_obs_config(args.obs == "pixels")
+    obs_config = metaworld_obs_config(
+        args.obs == "pixels", state_dim=STATE_DIM if shared_scene(args) else 39
+    )
     if args.obs == "pixels":
         warnings.warn(
             "pixels: the ResNet-18 starts from random init (no ImageNet weights offline).",
@@ -194,7 +209,8 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
 def train(
     args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, device: torch.device
 ) -> Path:
-    data_dir = args.data_dir or f"data/metaworld/{args.obs}_d{args.demos}"
+    suite = "shared_scene" if shared_scene(args) else "metaworld"
+    data_dir = args.data_dir or f"data/{suite}/{args.obs}_d{args.demos}"
     collect_demos(
         data_dir,
         DemoConfig(tasks=args.tasks, demos_per_task=args.demos, env=env_config),
@@ -226,11 +242,21 @@ def write_results(
     """``started``: :func:`provenance` taken when the run began (the code that trained)."""
     results = results_path(args)
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
+    if shared_scene(args):
+        benchmark = "Shared scene (3 blocks x 3 bowls, Meta-World Sawyer)"
+        demo_rule = "config_seed(task, attempt, 'demo') = 500000 + attempt (every task)"
+        eval_rule = "config_seed(task, k, 'eval') = 1500000 + k (the same scenes for every task), "
+    else:
+        benchmark = (
+            "Meta-World ML45 (train tasks)"
+            if sorted(args.tasks) == sorted(metaworld_tasks())
+            else "Meta-World"
+        )
+        demo_rule = "config_seed(task, attempt, 'demo') = 10000 * task_index + attempt"
+        eval_rule = "config_seed(task, k, 'eval') = 1000000 + 10000 * task_index + k, "
     record = {
         **started,
-        "benchmark": "Meta-World ML45 (train tasks)"
-        if sorted(args.tasks) == sorted(metaworld_tasks())
-        else "Meta-World",
+        "benchmark": benchmark,
         "policy": args.policy,
         "checkpoint": str(checkpoint),
         "checkpoint_sha256": hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
@@ -238,9 +264,9 @@ def write_results(
         "episodes_per_task": args.eval_episodes,
         "seeds": {
             "train_seed": args.seed,
-            "demo_configurations": "config_seed(task, attempt, 'demo') = 10000 * task_index + attempt",
-            "eval_configurations": f"config_seed(task, k, 'eval') = 1000000 + 10000 * task_index + k, "
-            f"k in [{args.eval_seed_offset}, {args.eval_seed_offset + args.eval_episodes})",
+            "demo_configurations": demo_rule,
+            "eval_configurations": eval_rule
+            + f"k in [{args.eval_seed_offset}, {args.eval_seed_offset + args.eval_episodes})",
         },
         "chunk_mode": args.chunk_mode,
         "instructions": {
@@ -255,7 +281,43 @@ def write_results(
         "per_task": result["per_task"],
         "videos": result.get("videos", []),
     }
-    return write_report(results, record, ML45_CATEGORIES, task_category, overwrite=args.overwrite)
+    if result.get("confusion") is not None:
+        record["confusion"] = result["confusion"]
+    categories = SHARED_SCENE_CATEGORIES if shared_scene(args) else ML45_CATEGORIES
+    path = write_report(results, record, categories, task_category, overwrite=args.overwrite)
+    if result.get("confusion") is not None:
+        write_confusion(path, record)
+    return path
+
+
+def write_confusion(path: Path, record: dict) -> None:
+    """The confusion matrix beside the results: appended to the .md, plotted to ``<stem>_confusion.png``."""
+    from disc_modules.confusion import confusion_markdown, plot_confusion
+    from disc_modules.guards import atomic_write_text
+
+    confusion = record["confusion"]
+    png = path.with_name(path.stem + "_confusion.png")
+    plot_confusion(
+        confusion,
+        png,
+        f"{record['policy']}: instruction followed in {100 * confusion['diagonal']:.1f}% "
+        f"of {sum(map(sum, confusion['counts']))} episodes",
+    )
+    md = path.with_suffix(".md")
+    text = md.read_text() + (
+        f"\n## Language swap: instructed x achieved ({len(confusion['per_episode'])} scenes, "
+        f"each run with all 9 instructions)\n\n"
+        f"Instruction followed in **{100 * confusion['diagonal']:.1f}%** of episodes. "
+        f"Rows: the instruction; columns: the first block to come to rest in a bowl "
+        f"(percent of the row's episodes). A policy that ignores the instruction has "
+        f"alike rows.\n\n{confusion_markdown(confusion)}\n\n![confusion]({png.name})\n"
+    )
+    atomic_write_text(md, text)
+
+
+def shared_scene(args: Args) -> bool:
+    """Whether the run's tasks are the shared-scene ones (checked not to be mixed by check_args)."""
+    return bool(args.tasks) and all(is_shared_scene_task(t) for t in args.tasks)
 
 
 def results_path(args: Args) -> Path:
@@ -269,7 +331,7 @@ RUN_INDEPENDENT = (
     "threads", "progress", "out_dir", "results", "overwrite", "logger", "videos", "video_tasks",
     "eval_only", "checkpoint", "checkpoint_every", "chunk_mode", "ensemble_decay",
     "dp_inference_steps", "eval_episodes", "eval_seed_offset", "eval_workers", "compile",
-    "instructions",
+    "instructions", "confusion_episodes",
 )  # fmt: skip
 
 
@@ -291,6 +353,16 @@ def check_args(args: Args, argv=None) -> None:
         raise UsageError(str(err)) from None
     if not args.tasks:
         raise UsageError("--tasks is empty; name at least one task (or omit it for the 45).")
+    kinds = {is_shared_scene_task(t) for t in args.tasks}
+    if len(kinds) > 1:
+        raise UsageError(
+            "--tasks mixes shared-scene and Meta-World tasks (their states differ: 59 and 39 "
+            "values); train them in separate runs."
+        )
+    if args.confusion_episodes < 0:
+        raise UsageError(f"--confusion-episodes must be >= 0, got {args.confusion_episodes}.")
+    if args.confusion_episodes and not shared_scene(args):
+        raise UsageError("--confusion-episodes needs the shared-scene tasks (bc_shared_scene.py).")
     dupes = sorted({t for t in args.tasks if args.tasks.count(t) > 1})
     if dupes:
         raise UsageError(f"--tasks names {dupes} more than once; name each task once.")
@@ -363,12 +435,13 @@ def record_videos(args: Args, policy, env_config: MetaWorldConfig, device) -> li
     return videos
 
 
-def main(argv=None) -> dict:
+def main(argv=None, args_class: type = Args) -> dict:
+    """Run the recipe; ``args_class``: the options dataclass (bc_shared_scene.py passes its own)."""
     plain_logs()  # no ANSI colour codes in log files
     import time
 
     started = provenance()  # the commit and command of the code that runs, not of a later HEAD
-    args = parse_dataclass(Args, argv)
+    args = parse_dataclass(args_class, argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -425,6 +498,22 @@ def main(argv=None) -> dict:
         progress=args.progress,
     )
     result["videos"] = record_videos(args, policy, env_config, device)
+    if args.confusion_episodes:
+        from disc_modules.confusion import instruction_confusion
+
+        result["confusion"] = instruction_confusion(
+            policy,
+            args.confusion_episodes,
+            env_config,
+            instructions=None
+            if args.instructions == "canonical"
+            else {t: instruction_set(t, args.instructions) for t in args.tasks},
+            seed_offset=args.eval_seed_offset,
+            chunk_mode=args.chunk_mode,
+            ensemble_decay=args.ensemble_decay,
+            device=device,
+            progress=args.progress,
+        )
     path = write_results(args, result, checkpoint, train_seconds, started)
     summary = json.loads(path.read_text())
     print(path.with_suffix(".md").read_text())

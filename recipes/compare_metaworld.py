@@ -1,15 +1,25 @@
-"""Meta-World ML45: DISC against the five baselines under one harness, one results table.
+"""DISC against the five baselines under one harness, one results table (ML45 or the shared scene).
 
-    python recipes/compare_metaworld.py                      # all six, short CPU budget
+    python recipes/compare_metaworld.py                      # ML45, all six, short CPU budget
     python recipes/compare_metaworld.py --steps 10000 --eval-episodes 20 --out-dir runs/compare_long \
         --results results/metaworld_ml45_state_compare_long.json
+    python recipes/compare_metaworld.py --benchmark shared_scene --seeds 0 1 2 --steps 3000
 
-Each policy is trained and evaluated by ``recipes/bc_metaworld.py`` in its own
-subprocess with the same demos, seed, steps, batch, learning-rate schedule and
-evaluation configurations; only ``--policy`` and ``--width`` (matched to DISC's
-trainable count by :func:`disc_modules.policies.matched_sizes`) differ. A policy
-whose results file already exists with the same settings is not rerun, so an
-interrupted comparison resumes; the table is rebuilt from the per-policy files.
+Each (policy, training seed) is trained and evaluated by ``recipes/bc_metaworld.py``
+(``--benchmark shared_scene``: ``recipes/bc_shared_scene.py``) in its own
+subprocess with the same demos, steps, batch, learning-rate schedule and
+evaluation configurations; only ``--policy``, ``--seed`` and ``--width`` (matched
+to DISC's trainable count by :func:`disc_modules.policies.matched_sizes`) differ.
+A run whose results file already exists with the same settings is not rerun, so
+an interrupted comparison resumes; runs go seed by seed (every policy's first
+seed before any second seed) and the table is rebuilt from the per-run files.
+
+Per policy the table gives the mean over seeds with a 95% bootstrap interval
+over the pooled episodes of all seeds, each seed's own success, and the paired
+difference to DISC on the same (task, configuration, seed index) episodes
+(TorchRL's ``bootstrap_estimate`` / ``paired_comparison``). The interval is over
+episodes; with 3 seeds the seeds' spread is shown beside it rather than
+bootstrapped.
 """
 
 from __future__ import annotations
@@ -24,34 +34,53 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
+import torch  # noqa: E402
+
 from disc_modules.cli import arg, parse_dataclass, same_recipe_settings  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
+from disc_modules.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
-RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
+RECIPES = {
+    "ml45": Path(__file__).resolve().parent / "bc_metaworld.py",
+    "shared_scene": Path(__file__).resolve().parent / "bc_shared_scene.py",
+}
+#: per benchmark: default task split, categories, results file, run directory, episodes
+BENCHMARKS = {
+    "ml45": ("ml45_train", ML45_CATEGORIES, "results/metaworld_ml45_state_compare.json",
+             "runs/compare", 10),
+    "shared_scene": ("shared_scene", SHARED_SCENE_CATEGORIES, "results/shared_scene_state.json",
+                     "runs/compare_shared_scene", 50),
+}  # fmt: skip
 
 
 @dataclass
 class Args:
-    """Train and evaluate every policy on Meta-World ML45 (state) and tabulate the results."""
+    """Train and evaluate every policy on Meta-World ML45 or the shared scene (state) and tabulate."""
 
+    benchmark: str = arg(
+        "ml45", "ML45 train tasks or the shared scene", choices=["ml45", "shared_scene"]
+    )
     policies: list[str] = arg(lambda: list(POLICIES), "policies to compare (DISC first)")
-    tasks: list[str] = arg(list, "Meta-World tasks (default: the 45 ML45 train tasks)")
+    tasks: list[str] = arg(list, "tasks (default: the benchmark's: 45 ML45 / 9 shared-scene)")
     demos: int = arg(100, "expert demos per task")
     steps: int = arg(1500, "training steps, the same for every policy")
     warmup_steps: int = arg(150, "linear warm-up steps")
     batch_size: int = arg(256, "transitions per step")
     tasks_per_batch: int = arg(8, "K tasks per grouped batch")
     lr: float = arg(5e-4, "AdamW learning rate")
-    eval_episodes: int = arg(10, "evaluation episodes per task (configurations 0..N-1)")
+    eval_episodes: int | None = arg(
+        None,
+        "evaluation episodes per task, configurations 0..N-1 (default: ML45 10, shared scene 50)",
+    )
     chunk_mode: str = arg("ensemble", "chunk execution", choices=["ensemble", "first"])
     dp_inference_steps: int | None = arg(
         10, "DDIM steps when evaluating dp (none = the model's 100; 10 keeps a CPU run in hours)"
     )
-    seed: int = arg(0, "training seed, the same for every policy")
+    seeds: list[int] = arg(lambda: [0], "training seeds, the same for every policy")
     preset: str = arg("cpu", "DISC preset whose trainable count every baseline matches")
     threads: int | None = arg(
         None, "torch CPU threads per run (1 when another job shares a small machine)"
@@ -64,20 +93,47 @@ class Args:
         "POLICY=RESULTS.json: take a policy's result from an earlier bc_metaworld.py run "
         "(its settings are checked against this comparison's)",
     )
-    out_dir: str = arg("runs/compare", "per-policy logs and checkpoints")
+    out_dir: str | None = arg(
+        None, "per-run logs and checkpoints (default: runs/compare, runs/compare_shared_scene)"
+    )
     overwrite: bool = arg(
         False, "rerun a policy whose results file exists with other settings, replacing it"
     )
-    results: str = arg(
-        "results/metaworld_ml45_state_compare.json", "comparison JSON (a .md is written beside)"
+    results: str | None = arg(
+        None,
+        "comparison JSON, a .md and .png are written beside (default: "
+        "results/metaworld_ml45_state_compare.json, results/shared_scene_state.json)",
     )
+    progress: bool = arg(True, "one progress bar over the runs (runs done / total, current, ETA)")
 
 
-def policy_command(args: Args, name: str, width: int | None, result: Path) -> list[str]:
-    """The ``bc_metaworld.py`` command line that trains and evaluates one policy."""
+def fill_defaults(args: Args) -> Args:
+    """Resolve the benchmark-dependent defaults (tasks, episodes, paths)."""
+    split, _, results, out_dir, episodes = BENCHMARKS[args.benchmark]
+    args.tasks = args.tasks or metaworld_tasks(split)
+    args.eval_episodes = args.eval_episodes or episodes
+    args.results = args.results or results
+    args.out_dir = args.out_dir or out_dir
+    return args
+
+
+def run_name(name: str, seed: int) -> str:
+    """``disc`` for seed 0 (the name single-seed comparisons used), ``disc_seed1`` otherwise."""
+    return name if seed == 0 else f"{name}_seed{seed}"
+
+
+def result_path(args: Args, name: str, seed: int) -> Path:
+    return Path(args.results).with_suffix("") / f"{run_name(name, seed)}.json"
+
+
+def policy_command(
+    args: Args, name: str, width: int | None, result: Path, seed: int | None = None
+) -> list[str]:
+    """The recipe command line that trains and evaluates one policy at one seed."""
+    seed = args.seeds[0] if seed is None else seed
     cmd = [
         sys.executable,
-        str(RECIPE),
+        str(RECIPES[args.benchmark]),
         "--policy", name,
         "--preset", args.preset,
         "--steps", str(args.steps),
@@ -87,14 +143,14 @@ def policy_command(args: Args, name: str, width: int | None, result: Path) -> li
         "--lr", str(args.lr),
         "--eval-episodes", str(args.eval_episodes),
         "--chunk-mode", args.chunk_mode,
-        "--seed", str(args.seed),
+        "--seed", str(seed),
         "--device", "cpu" if args.preset == "cpu" else "auto",
-        "--out-dir", str(Path(args.out_dir) / name),
+        "--out-dir", str(Path(args.out_dir) / run_name(name, seed)),
         "--results", str(result),
         "--demos", str(args.demos),
         "--no-progress",
     ]  # fmt: skip
-    if args.tasks:
+    if args.tasks and sorted(args.tasks) != sorted(metaworld_tasks(BENCHMARKS[args.benchmark][0])):
         cmd += ["--tasks", *args.tasks]
     if width is not None:
         cmd += ["--width", str(width)]
@@ -111,12 +167,12 @@ _SPEED_ONLY = (
 )  # fmt: skip
 
 
-def _same_run(record: dict, cmd: list[str]) -> bool:
+def _same_run(args: Args, record: dict, cmd: list[str]) -> bool:
     """Whether ``record`` (a results file) came from ``cmd``'s settings; thread count aside."""
     done = record.get("args")
     if not done or "comparison_command" not in record:
         return False
-    return same_recipe_settings(RECIPE, done, cmd[2:], _SPEED_ONLY)
+    return same_recipe_settings(RECIPES[args.benchmark], done, cmd[2:], _SPEED_ONLY)
 
 
 SHARED_SETTINGS = (
@@ -127,12 +183,21 @@ SHARED_SETTINGS = (
     "lr",
     "eval_episodes",
     "chunk_mode",
-    "seed",
     "demos",
 )
 
 
-def reused_record(args: Args, name: str, path: Path) -> dict:
+def _reuse_entries(args: Args) -> dict[tuple[str, int], str]:
+    """``--reuse POLICY=FILE`` (first seed) and ``POLICY@SEED=FILE`` as ``{(policy, seed): file}``."""
+    out = {}
+    for item in args.reuse:
+        key, path = item.split("=", 1)
+        name, _, seed = key.partition("@")
+        out[(name, int(seed) if seed else args.seeds[0])] = path
+    return out
+
+
+def reused_record(args: Args, name: str, seed: int, path: Path) -> dict:
     """An earlier run's results, after checking it used this comparison's settings.
 
     Raises:
@@ -144,10 +209,7 @@ def reused_record(args: Args, name: str, path: Path) -> dict:
     run = record.get("args", {})
     expected = {k: getattr(args, k) for k in SHARED_SETTINGS}
     expected.update(
-        policy=name,
-        tasks=sorted(args.tasks or metaworld_tasks("ml45_train")),
-        obs="state",
-        eval_seed_offset=0,
+        policy=name, seed=seed, tasks=sorted(args.tasks), obs="state", eval_seed_offset=0
     )
     found = {
         **run,
@@ -162,27 +224,27 @@ def reused_record(args: Args, name: str, path: Path) -> dict:
     return record
 
 
-def _finished(args: Args, name: str, width: int | None) -> bool:
-    """Whether ``name`` has a results file for these settings (or a ``--reuse`` entry)."""
-    if any(r.split("=", 1)[0] == name for r in args.reuse):
+def _finished(args: Args, name: str, seed: int, width: int | None) -> bool:
+    """Whether (``name``, ``seed``) has a results file for these settings (or a ``--reuse`` entry)."""
+    if (name, seed) in _reuse_entries(args):
         return True
-    result = Path(args.results).with_suffix("") / f"{name}.json"
-    cmd = policy_command(args, name, width, result)
-    return result.exists() and _same_run(json.loads(result.read_text()), cmd)
+    result = result_path(args, name, seed)
+    cmd = policy_command(args, name, width, result, seed)
+    return result.exists() and _same_run(args, json.loads(result.read_text()), cmd)
 
 
-def run_policy(args: Args, name: str, width: int | None) -> dict:
-    """Train + evaluate one policy (skipped when its results file matches the settings)."""
-    reuse = dict(item.split("=", 1) for item in args.reuse)
-    if name in reuse:
-        print(f"[compare] {name}: reusing {reuse[name]} (settings checked)", flush=True)
-        return reused_record(args, name, Path(reuse[name]))
-    result = Path(args.results).with_suffix("") / f"{name}.json"
-    cmd = policy_command(args, name, width, result)
+def run_policy(args: Args, name: str, seed: int, width: int | None) -> dict:
+    """Train + evaluate one policy at one seed (skipped when its results file matches)."""
+    reuse = _reuse_entries(args)
+    if (name, seed) in reuse:
+        print(f"[compare] {name} seed {seed}: reusing {reuse[name, seed]} (settings checked)")
+        return reused_record(args, name, seed, Path(reuse[name, seed]))
+    result = result_path(args, name, seed)
+    cmd = policy_command(args, name, width, result, seed)
     if result.exists():
         record = json.loads(result.read_text())
-        if _same_run(record, cmd):
-            print(f"[compare] {name}: reusing {result}", flush=True)
+        if _same_run(args, record, cmd):
+            print(f"[compare] {name} seed {seed}: reusing {result}", flush=True)
             return record
         if not args.overwrite:
             raise SystemExit(
@@ -190,67 +252,137 @@ def run_policy(args: Args, name: str, width: int | None) -> dict:
                 f"{name} and replace it, or --results elsewhere."
             )
         cmd.append("--overwrite")
-    log = Path(args.out_dir) / f"{name}.log"
+    log = Path(args.out_dir) / f"{run_name(name, seed)}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    print(f"[compare] {name}: {' '.join(cmd[1:])} (log: {log})", flush=True)
+    print(f"[compare] {name} seed {seed}: {' '.join(cmd[1:])} (log: {log})", flush=True)
     with open(log, "a") as out:
         done = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT)
     if done.returncode != 0:
-        raise SystemExit(f"{name} failed with exit code {done.returncode}; see {log}.")
+        raise SystemExit(f"{name} seed {seed} failed with exit code {done.returncode}; see {log}.")
     record = json.loads(result.read_text())
     record["comparison_command"] = cmd[2:]
     atomic_write_text(result, json.dumps(record, indent=2))
     return record
 
 
-def _percent(record: dict, category: str) -> str:
-    row = record["per_category"].get(category)
-    return "-" if row is None else f"{100 * row['success']:.1f}"
+def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> dict:
+    """Mean over seeds, 95% interval over pooled episodes, per-seed success, paired gap to DISC.
+
+    ``runs``: ``{seed: results record}`` of one policy. The paired difference uses
+    the seeds both policies have, episode ``i`` of task ``t`` at seed ``s``
+    against the same in DISC's run (same configuration, same seed index).
+    """
+    from torchrl.collectors import bootstrap_estimate, paired_comparison
+
+    from disc_modules.stats import episode_outcomes
+
+    seeds = sorted(runs)
+    pooled = torch.cat([episode_outcomes(runs[s])[1] for s in seeds])
+    gen = torch.Generator().manual_seed(0)
+    est = bootstrap_estimate(pooled, statistic="mean", generator=gen)
+    out = {
+        "seeds": seeds,
+        "success": float(pooled.mean()),
+        "ci95": [float(est["ci_low"]), float(est["ci_high"])],
+        "per_seed": {s: runs[s]["overall"] for s in seeds},
+        "per_category": {
+            c: sum(runs[s]["per_category"][c]["success"] for s in seeds) / len(seeds)
+            for c in runs[seeds[0]]["per_category"]
+        },
+        "train_minutes": sum((runs[s]["train_seconds"] or 0) for s in seeds) / 60 / len(seeds),
+        "eval_minutes": sum(runs[s]["eval_seconds"] for s in seeds) / 60 / len(seeds),
+    }
+    diag = [runs[s]["confusion"]["diagonal"] for s in seeds if "confusion" in runs[s]]
+    if diag:
+        out["instruction_followed"] = sum(diag) / len(diag)
+    if disc_runs:
+        both = [s for s in seeds if s in disc_runs]
+        if both:
+            mine = torch.cat([episode_outcomes(runs[s])[1] for s in both])
+            theirs = torch.cat([episode_outcomes(disc_runs[s])[1] for s in both])
+            cmp = paired_comparison(mine, theirs, generator=torch.Generator().manual_seed(0))
+            out["vs_disc"] = {
+                "seeds": both,
+                "difference": float(cmp["estimate"]),
+                "ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
+            }
+    return out
 
 
-def table(records: dict[str, dict], sizes: dict[str, tuple[int | None, int]]) -> list[str]:
-    """Markdown rows: policy, size knob, trainable params, per-category and overall success."""
-    cats = list(ML45_CATEGORIES)
+def _interval(ci: list[float], scale: float = 100) -> str:
+    return f"[{scale * ci[0]:.1f}, {scale * ci[1]:.1f}]"
+
+
+def table(
+    summaries: dict[str, dict], sizes: dict[str, tuple[int | None, int]], categories
+) -> list[str]:
+    """Markdown rows: policy, size, per-category, overall with interval, seeds, paired gap to DISC."""
     disc_params = sizes["disc"][1]
+    confusion = any("instruction_followed" in v for v in summaries.values())
     lines = [
-        "| policy | size knob | trainable params | vs DISC | "
-        + " | ".join(cats)
-        + " | overall | train min | eval min |",
-        "|---|---|---|---|" + "---|" * (len(cats) + 3),
+        "| policy | size knob | trainable params | vs DISC size | "
+        + " | ".join(categories)
+        + " | overall [95% CI] | per seed | minus DISC [95% CI] |"
+        + (" instruction followed |" if confusion else "")
+        + " train min | eval min |",
+        "|---|---|---|---|" + "---|" * (len(categories) + 5 + confusion),
     ]
-    for name, rec in records.items():
+    for name, row in summaries.items():
         width, n = sizes[name]
         knob = "default" if width is None else f"{SIZE_KNOBS[name]}={width}"
-        per_cat = [_percent(rec, c) for c in cats]
+        per_cat = [
+            "-" if c not in row["per_category"] else f"{100 * row['per_category'][c]:.1f}"
+            for c in categories
+        ]
+        seeds = ", ".join(f"{100 * v:.1f}" for v in row["per_seed"].values())
+        gap = "-"
+        if "vs_disc" in row and name != "disc":
+            d = row["vs_disc"]
+            bold = d["ci95"][0] > 0 or d["ci95"][1] < 0  # the interval excludes 0
+            text = f"{100 * d['difference']:+.1f} {_interval(d['ci95'])}"
+            gap = f"**{text}**" if bold else text
         lines.append(
             f"| {name} | {knob} | {n:,} | {n / disc_params:.2f} | "
             + " | ".join(per_cat)
-            + f" | **{100 * rec['overall']:.1f}** | {rec['train_seconds'] / 60:.1f}"
-            f" | {rec['eval_seconds'] / 60:.1f} |"
+            + f" | {100 * row['success']:.1f} {_interval(row['ci95'])} | {seeds} | {gap} |"
+            + (
+                f" {100 * row['instruction_followed']:.1f} |"
+                if "instruction_followed" in row
+                else (" - |" if confusion else "")
+            )
+            + f" {row['train_minutes']:.1f} | {row['eval_minutes']:.1f} |"
         )
     return lines
 
 
-def plot(records: dict[str, dict], path: Path) -> Path:
-    """Grouped bars: success per category and overall, one colour per policy."""
+def plot(summaries: dict[str, dict], path: Path, categories) -> Path:
+    """Grouped bars: success per category and overall (with its 95% interval), one colour per policy."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = [*ML45_CATEGORIES, "overall"]
+    groups = [*categories, "overall"]
     fig, ax = plt.subplots(figsize=(9, 3.6))
-    width = 0.8 / len(records)
-    for i, (name, rec) in enumerate(records.items()):
-        values = [
-            100 * rec["per_category"].get(c, {"success": 0.0})["success"] for c in ML45_CATEGORIES
-        ]
-        xs = [g + (i - (len(records) - 1) / 2) * width for g in range(len(groups))]
-        ax.bar(xs, [*values, 100 * rec["overall"]], width, label=name)
+    width = 0.8 / len(summaries)
+    for i, (name, row) in enumerate(summaries.items()):
+        values = [100 * row["per_category"].get(c, 0.0) for c in categories]
+        xs = [g + (i - (len(summaries) - 1) / 2) * width for g in range(len(groups))]
+        bars = ax.bar(xs, [*values, 100 * row["success"]], width, label=name)
+        low, high = (100 * v for v in row["ci95"])
+        ax.errorbar(
+            xs[-1],
+            100 * row["success"],
+            yerr=[[100 * row["success"] - low], [high - 100 * row["success"]]],
+            color="black",
+            capsize=2,
+            lw=1,
+        )
+        del bars
     ax.set_xticks(range(len(groups)), groups)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 100)
-    ax.legend(ncol=len(records), fontsize=8, loc="upper center", bbox_to_anchor=(0.5, 1.16))
+    ax.legend(ncol=len(summaries), fontsize=8, loc="upper center", bbox_to_anchor=(0.5, 1.16))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -260,79 +392,109 @@ def plot(records: dict[str, dict], path: Path) -> Path:
 def main(argv=None) -> dict:
     plain_logs()  # no ANSI colour codes in log files
     started = provenance()
-    args = parse_dataclass(Args, argv)
+    args = fill_defaults(parse_dataclass(Args, argv))
     unknown = [p for p in args.policies if p not in POLICIES]
     if unknown:
         raise SystemExit(f"Unknown policies {unknown}; choose from {list(POLICIES)}.")
-    bad = [r for r in args.reuse if "=" not in r or r.split("=", 1)[0] not in args.policies]
+    bad = [
+        r
+        for r in args.reuse
+        if "=" not in r or r.split("=", 1)[0].partition("@")[0] not in args.policies
+    ]
     if bad:
         raise SystemExit(
-            f"--reuse takes POLICY=RESULTS.json with POLICY among --policies; got {bad}."
+            f"--reuse takes POLICY=RESULTS.json or POLICY@SEED=RESULTS.json with POLICY among "
+            f"--policies; got {bad}."
         )
-    if "disc" not in args.policies:
-        raise SystemExit("The comparison needs 'disc' among --policies (it sets the budget).")
+    if not args.seeds or len(set(args.seeds)) != len(args.seeds):
+        raise SystemExit(f"--seeds must name distinct seeds, got {args.seeds}.")
+    _, categories, _, _, _ = BENCHMARKS[args.benchmark]
     sizes = matched_sizes(args.preset, "metaworld_state")
-    records, missing = {}, []
-    for name in args.policies:
-        if args.table_only and not _finished(args, name, sizes[name][0]):
-            missing.append(name)
-            continue
-        records[name] = run_policy(args, name, sizes[name][0])
-    if not records:
+    runs: dict[str, dict[int, dict]] = {name: {} for name in args.policies}
+    missing = []
+    plan = [(name, seed) for seed in args.seeds for name in args.policies]  # seed-major
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(plan), desc="compare", unit="run", disable=not args.progress)
+    try:
+        for name, seed in plan:
+            bar.set_postfix_str(f"{name} seed {seed}")
+            if args.table_only and not _finished(args, name, seed, sizes[name][0]):
+                missing.append(f"{name} seed {seed}")
+            else:
+                runs[name][seed] = run_policy(args, name, seed, sizes[name][0])
+            bar.update()
+    finally:
+        bar.close()
+    runs = {name: r for name, r in runs.items() if r}
+    if not runs:
         raise SystemExit(f"No finished results under {Path(args.results).with_suffix('')}/ yet.")
+    summaries = {name: policy_summary(r, runs.get("disc")) for name, r in runs.items()}
     out = Path(args.results)
-    summary = {
+    benchmark = (
+        "Meta-World ML45 (train tasks), state observations"
+        if args.benchmark == "ml45"
+        else "Shared scene (3 blocks x 3 bowls), state observations"
+    )
+    record = {
         **started,
-        "benchmark": "Meta-World ML45 (train tasks), state observations",
+        "benchmark": benchmark,
         "settings": asdict(args),
         "not_run": missing,
-        "seeds": {"train_seed": args.seed, "eval_configurations": f"0..{args.eval_episodes - 1}"},
+        "seeds": {"train_seeds": args.seeds, "eval_configurations": f"0..{args.eval_episodes - 1}"},
         "policies": {
             name: {
                 "width": sizes[name][0],
                 "trainable_params": sizes[name][1],
-                "overall_success": rec["overall"],
-                "per_category": {c: v["success"] for c, v in rec["per_category"].items()},
-                "train_seconds": rec["train_seconds"],
-                "eval_seconds": rec["eval_seconds"],
-                "git_commit": rec["git_commit"],
-                "command": rec["command"]
-                if "reused_from" in rec
-                else "python recipes/bc_metaworld.py " + " ".join(rec["comparison_command"]),
-                "results_file": rec.get("reused_from", str(out.with_suffix("") / f"{name}.json")),
+                **summaries[name],
+                "runs": {
+                    seed: {
+                        "overall_success": rec["overall"],
+                        "git_commit": rec["git_commit"],
+                        "command": rec["command"]
+                        if "reused_from" in rec
+                        else f"python recipes/{RECIPES[args.benchmark].name} "
+                        + " ".join(rec["comparison_command"]),
+                        "results_file": rec.get("reused_from", str(result_path(args, name, seed))),
+                    }
+                    for seed, rec in sorted(runs[name].items())
+                },
             }
-            for name, rec in records.items()
+            for name in runs
         },
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(summary, indent=2))
+    atomic_write_text(out, json.dumps(record, indent=2))
+    chart = plot(summaries, out.with_suffix(".png"), categories)
     md = [
-        "# Meta-World ML45 (state): DISC against the baselines, one harness",
+        f"# {benchmark}: DISC against the baselines, one harness",
         "",
-        f"{args.steps} training steps x {args.batch_size} transitions for every policy (seed "
-        f"{args.seed}, AdamW lr {args.lr}, {args.warmup_steps} warm-up, cosine), the same "
-        f"{len(args.tasks) or 45} x {args.demos} expert demos, {args.eval_episodes} novel configurations per task (0..{args.eval_episodes - 1}), "
-        f"chunks: {args.chunk_mode}"
+        f"{args.steps} training steps x {args.batch_size} transitions for every policy (seeds "
+        f"{', '.join(map(str, args.seeds))}; AdamW lr {args.lr}, {args.warmup_steps} warm-up, "
+        f"cosine), the same {len(args.tasks)} x {args.demos} expert demos, {args.eval_episodes} "
+        f"novel configurations per task (0..{args.eval_episodes - 1}), chunks: {args.chunk_mode}"
         + (
             f"; dp samples with {args.dp_inference_steps} DDIM steps."
-            if "dp" in records and args.dp_inference_steps
+            if "dp" in runs and args.dp_inference_steps
             else "."
         ),
-        "Success in %. Widths matched to DISC's trainable count (`python -m disc_modules.policies`).",
+        "Success in %. Widths matched to DISC's trainable count (`python -m disc_modules.policies`). "
+        "Overall: mean over the seeds run, 95% bootstrap interval over their pooled episodes; "
+        "minus DISC: paired difference on the same episodes (bold where the interval excludes 0).",
         "",
-        *table(records, sizes),
+        f"![success per category]({chart.name})",
+        "",
+        *table(summaries, sizes, categories),
         "",
         *([f"Not run under these settings: {', '.join(missing)}.", ""] if missing else []),
         provenance_line(started),
-        "Per-policy commands and per-task results: "
-        f"`{out.with_suffix('')}/<policy>.json` (each records its own commit).",
+        "Per-run commands and per-task results: "
+        f"`{out.with_suffix('')}/<policy>[_seed<k>].json` (each records its own commit).",
         "",
     ]
-    chart = plot(records, out.with_suffix(".png"))
-    md[md.index("") + 3 : md.index("") + 3] = ["", f"![success per category]({chart.name})"]
     atomic_write_text(out.with_suffix(".md"), "\n".join(md))
     print("\n".join(md))
-    return summary
+    return record
 
 
 if __name__ == "__main__":

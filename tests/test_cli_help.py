@@ -12,7 +12,10 @@ ROOT = Path(__file__).resolve().parent.parent
 RECIPES = sorted((ROOT / "recipes").glob("*.py"))
 ENTRY_POINTS = [
     *(["python", str(p.relative_to(ROOT))] for p in sorted((ROOT / "benchmarks").glob("*.py"))),
-    *(["python", "-m", f"disc_modules.{m}"] for m in ("presets", "policies", "stats", "manifold")),
+    *(
+        ["python", "-m", f"disc_modules.{m}"]
+        for m in ("presets", "policies", "stats", "manifold", "envs.shared_scene")
+    ),
 ]
 
 

@@ -307,8 +307,13 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
         and abs(film["trainable_params"] / summary["policies"]["disc"]["trainable_params"] - 1)
         < 0.1
     )
-    assert film["command"].startswith("python recipes/bc_metaworld.py --policy film")
-    assert "--policy film" in film["command"] and f"--width {film['width']}" in film["command"]
+    command = film["runs"]["0"]["command"]
+    assert command.startswith("python recipes/bc_metaworld.py --policy film")
+    assert f"--width {film['width']}" in command and "--seed 0" in command
+    # intervals over episodes, the per-seed success and the paired gap to DISC
+    low, high = film["ci95"]
+    assert low <= film["success"] <= high and list(film["per_seed"]) == ["0"]
+    assert film["vs_disc"]["seeds"] == [0] and len(film["vs_disc"]["ci95"]) == 2
     assert (tmp_path / "cmp.png").stat().st_size > 0
     assert "| film |" in (tmp_path / "cmp.md").read_text()
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)

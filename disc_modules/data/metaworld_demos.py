@@ -5,8 +5,8 @@ task, made visible atomically): a killed collection never leaves a half-written
 task that :func:`load_demos` would read, and rerunning :func:`collect_demos`
 keeps finished tasks and redoes the rest.
 
-Each transition holds the TorchRL VLA keys ``("observation","state")`` (39,
-float32), ``("observation","image")`` in pixel mode (S, S, 3 uint8),
+Each transition holds the TorchRL VLA keys ``("observation","state")`` (39
+float32; 59 in the shared scene), ``("observation","image")`` in pixel mode (S, S, 3 uint8),
 ``"action"`` (4, clipped to [-1, 1]), plus ``"task_id"``, ``"episode"`` (unique
 over the storage) and ``"step"``. Episodes end at the expert's first success.
 
@@ -53,6 +53,7 @@ from disc_modules.envs.metaworld import (
     make_gym_env,
     metaworld_tasks,
     render_image,
+    task_index,
     task_instruction,
 )
 from disc_modules.keys import ACTION_KEY, EPISODE_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, TASK_ID_KEY
@@ -65,7 +66,8 @@ class DemoConfig:
     """What to collect.
 
     Attributes:
-        tasks: Meta-World task names (default: the 45 ML45 train tasks).
+        tasks: Meta-World task names (default: the 45 ML45 train tasks), or
+            shared-scene ones (``metaworld_tasks("shared_scene")``).
         demos_per_task: successful demonstrations per task (paper setting: 100).
         max_attempts_per_task: give up on a task after this many episodes.
         env: observation settings (state or pixels, camera, size, step limit).
@@ -270,7 +272,7 @@ def _collect_locked(root: Path, config: DemoConfig, settings: dict, progress: bo
         (
             str(root),
             t,
-            metaworld_tasks("all").index(t),
+            task_index(t),
             config.demos_per_task,
             config.max_attempts_per_task,
             config.env,

@@ -1,12 +1,14 @@
 """Instruction paraphrases of the Meta-World tasks (paper: 50 for training, 10 held out).
 
 The strings are in ``metaworld_paraphrases.json`` (written for this repo; the
-canonical instruction of each task is its first training string). Three
-instruction sets name what a run trains or evaluates with:
+canonical instruction of each task is its first training string), and for the
+9 shared-scene tasks in ``shared_scene_paraphrases.json`` (12 training, 3
+held-out strings each). Three instruction sets name what a run trains or
+evaluates with:
 
 * ``"canonical"`` -- the one instruction per task of ``metaworld_tasks.json``;
-* ``"train"`` -- the 50 training paraphrases;
-* ``"heldout"`` -- the 10 held-out paraphrases (never seen in training).
+* ``"train"`` -- the training paraphrases (50; shared scene: 12);
+* ``"heldout"`` -- the held-out paraphrases (10; shared scene: 3), never seen in training.
 """
 
 from __future__ import annotations
@@ -23,9 +25,12 @@ INSTRUCTION_SETS = ("canonical", "train", "heldout")
 
 @lru_cache(maxsize=1)
 def load_paraphrases() -> dict[str, dict[str, list[str]]]:
-    """``{task: {"train": [50 strings], "heldout": [10 strings]}}`` for the 50 tasks."""
-    text = resources.files("disc_modules.data").joinpath("metaworld_paraphrases.json").read_text()
-    return json.loads(text)["tasks"]
+    """``{task: {"train": [...], "heldout": [...]}}`` for the 50 Meta-World and 9 shared-scene tasks."""
+    files = resources.files("disc_modules.data")
+    table = {}
+    for name in ("metaworld_paraphrases.json", "shared_scene_paraphrases.json"):
+        table.update(json.loads(files.joinpath(name).read_text())["tasks"])
+    return table
 
 
 def instruction_set(task: str, which: str) -> list[str]:

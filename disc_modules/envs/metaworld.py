@@ -1,4 +1,10 @@
-"""Meta-World v3 tasks: instructions, seeded configurations, gym and TorchRL envs."""
+"""Meta-World v3 tasks: instructions, seeded configurations, gym and TorchRL envs.
+
+The 9 shared-scene tasks (:mod:`disc_modules.envs.shared_scene`: 3 blocks x 3
+bowls in one scene, built on Meta-World's Sawyer) are served by the same
+functions, so every recipe, collector and evaluator runs them unchanged: pass
+their names (``metaworld_tasks("shared_scene")``) where ML45 names go.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +14,15 @@ from functools import lru_cache
 from importlib import resources
 
 import numpy as np
+
+from disc_modules.envs.shared_scene import (
+    SHARED_SCENE_CATEGORIES,
+    SharedSceneEnv,
+    SharedSceneExpert,
+    is_shared_scene_task,
+    shared_scene_instruction,
+    task_pair,
+)
 
 __all__ = [
     "MetaWorldConfig",
@@ -19,8 +34,11 @@ __all__ = [
     "config_seed",
     "make_gym_env",
     "expert_policy",
+    "task_index",
     "DEMO_SEED_BASE",
     "EVAL_SEED_BASE",
+    "SHARED_SCENE_DEMO_SEED_BASE",
+    "SHARED_SCENE_EVAL_SEED_BASE",
 ]
 
 #: Demo episode ``e`` of task ``t`` (index in the 50-task list) uses seed
@@ -30,6 +48,11 @@ __all__ = [
 DEMO_SEED_BASE = 0
 EVAL_SEED_BASE = 1_000_000
 _SEEDS_PER_TASK = 10_000
+#: Shared-scene configurations do not depend on the task: demo / evaluation episode
+#: ``k`` of every shared-scene task starts from the layout of seed ``BASE + k``, so the
+#: 9 tasks share one initial-state distribution and one set of evaluation scenes.
+SHARED_SCENE_DEMO_SEED_BASE = 500_000
+SHARED_SCENE_EVAL_SEED_BASE = 1_500_000
 
 #: The paper's four ML45 categories (appendix table minus the 5 test tasks).
 ML45_CATEGORIES = ("open&close", "pick&place", "press&pull", "others")
@@ -41,31 +64,45 @@ def _task_table() -> dict:
     return json.loads(text)
 
 
+_SPLITS = ("ml45_train", "ml45_test", "all", "shared_scene")
+
+
 def metaworld_tasks(split: str = "ml45_train") -> list[str]:
-    """Task names (without ``-v3``) of ``"ml45_train"`` (45), ``"ml45_test"`` (5) or ``"all"`` (50)."""
+    """Task names (without ``-v3``) of a split.
+
+    ``"ml45_train"`` (45), ``"ml45_test"`` (5), ``"all"`` (the 50 Meta-World
+    tasks) or ``"shared_scene"`` (the 9 tasks of :mod:`disc_modules.envs.shared_scene`).
+    """
+    from disc_modules.envs.shared_scene import SHARED_SCENE_TASKS
+
     table = _task_table()
     if split == "all":
         return table["ml45_train"] + table["ml45_test"]
-    if split not in ("ml45_train", "ml45_test"):
-        raise ValueError(f"split must be 'ml45_train', 'ml45_test' or 'all', got {split!r}.")
+    if split == "shared_scene":
+        return list(SHARED_SCENE_TASKS)
+    if split not in _SPLITS:
+        raise ValueError(f"split must be one of {', '.join(_SPLITS)}; got {split!r}.")
     return list(table[split])
+
+
+def _known_tasks() -> list[str]:
+    return metaworld_tasks("all") + metaworld_tasks("shared_scene")
 
 
 def check_tasks(tasks: list[str]) -> None:
     """Raise ``ValueError`` naming every unknown task and listing the valid ones."""
-    unknown = [t for t in tasks if t.removesuffix("-v3") not in _task_table()["tasks"]]
+    known = set(_known_tasks())
+    unknown = [t for t in tasks if t.removesuffix("-v3") not in known]
     if unknown:
         raise ValueError(
-            f"Unknown Meta-World tasks {unknown}; choose from {', '.join(metaworld_tasks('all'))}."
+            f"Unknown Meta-World tasks {unknown}; choose from {', '.join(_known_tasks())}."
         )
 
 
 def _check_task(task: str) -> str:
     task = task.removesuffix("-v3")
-    if task not in _task_table()["tasks"]:
-        raise ValueError(
-            f"Unknown Meta-World task {task!r}; known: {', '.join(metaworld_tasks('all'))}."
-        )
+    if task not in _task_table()["tasks"] and not is_shared_scene_task(task):
+        raise ValueError(f"Unknown Meta-World task {task!r}; known: {', '.join(_known_tasks())}.")
     return task
 
 
@@ -76,18 +113,37 @@ def task_instruction(task: str, style: str = "natural") -> str:
         return task.replace("-", " ")
     if style != "natural":
         raise ValueError(f"instruction style must be 'natural' or 'name', got {style!r}.")
+    if is_shared_scene_task(task):
+        return shared_scene_instruction(task)
     return _task_table()["tasks"][task]["instruction"]
 
 
 def task_category(task: str) -> str:
-    """The paper's category of ``task`` (one of :data:`ML45_CATEGORIES`)."""
-    return _task_table()["tasks"][_check_task(task)]["category"]
+    """The paper's category of ``task`` (one of :data:`ML45_CATEGORIES`); shared scene: its block."""
+    task = _check_task(task)
+    if is_shared_scene_task(task):
+        return SHARED_SCENE_CATEGORIES[task_pair(task)[0]]
+    return _task_table()["tasks"][task]["category"]
+
+
+def task_index(task: str) -> int:
+    """A stable integer per task: 0-49 the Meta-World tasks, 50-58 the shared-scene ones."""
+    task = _check_task(task)
+    return _known_tasks().index(task)
 
 
 def config_seed(task: str, attempt: int, purpose: str = "demo") -> int:
-    """Seed of the ``attempt``-th initial configuration of ``task`` for ``"demo"`` or ``"eval"``."""
+    """Seed of the ``attempt``-th initial configuration of ``task`` for ``"demo"`` or ``"eval"``.
+
+    Shared-scene tasks: the same seed for every task (one initial-state distribution).
+    """
     if not 0 <= attempt < _SEEDS_PER_TASK:
         raise ValueError(f"attempt must lie in [0, {_SEEDS_PER_TASK}), got {attempt}.")
+    if purpose not in ("demo", "eval"):
+        raise ValueError(f"purpose must be 'demo' or 'eval', got {purpose!r}.")
+    if is_shared_scene_task(_check_task(task)):
+        base = {"demo": SHARED_SCENE_DEMO_SEED_BASE, "eval": SHARED_SCENE_EVAL_SEED_BASE}
+        return base[purpose] + attempt
     base = {"demo": DEMO_SEED_BASE, "eval": EVAL_SEED_BASE}[purpose]
     return base + _SEEDS_PER_TASK * metaworld_tasks("all").index(_check_task(task)) + attempt
 
@@ -133,17 +189,31 @@ def make_gym_env(task: str, config: MetaWorldConfig | None = None, render: bool 
     pixels = config.obs_mode == "pixels" or render
     if config.obs_mode not in ("state", "pixels"):
         raise ValueError(f"obs_mode must be 'state' or 'pixels', got {config.obs_mode!r}.")
-    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](
-        seed=0, render_mode="rgb_array" if pixels else None
-    )
-    env._freeze_rand_vec = False  # draw a new configuration at each reset ...
-    env.seeded_rand_vec = True  # ... from env.np_random, i.e. from env.seed(...)
+    if is_shared_scene_task(task):
+        env = SharedSceneEnv(task, render_mode="rgb_array" if pixels else None)
+    else:
+        env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](
+            seed=0, render_mode="rgb_array" if pixels else None
+        )
+        env._freeze_rand_vec = False  # draw a new configuration at each reset ...
+        env.seeded_rand_vec = True  # ... from env.np_random, i.e. from env.seed(...)
     env.max_path_length = config.max_steps
     if pixels:
         env.camera_name = config.camera
         env.width = env.height = config.image_size
+        import mujoco
+
+        # gymnasium's renderer resolves camera_name to an id only when it is built;
+        # setting the name afterwards (with camera_id None) leaves the free default
+        # camera in place, so the id is resolved here
+        camera_id = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, config.camera)
+        if camera_id < 0:
+            names = [env.model.camera(i).name for i in range(env.model.ncam)]
+            raise ValueError(
+                f"Unknown camera {config.camera!r}; this scene has {', '.join(names)}."
+            )
         renderer = env.mujoco_renderer
-        renderer.camera_name, renderer.camera_id = config.camera, None
+        renderer.camera_name, renderer.camera_id = config.camera, camera_id
         renderer.width = renderer.height = config.image_size
         env.model.vis.global_.offwidth = max(env.model.vis.global_.offwidth, config.image_size)
         env.model.vis.global_.offheight = max(env.model.vis.global_.offheight, config.image_size)
@@ -163,10 +233,14 @@ def render_image(env) -> np.ndarray:
 #: Tasks whose scripted expert this library replaces, with the replacement's version
 #: (recorded per task in a demo store, so a store made with another expert re-collects it).
 EXPERT_VERSIONS: dict[str, str] = {"peg-insert-side": "grasp-hysteresis-v1"}
+#: version of the shared-scene expert (:class:`~disc_modules.envs.shared_scene.SharedSceneExpert`)
+SHARED_SCENE_EXPERT_VERSION = "shared-scene-v1"
 
 
 def expert_version(task: str) -> str:
     """``"metaworld"`` for Meta-World's own expert, else the replacement's version."""
+    if is_shared_scene_task(task):
+        return SHARED_SCENE_EXPERT_VERSION
     return EXPERT_VERSIONS.get(task, "metaworld")
 
 
@@ -187,6 +261,8 @@ def expert_policy(task: str):
     from metaworld.policies import ENV_POLICY_MAP
 
     task = _check_task(task)
+    if is_shared_scene_task(task):
+        return SharedSceneExpert(task)
     if task == "peg-insert-side":
         return _peg_insert_side_expert()
     return ENV_POLICY_MAP[f"{task}-v3"]()

@@ -16,6 +16,7 @@ from disc_modules.envs.metaworld import (
     render_image,
     task_instruction,
 )
+from disc_modules.envs.shared_scene import is_shared_scene_task
 from disc_modules.envs.transforms import InstructionTransform
 from disc_modules.keys import IMAGE_KEY, STATE_KEY
 
@@ -29,7 +30,9 @@ class SeededMetaWorld(gym.Env):
     * actions are clipped to [-1, 1] (as the env does internally);
     * ``terminated`` at the first success, ``truncated`` at ``max_steps``;
     * ``info["success"]`` is a float32 array; observations are float32 (and an
-      upright uint8 image in pixel mode).
+      upright uint8 image in pixel mode);
+    * shared-scene tasks also report ``info["achieved"]`` (int64: the first
+      (block, bowl) pair placed so far, ``3 * block + bowl``, or ``-1``).
     """
 
     metadata = {"render_modes": []}
@@ -43,7 +46,9 @@ class SeededMetaWorld(gym.Env):
         self.video = video
         self._episode = 0
         self._steps = 0
-        spaces = {"mw_state": gym.spaces.Box(-np.inf, np.inf, (39,), np.float32)}
+        self.reports_achieved = is_shared_scene_task(task)
+        state_dim = self.env.observation_space.shape[0]  # 39 (Meta-World) or 59 (shared scene)
+        spaces = {"mw_state": gym.spaces.Box(-np.inf, np.inf, (state_dim,), np.float32)}
         if config.obs_mode == "pixels":
             s = config.image_size
             spaces["mw_image"] = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
@@ -68,7 +73,13 @@ class SeededMetaWorld(gym.Env):
         self._episode += 1
         self._steps = 0
         state, _ = self.env.reset()
-        return self._obs(state), {"success": np.zeros((), np.float32)}
+        return self._obs(state), self._info(False, -1)
+
+    def _info(self, success: bool, achieved: int) -> dict:
+        info = {"success": np.asarray(success, np.float32)}
+        if self.reports_achieved:
+            info["achieved"] = np.asarray(achieved, np.int64)
+        return info
 
     def step(self, action):
         state, reward, _, _, info = self.env.step(np.clip(action, -1.0, 1.0))
@@ -80,7 +91,7 @@ class SeededMetaWorld(gym.Env):
             float(reward),
             success,
             truncated and not success,
-            {"success": np.asarray(success, np.float32)},
+            self._info(success, info.get("achieved", -1)),
         )
 
     def close(self):
@@ -100,14 +111,14 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
     ``video=True`` adds the camera frame as ``"pixels"`` (HWC uint8) for
     :func:`disc_modules.video.record_episode`.
     """
-    base = GymWrapper(SeededMetaWorld(task, seeds, config, video), device=device)
-    # reads info["success"]; the spec is given so that no dummy rollout (which
-    # would consume a configuration seed) is needed to discover it
-    base.set_info_dict_reader(
-        default_info_dict_reader(
-            ["success"], spec=Composite(success=Unbounded((), dtype=torch.float32))
-        )
-    )
+    gym_env = SeededMetaWorld(task, seeds, config, video)
+    base = GymWrapper(gym_env, device=device)
+    # reads info["success"] (and "achieved"); the spec is given so that no dummy
+    # rollout (which would consume a configuration seed) is needed to discover it
+    info_spec = {"success": Unbounded((), dtype=torch.float32)}
+    if gym_env.reports_achieved:
+        info_spec["achieved"] = Unbounded((), dtype=torch.int64)
+    base.set_info_dict_reader(default_info_dict_reader(list(info_spec), spec=Composite(info_spec)))
     in_keys, out_keys = ["mw_state"], [STATE_KEY]
     if config.obs_mode == "pixels":
         in_keys.append("mw_image")
@@ -136,7 +147,7 @@ def make_torchrl_env(
 ):
     """A TorchRL env of ``task`` that cycles through the given configuration seeds.
 
-    Observations: ``("observation","state")`` (39, float32), for pixels also
+    Observations: ``("observation","state")`` (39 float32; shared scene: 59), for pixels also
     ``("observation","image")`` (S, S, 3 uint8); ``"language_instruction"``;
     ``"success"`` (bool, from ``info["success"]``). Episodes stop at the step
     limit or at the first success (success "at any step" is then the last step's).
