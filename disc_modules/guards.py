@@ -139,12 +139,14 @@ def check_pickle_free(root: str | Path) -> None:
             )
 
 
-def check_run_settings(out_dir: str | Path, settings: dict) -> None:
+def check_run_settings(out_dir: str | Path, settings: dict, defaults: dict | None = None) -> None:
     """Resume ``out_dir`` only with the settings it was started with; record them if new.
 
     Args:
         out_dir: the run directory (checkpoints, logs, exported policy).
         settings: everything that changes what the run computes (JSON values).
+        defaults: values of settings added after a run was started (absent from its
+            record): such a run is resumed when the setting is at this default.
 
     Raises:
         UsageError: ``out_dir`` holds a run with other settings; lists each difference.
@@ -153,7 +155,9 @@ def check_run_settings(out_dir: str | Path, settings: dict) -> None:
     path = out_dir / RUN_SETTINGS_FILE
     settings = json.loads(json.dumps(settings))  # tuples -> lists, as they read back
     if path.exists():
-        before = json.loads(path.read_text())
+        recorded = json.loads(path.read_text())
+        fill = json.loads(json.dumps(defaults or {}))
+        before = {**{k: v for k, v in fill.items() if k in settings}, **recorded}
         changed = sorted(set(before) | set(settings))
         changed = [k for k in changed if before.get(k) != settings.get(k)]
         if changed:

@@ -19,7 +19,7 @@ import json
 import os
 import sys
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -73,6 +73,10 @@ class Args:
     demos: int = arg(100, "successful expert demos per task")
     obs: str = arg("state", "observation mode", choices=["state", "pixels"])
     camera: str = arg("corner2", "camera for --obs pixels")
+    image_size: int = arg(128, "image side in pixels for --obs pixels (small values: smoke runs)")
+    max_steps: int = arg(
+        500, "episode step limit for demos and evaluation (Meta-World: 500; smaller: smoke runs)"
+    )
     policy: str = arg(
         "disc", "policy family", choices=["disc", "hyperzero", "hypogen", "film", "octo", "dp"]
     )
@@ -366,7 +370,10 @@ def check_args(args: Args, argv=None) -> None:
     dupes = sorted({t for t in args.tasks if args.tasks.count(t) > 1})
     if dupes:
         raise UsageError(f"--tasks names {dupes} more than once; name each task once.")
-    for flag in ("demos", "steps", "batch_size", "tasks_per_batch", "horizon", "eval_episodes"):
+    for flag in (
+        "demos", "steps", "batch_size", "tasks_per_batch", "horizon", "eval_episodes",
+        "image_size", "max_steps",
+    ):  # fmt: skip
         if getattr(args, flag) < 1:
             raise UsageError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}.")
     if args.checkpoint_every < 1 or args.eval_workers < 1:
@@ -448,7 +455,8 @@ def main(argv=None, args_class: type = Args) -> dict:
         check_args(args, argv)
         if not args.eval_only:
             settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
-            check_run_settings(args.out_dir, settings)
+            defaults = {f.name: getattr(args_class(), f.name) for f in fields(args_class)}
+            check_run_settings(args.out_dir, settings, defaults)
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
     if args.videos or args.video_tasks:
@@ -456,7 +464,9 @@ def main(argv=None, args_class: type = Args) -> dict:
 
         check_video_writer()  # fail before training, not after
     device = resolve_device(args.device)
-    env_config = MetaWorldConfig(obs_mode=args.obs, camera=args.camera)
+    env_config = MetaWorldConfig(
+        obs_mode=args.obs, camera=args.camera, image_size=args.image_size, max_steps=args.max_steps
+    )
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
     train_seconds = None
     if args.eval_only:
@@ -491,6 +501,7 @@ def main(argv=None, args_class: type = Args) -> dict:
         args.tasks,
         EvalConfig(
             episodes_per_task=args.eval_episodes,
+            max_steps=args.max_steps,
             chunk_mode=args.chunk_mode,
             ensemble_decay=args.ensemble_decay,
             num_workers=args.eval_workers,

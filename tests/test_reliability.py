@@ -239,6 +239,12 @@ def test_run_directory_resumes_only_with_its_own_settings(tmp_path):
     (legacy / "checkpoints").mkdir(parents=True)
     with pytest.raises(UsageError, match="cannot be checked"):
         check_run_settings(legacy, {"seed": 0})
+    # a setting added after the run started: resumable at its default, not otherwise
+    check_run_settings(tmp_path, {"seed": 0, "lr": 1e-3, "tasks": ["a", "b"], "size": 128},
+                       defaults={"size": 128})  # fmt: skip
+    with pytest.raises(UsageError, match=r"size: 128 -> 32"):
+        check_run_settings(tmp_path, {"seed": 0, "lr": 1e-3, "tasks": ["a", "b"], "size": 32},
+                           defaults={"size": 128})  # fmt: skip
 
 
 def _recipe():

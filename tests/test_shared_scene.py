@@ -230,6 +230,7 @@ def test_recipe_smoke(tmp_path):
         "--tasks", "red-block-in-yellow-bowl", "green-block-in-white-bowl",
         "--demos", "2", "--steps", "4", "--warmup-steps", "1", "--batch-size", "16",
         "--tasks-per-batch", "2", "--eval-episodes", "1", "--confusion-episodes", "1",
+        "--max-steps", "150",
         "--data-dir", str(tmp_path / "demos"), "--out-dir", str(tmp_path / "run"),
         "--results", str(results), "--threads", "1", "--no-progress", "--logger", "none",
     ]  # fmt: skip
@@ -268,3 +269,25 @@ def test_the_camera_flag_picks_the_camera():
     assert np.abs(frames[0] - frames[1]).mean() > 5 and np.abs(frames[2] - frames[3]).mean() > 5
     with pytest.raises(ValueError, match="corner2"):
         make_gym_env("reach", MetaWorldConfig(obs_mode="pixels", camera="front"))
+
+
+def test_recipe_pixels_smoke(tmp_path):
+    """--obs pixels at 32 px: images are collected, the ResNet policy trains and is evaluated."""
+    import json
+
+    results = tmp_path / "results.json"
+    cmd = [
+        sys.executable, str(REPO / "recipes" / "bc_shared_scene.py"),
+        "--tasks", "blue-block-in-purple-bowl", "--obs", "pixels", "--image-size", "32",
+        "--demos", "1", "--steps", "2", "--warmup-steps", "1", "--batch-size", "8",
+        "--tasks-per-batch", "1", "--eval-episodes", "1", "--confusion-episodes", "0",
+        "--max-steps", "150",
+        "--data-dir", str(tmp_path / "demos"), "--out-dir", str(tmp_path / "run"),
+        "--results", str(results), "--threads", "1", "--no-progress", "--logger", "none",
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    record = json.loads(results.read_text())
+    assert record["observation"] == "pixels" and record["args"]["image_size"] == 32
+    assert record["per_task"]["blue-block-in-purple-bowl"]["mean_length"] <= 150
+    assert "confusion" not in record
