@@ -222,36 +222,6 @@ def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader():
     assert len(reader["labels"]) == len(BLOCKS) * len(BOWLS) + 1
 
 
-def test_recipe_smoke(tmp_path):
-    """Collect -> train -> evaluate -> confusion on 2 tasks with tiny budgets, in a subprocess."""
-    results = tmp_path / "results.json"
-    cmd = [
-        sys.executable, str(REPO / "recipes" / "bc_shared_scene.py"),
-        "--tasks", "red-block-in-yellow-bowl", "green-block-in-white-bowl",
-        "--demos", "2", "--steps", "4", "--warmup-steps", "1", "--batch-size", "16",
-        "--tasks-per-batch", "2", "--eval-episodes", "1", "--confusion-episodes", "1",
-        "--max-steps", "150",
-        "--data-dir", str(tmp_path / "demos"), "--out-dir", str(tmp_path / "run"),
-        "--results", str(results), "--threads", "1", "--no-progress", "--logger", "none",
-    ]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    import json
-
-    record = json.loads(results.read_text())
-    assert record["benchmark"].startswith("Shared scene")
-    assert set(record["per_task"]) == {"red-block-in-yellow-bowl", "green-block-in-white-bowl"}
-    assert len(record["confusion"]["counts"]) == 9
-    assert (tmp_path / "results_confusion.png").stat().st_size > 0
-    assert "Language swap" in results.with_suffix(".md").read_text()
-    # mixing the two families is refused before any work
-    bad = subprocess.run(
-        [*cmd[:2], "--tasks", "reach", "red-block-in-yellow-bowl", "--out-dir", str(tmp_path / "x")],
-        capture_output=True, text=True, cwd=REPO, timeout=120,
-    )  # fmt: skip
-    assert bad.returncode != 0 and "mixes shared-scene and Meta-World" in bad.stderr
-
-
 def test_the_camera_flag_picks_the_camera():
     """gymnasium resolves a camera name only at construction: make_gym_env sets the id."""
     from disc_modules.envs.metaworld import MetaWorldConfig, make_gym_env, render_image
@@ -271,23 +241,50 @@ def test_the_camera_flag_picks_the_camera():
         make_gym_env("reach", MetaWorldConfig(obs_mode="pixels", camera="front"))
 
 
-def test_recipe_pixels_smoke(tmp_path):
-    """--obs pixels at 32 px: images are collected, the ResNet policy trains and is evaluated."""
+def _run_recipe(tmp_path, *flags: str) -> dict:
+    """Run bc_shared_scene.py with tiny budgets in a subprocess; its results record."""
     import json
 
     results = tmp_path / "results.json"
     cmd = [
-        sys.executable, str(REPO / "recipes" / "bc_shared_scene.py"),
-        "--tasks", "blue-block-in-purple-bowl", "--obs", "pixels", "--image-size", "32",
-        "--demos", "1", "--steps", "2", "--warmup-steps", "1", "--batch-size", "8",
-        "--tasks-per-batch", "1", "--eval-episodes", "1", "--confusion-episodes", "0",
-        "--max-steps", "150",
+        sys.executable, str(REPO / "recipes" / "bc_shared_scene.py"), *flags,
+        "--steps", "4", "--warmup-steps", "1", "--eval-episodes", "1", "--max-steps", "150",
         "--data-dir", str(tmp_path / "demos"), "--out-dir", str(tmp_path / "run"),
         "--results", str(results), "--threads", "1", "--no-progress", "--logger", "none",
     ]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    record = json.loads(results.read_text())
+    return json.loads(results.read_text())
+
+
+def test_recipe_smoke(tmp_path):
+    """Collect -> train -> evaluate -> confusion on 2 tasks with tiny budgets, in a subprocess."""
+    tasks = ["red-block-in-yellow-bowl", "green-block-in-white-bowl"]
+    record = _run_recipe(
+        tmp_path, "--tasks", *tasks, "--demos", "2", "--batch-size", "16",
+        "--tasks-per-batch", "2", "--confusion-episodes", "1",
+    )  # fmt: skip
+    assert record["benchmark"].startswith("Shared scene")
+    assert set(record["per_task"]) == set(tasks)
+    assert len(record["confusion"]["counts"]) == 9
+    assert (tmp_path / "results_confusion.png").stat().st_size > 0
+    assert "Language swap" in (tmp_path / "results.md").read_text()
+    # mixing the two families is refused before any work
+    bad = subprocess.run(
+        [sys.executable, str(REPO / "recipes" / "bc_shared_scene.py"),
+         "--tasks", "reach", "red-block-in-yellow-bowl", "--out-dir", str(tmp_path / "x")],
+        capture_output=True, text=True, cwd=REPO, timeout=120,
+    )  # fmt: skip
+    assert bad.returncode != 0 and "mixes shared-scene and Meta-World" in bad.stderr
+
+
+def test_recipe_pixels_smoke(tmp_path):
+    """--obs pixels at 32 px: images are collected, the ResNet policy trains and is evaluated."""
+    record = _run_recipe(
+        tmp_path, "--tasks", "blue-block-in-purple-bowl", "--obs", "pixels", "--image-size",
+        "32", "--demos", "1", "--batch-size", "8", "--tasks-per-batch", "1",
+        "--confusion-episodes", "0",
+    )  # fmt: skip
     assert record["observation"] == "pixels" and record["args"]["image_size"] == 32
     assert record["per_task"]["blue-block-in-purple-bowl"]["mean_length"] <= 150
     assert "confusion" not in record
