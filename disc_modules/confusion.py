@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torchrl.envs import SerialEnv
 
+from disc_modules.console import StageLines
 from disc_modules.envs.metaworld import MetaWorldConfig, config_seed
 from disc_modules.envs.shared_scene import BLOCKS, BOWLS, SHARED_SCENE_TASKS
 from disc_modules.evaluate import TemporalEnsemble
@@ -85,6 +86,7 @@ def instruction_confusion(
     counts = np.zeros((len(tasks), len(ACHIEVED_LABELS)), dtype=np.int64)
     per_episode = []
     start = time.perf_counter()
+    lines = StageLines(episodes, "confusion scene", enabled=not progress)
     policy.eval()
     try:
         with torch.inference_mode():
@@ -105,6 +107,7 @@ def instruction_confusion(
                 per_episode.append(achieved)
                 for i, a in enumerate(achieved):
                     counts[i, a if a >= 0 else len(ACHIEVED_LABELS) - 1] += 1
+                lines.update(followed=float(np.trace(counts[:, :9]) / counts.sum()))
     finally:
         env.close()
     rates = counts / counts.sum(1, keepdims=True)

@@ -28,6 +28,7 @@ from torchrl.data import Composite, NonTensor, Stacked, TensorSpec
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 
+from disc_modules.console import StageLines
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY
 
 __all__ = ["TemporalEnsemble", "EvalConfig", "make_task_env", "evaluate_tasks", "summarize"]
@@ -264,6 +265,8 @@ def evaluate_tasks(
     start = time.perf_counter()
     lengths: list[torch.Tensor] = []
     successes: list[torch.Tensor] = []
+    # without a bar (a runner's log file): a line every 10% of the rounds
+    lines = StageLines(config.episodes_per_task, "eval round", enabled=not progress)
     evaluator = Evaluator(
         env,
         actor,
@@ -288,6 +291,7 @@ def evaluate_tasks(
                 # envs terminate at the first success; anything else runs to the limit (truncated)
                 successes.append(~episodes["truncated"][order])
                 lengths.append(length)
+                lines.update(success=float(torch.stack(successes).float().mean()))
     finally:
         evaluator.shutdown()
         env.close()

@@ -77,3 +77,23 @@ def test_help_runs_and_every_flag_is_documented(cmd):
         "(default: None)" not in proc.stdout
         and "default: the preset's) (default" not in proc.stdout
     )
+
+
+def test_stage_lines_print_at_each_fraction_and_after_a_resume(capsys):
+    """Runs without a bar (runner log files) get a plain line per 10% of a stage."""
+    from disc_modules.console import StageLines
+
+    lines = StageLines(30, "train step")
+    for _ in range(30):
+        lines.update(loss=0.25)
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 10 and out[0].startswith("train step 3/30 (10%) loss=0.25")
+    assert out[-1].startswith("train step 30/30 (100%)") and "ETA" in out[-1]
+    resumed = StageLines(30, "train step", initial=14)  # picks up at the next tenth
+    for _ in range(16):
+        resumed.update()
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("train step 15/30") and len(out) == 6
+    quiet = StageLines(30, "eval round", enabled=False)
+    quiet.update(30)
+    assert capsys.readouterr().out == ""

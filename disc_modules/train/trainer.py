@@ -34,7 +34,7 @@ from torchrl.checkpoint import Checkpoint, GlobalRNGState, StopOnSignal
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.objectives import BCLoss
 
-from disc_modules.console import BCLOSS_ANNOTATION_WARNING
+from disc_modules.console import BCLOSS_ANNOTATION_WARNING, StageLines
 from disc_modules.data.sampler import TaskGroupedSampler
 from disc_modules.guards import atomic_write_text, check_pickle_free
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, TASK_ID_KEY
@@ -392,6 +392,10 @@ class BCTrainer:
             desc="train",
             disable=not (c.progress and self.is_main),
         )
+        # without a bar (e.g. a runner's log file): a plain line every 10% of the steps
+        self._lines = StageLines(
+            c.steps, "train step", self.progress.step, enabled=self.is_main and not c.progress
+        )
         stats = {
             "step": self.progress.step,
             "loss": float("nan"),
@@ -455,6 +459,7 @@ class BCTrainer:
             if step % c.checkpoint_every == 0 and step < c.steps:
                 self.save()
             bar.update()
+            self._lines.update(loss=stats["loss"], samples_per_s=round(stats["samples_per_s"]))
 
 
 def fit_and_save(
