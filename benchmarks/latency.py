@@ -1,6 +1,6 @@
 """Inference latency: "generate once, act many" against entangled baselines.
 
-    python benchmarks/latency.py [--device cpu|cuda] [--preset paper|cpu] [--output PATH]
+    python benchmarks/latency.py [--device cpu|cuda] [--preset paper|cpu] [--results PATH]
 
 Measures, in inference mode, after warm-up, median and interquartile range over
 ``--runs`` repetitions:
@@ -9,7 +9,7 @@ Measures, in inference mode, after warm-up, median and interquartile range over
 (b) the generated target policy's step at batch 1;
 (c) the full control step at batch 1 (encode two 128 px cameras + proprio, then
     the action) for DISC (parameters cached), the Octo-style transformer and
-    Diffusion Policy (``--dp-steps`` DDIM steps, paper: 100), the baselines
+    Diffusion Policy (``--dp-inference-steps`` DDIM steps, paper: 100), the baselines
     sized to DISC's trainable parameter count;
 (d) that step split: the shared observation encoding alone, and each policy's
     action head on precomputed features (what the method changes).
@@ -96,7 +96,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--runs", type=int, default=50, help="timed runs per row (default: 50)")
     parser.add_argument("--warmup", type=int, default=5, help="untimed runs first (default: 5)")
     parser.add_argument(
-        "--dp-steps", type=int, default=100, help="Diffusion Policy DDIM steps (paper: 100)"
+        "--dp-inference-steps",
+        "--dp-steps",
+        dest="dp_steps",
+        type=int,
+        default=100,
+        help="Diffusion Policy DDIM steps (paper: 100; --dp-steps: the old spelling)",
     )
     parser.add_argument("--dp-runs", type=int, default=None, help="runs for DP (default: --runs)")
     parser.add_argument(
@@ -110,9 +115,19 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--tiny", action="store_true", help="tiny models and 3 runs (tests)")
     parser.add_argument(
-        "--output", default=None, help="JSON path (default: results/latency_<device>.json)"
+        "--results",
+        "--output",
+        dest="output",
+        default=None,
+        help="results JSON, a .md beside (default: results/latency_<device>.json; --output: "
+        "the old spelling)",
+    )
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: all)"
     )
     args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     if args.tiny:
         args.runs, args.warmup, args.dp_steps, args.image_size = 3, 1, 2, 32

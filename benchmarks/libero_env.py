@@ -5,7 +5,7 @@
 Needs the ``libero`` extra. Times one task's TorchRL env (``make_libero_env``):
 construction, ``reset()`` (init state + 10 settle steps) and ``step()`` with zero
 actions (agentview + eye-in-hand rendered at ``--image-size``), then estimates a
-full evaluation of ``--eval-tasks`` x ``--eval-episodes`` episodes from the
+full evaluation of ``--num-eval-tasks`` x ``--eval-episodes`` episodes from the
 measured times, ``--mean-steps`` steps per episode (an assumption: successes end
 early) and ``--policy-ms`` of policy time per step (the two ResNet-18s at batch 1 on
 this CPU, from ``benchmarks/latency.py``). Writes JSON + Markdown.
@@ -46,7 +46,12 @@ def main(argv=None) -> dict:
         "--fast-render", action="store_true", help="no shadows / reflections / multisampling"
     )
     parser.add_argument(
-        "--eval-tasks", type=int, default=90, help="tasks of the extrapolated full evaluation"
+        "--num-eval-tasks",
+        "--eval-tasks",
+        dest="eval_tasks",
+        type=int,
+        default=90,
+        help="number of tasks of the extrapolated full evaluation (--eval-tasks: the old spelling)",
     )
     parser.add_argument(
         "--eval-episodes", type=int, default=20, help="episodes per task of that evaluation"
@@ -58,9 +63,18 @@ def main(argv=None) -> dict:
         "--policy-ms", type=float, default=45.0, help="assumed policy time per step (ms)"
     )
     parser.add_argument(
-        "--output", default="results/libero_env_cpu.json", help="results JSON (.md beside)"
+        "--results",
+        "--output",
+        dest="output",
+        default="results/libero_env_cpu.json",
+        help="results JSON, a .md beside (--output: the old spelling)",
+    )
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: all)"
     )
     args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     from disc_modules.envs.libero import make_libero_env
 
     t0 = time.perf_counter()

@@ -333,11 +333,26 @@ def main(argv=None) -> dict:
         "--profile", action="store_true", help="record each training row's top ops by self time"
     )
     parser.add_argument("--tiny", action="store_true", help="tiny models, batch 32 (tests)")
-    parser.add_argument("--output", default=None, help="results JSON (a .md is written beside)")
+    parser.add_argument(
+        "--results",
+        "--output",
+        dest="output",
+        default=None,
+        help="results JSON, a .md is written beside (default: "
+        "results/throughput_<device>_<obs>.json; --output: the old spelling)",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads per configuration (default: all)",
+    )
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--widths-json", default=None, help=argparse.SUPPRESS)
     raw = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(raw)
+    if args.threads:  # the per-configuration processes get the same flag
+        torch.set_num_threads(args.threads)
     if args.tiny:
         args.batch_size, args.steps, args.per_sample_steps, args.image_size = 32, 1, 1, 32
     args.scratch = Path(tempfile.gettempdir()) / "disc_throughput"
@@ -358,6 +373,8 @@ def main(argv=None) -> dict:
     ]  # fmt: skip
     if args.tiny:
         child_argv.append("--tiny")
+    if args.threads:
+        child_argv += ["--threads", str(args.threads)]
     if args.profile:
         child_argv.append("--profile")
     rows: dict = {}

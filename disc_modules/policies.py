@@ -35,6 +35,8 @@ __all__ = [
     "POLICIES",
     "SIZE_KNOBS",
     "build_policy",
+    "policy_size",
+    "OBS_LAYOUTS",
     "count_trainable",
     "match_width",
     "matched_sizes",
@@ -147,11 +149,19 @@ def _obs(obs: str) -> tuple[ObsEncoderConfig, int]:
     """The observation config and action width of a benchmark name."""
     from disc_modules.presets import libero_obs_config, metaworld_obs_config
 
-    if obs == "metaworld_state":
+    if obs in ("metaworld_state", "state"):
         return metaworld_obs_config(), 4
+    if obs == "shared_scene_state":
+        from disc_modules.envs.shared_scene import STATE_DIM
+
+        return metaworld_obs_config(state_dim=STATE_DIM), 4
     if obs == "libero":
         return libero_obs_config(), 7
-    raise ValueError(f"obs must be 'metaworld_state' or 'libero', got {obs!r}")
+    raise ValueError(f"obs must be one of {', '.join(OBS_LAYOUTS)}; got {obs!r}.")
+
+
+#: observation layouts the sizes can be counted with (``"state"`` = ``"metaworld_state"``)
+OBS_LAYOUTS = ("metaworld_state", "state", "shared_scene_state", "libero")
 
 
 def matched_sizes(
@@ -161,8 +171,9 @@ def matched_sizes(
 
     Args:
         preset: the DISC preset whose trainable count is the budget.
-        obs: ``"metaworld_state"`` (39-dim state, 4-dim action) or ``"libero"`` (two cameras +
-            proprio, 7-dim action).
+        obs: ``"metaworld_state"`` (39-dim state, 4-dim action; ``"state"`` is the same),
+            ``"shared_scene_state"`` (59-dim state) or ``"libero"`` (two cameras + proprio,
+            7-dim action).
         text_encoder: reused if given (loading MiniLM takes a second).
     """
     text = text_encoder or FrozenTextEncoder.from_config()
@@ -185,6 +196,21 @@ def matched_sizes(
     return sizes
 
 
+def policy_size(
+    name: str,
+    width: int | None,
+    preset: str = "cpu",
+    obs: str = "metaworld_state",
+    text_encoder: FrozenTextEncoder | None = None,
+) -> int:
+    """Trainable parameters of policy ``name`` at size knob ``width`` (``None``: its default)."""
+    text = text_encoder or FrozenTextEncoder.from_config()
+    obs_config, action_dim = _obs(obs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return count_trainable(build_policy(name, text, obs_config, action_dim, 8, preset, width))
+
+
 def main() -> None:  # pragma: no cover - CLI
     parser = argparse.ArgumentParser(
         description="Trainable parameters of every policy, matched to DISC."
@@ -194,9 +220,10 @@ def main() -> None:  # pragma: no cover - CLI
     )
     parser.add_argument(
         "--obs",
-        default="metaworld_state",
-        choices=["metaworld_state", "libero"],
-        help="observation encoder the sizes are counted with (default: metaworld_state)",
+        default="state",
+        choices=list(OBS_LAYOUTS),
+        help="observation layout the sizes are counted with: state (Meta-World, 39 values; "
+        "metaworld_state is the same), shared_scene_state (59), libero (2 cameras + proprio)",
     )
     args = parser.parse_args()
     text = FrozenTextEncoder.from_config()

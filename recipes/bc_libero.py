@@ -1,10 +1,10 @@
 """LIBERO end to end: import the official demos -> BC training -> evaluation in the simulator.
 
-    python recipes/bc_libero.py --data-dir /path/to/libero_90            # the HDF5 files of a suite
-    python recipes/bc_libero.py --data-dir DIR --suite libero_10 --preset paper --device cuda
+    python recipes/bc_libero.py --hdf5-dir /path/to/libero_90            # the HDF5 files of a suite
+    python recipes/bc_libero.py --hdf5-dir DIR --suite libero_10 --preset paper --device cuda
     python recipes/bc_libero.py --smoke                                  # whole path on tiny written data
 
-The demonstration files are not in any package: without ``--data-dir`` the
+The demonstration files are not in any package: without ``--hdf5-dir`` the
 recipe says how to obtain them and exits with status 2. Evaluation needs the
 ``libero`` extra (``pip install -e .[libero]``). Every stage resumes like the
 Meta-World recipe (import is idempotent, training restarts from its checkpoint).
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -59,11 +60,11 @@ from disc_modules.report import write_report  # noqa: E402
 from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
 from disc_modules.video import check_video_writer, record_episode  # noqa: E402
 
-HOW_TO_GET_DATA = """No LIBERO demonstrations given (--data-dir).
+HOW_TO_GET_DATA = """No LIBERO demonstrations given (--hdf5-dir).
 The demo HDF5 files are not shipped by any package. Download the suite you want
 (libero_90, libero_10, libero_spatial, libero_object, libero_goal) from the LIBERO
 release ('datasets'), or its no-op-filtered regeneration, unpack it, and run
-    python recipes/bc_libero.py --data-dir /path/to/libero_90 --suite libero_90
+    python recipes/bc_libero.py --hdf5-dir /path/to/libero_90 --suite libero_90
 (or try the whole pipeline on tiny generated data: python recipes/bc_libero.py --smoke)."""
 
 
@@ -71,7 +72,7 @@ release ('datasets'), or its no-op-filtered regeneration, unpack it, and run
 class Args:
     """LIBERO behaviour cloning with DISC or a baseline (import, train, evaluate, report)."""
 
-    data_dir: str | None = arg(None, "folder holding the suite's *.hdf5 demo files")
+    hdf5_dir: str | None = arg(None, "folder holding the suite's official *.hdf5 demo files")
     suite: str = arg("libero_90", "LIBERO suite", choices=list(LIBERO_SUITES))
     policy: str = arg(
         "disc", "policy family", choices=["disc", "hyperzero", "hypogen", "film", "octo", "dp"]
@@ -117,7 +118,9 @@ class Args:
     )
     seed: int = arg(0, "training seed")
     device: str = arg("auto", "auto, cpu or cuda")
-    store_dir: str | None = arg(None, "imported data (default: data/libero/<suite>_<size>px)")
+    data_dir: str | None = arg(
+        None, "demo store the HDF5 files are imported into (default: data/libero/<suite>_<size>px)"
+    )
     out_dir: str = arg("runs/bc_libero", "logs and checkpoints")
     checkpoint_every: int = arg(1000, "training steps between checkpoints")
     results: str | None = arg(
@@ -127,7 +130,12 @@ class Args:
     overwrite: bool = arg(False, "replace an existing results file")
     eval_only: bool = arg(False, "skip import and training; evaluate --checkpoint")
     checkpoint: str | None = arg(None, "policy .safetensors for --eval-only")
-    smoke: bool = arg(False, "run the whole path on tiny generated data (2 tasks, few steps)")
+    smoke: bool = arg(
+        False,
+        "run the whole path on tiny generated data (2 tasks, 32 px, few steps); its temporary "
+        "data is removed at the end (name --results / --out-dir to keep the report / run)",
+    )
+    threads: int | None = arg(None, "torch CPU threads (default: all cores)")
     logger: str = arg("csv", "training logger", choices=["csv", "tensorboard", "wandb", "none"])
     compile: bool = arg(False, "torch.compile the policy modules")
     progress: bool = arg(True, "progress bars")
@@ -166,7 +174,7 @@ def smoke_data(folder: Path, suite: str, image_size: int) -> list[str]:
 RUN_INDEPENDENT = (
     "progress", "out_dir", "results", "overwrite", "logger", "videos", "eval_only", "checkpoint",
     "checkpoint_every", "chunk_mode", "eval_episodes", "eval_tasks", "eval_workers", "compile",
-    "fast_render", "smoke",
+    "fast_render", "smoke", "threads",
 )  # fmt: skip
 
 
@@ -186,8 +194,13 @@ def check_args(args: Args) -> None:
             raise UsageError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}.")
     if args.checkpoint_every < 1 or args.eval_workers < 1 or args.image_size < 8:
         raise UsageError("--checkpoint-every and --eval-workers must be >= 1, --image-size >= 8.")
-    if args.data_dir and Path(args.data_dir).exists() and not Path(args.data_dir).is_dir():
-        raise UsageError(f"--data-dir {args.data_dir} is a file; pass the folder of *.hdf5 files.")
+    if args.hdf5_dir and Path(args.hdf5_dir).exists() and not Path(args.hdf5_dir).is_dir():
+        raise UsageError(f"--hdf5-dir {args.hdf5_dir} is a file; pass the folder of *.hdf5 files.")
+    if args.data_dir and any(Path(args.data_dir).glob("*.hdf5")):
+        raise UsageError(
+            f"--data-dir {args.data_dir} holds *.hdf5 files: --data-dir is the imported demo store "
+            "(as in bc_metaworld.py); pass the folder of official demos as --hdf5-dir."
+        )
     if args.eval_only:
         if not args.checkpoint:
             raise UsageError("--eval-only needs --checkpoint PATH (a policy .safetensors).")
@@ -206,17 +219,30 @@ def main(argv=None) -> dict | None:
     plain_logs()  # no ANSI colour codes in log files
     started = provenance()  # the commit and command of the code that runs, not of a later HEAD
     args = parse_dataclass(Args, argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.smoke:
         tmp = Path(tempfile.mkdtemp(prefix="disc_libero_smoke_"))
-        args.data_dir = args.data_dir or str(tmp / "hdf5")
-        smoke_data(Path(args.data_dir), args.suite, 32)
+        args.hdf5_dir = args.hdf5_dir or str(tmp / "hdf5")
+        smoke_data(Path(args.hdf5_dir), args.suite, 32)
         args.image_size, args.steps, args.batch_size, args.tasks_per_batch = 32, 2, 8, 2
         args.eval_episodes, args.warmup_steps, args.preset = 1, 1, "cpu"
         args.videos = min(args.videos, 1)
-        args.store_dir = args.store_dir or str(tmp / "store")
-        args.out_dir = str(tmp / "run")
+        args.data_dir = args.data_dir or str(tmp / "store")
+        if args.out_dir == Args.out_dir:  # not named: checkpoints and videos go with the rest
+            args.out_dir = str(tmp / "run")
         args.results = args.results or str(tmp / "results.json")
-    if not args.eval_only and not args.data_dir:
+        try:
+            return run(args, started)
+        finally:  # the imported store, checkpoints and videos take ~375 MB per smoke run
+            shutil.rmtree(tmp, ignore_errors=True)
+            print(f"smoke: removed the temporary data in {tmp}", flush=True)
+    return run(args, started)
+
+
+def run(args: Args, started: dict) -> dict | None:
+    """Import, train, evaluate and report (``main`` after the smoke set-up)."""
+    if not args.eval_only and not args.hdf5_dir:
         print(HOW_TO_GET_DATA, file=sys.stderr)
         sys.exit(2)
     try:
@@ -228,7 +254,7 @@ def main(argv=None) -> dict | None:
     device = resolve_device(args.device)
     preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
-    store = args.store_dir or f"data/libero/{args.suite}_{args.image_size}px"
+    store = args.data_dir or f"data/libero/{args.suite}_{args.image_size}px"
     train_seconds = None
     if args.eval_only:
         checkpoint = Path(args.checkpoint)
@@ -236,7 +262,7 @@ def main(argv=None) -> dict | None:
     else:
         t0 = time.perf_counter()
         import_libero(
-            args.data_dir,
+            args.hdf5_dir,
             store,
             args.suite,
             LiberoImportConfig(image_size=args.image_size, flip=args.flip),

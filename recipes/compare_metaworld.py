@@ -41,7 +41,7 @@ from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
 from disc_modules.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
-from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes  # noqa: E402
+from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes, policy_size  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
 RECIPES = {
@@ -55,6 +55,8 @@ BENCHMARKS = {
     "shared_scene": ("shared_scene", SHARED_SCENE_CATEGORIES, "results/shared_scene_state.json",
                      "runs/compare_shared_scene", 50),
 }  # fmt: skip
+#: the observation layout sizes are matched with (python -m disc_modules.policies --obs)
+SIZE_LAYOUTS = {"ml45": "metaworld_state", "shared_scene": "shared_scene_state"}
 
 
 @dataclass
@@ -104,7 +106,28 @@ class Args:
         "comparison JSON, a .md and .png are written beside (default: "
         "results/metaworld_ml45_state_compare.json, results/shared_scene_state.json)",
     )
+    widths: list[str] = arg(
+        list,
+        "POLICY=WIDTH: use this size knob instead of the matched one (the table shows the "
+        "resulting trainable count)",
+    )
     progress: bool = arg(True, "one progress bar over the runs (runs done / total, current, ETA)")
+
+
+def sizes_with_overrides(args: Args) -> dict[str, tuple[int | None, int]]:
+    """Matched ``{policy: (width, trainable params)}``, with ``--widths`` overrides applied.
+
+    Raises:
+        SystemExit: a malformed ``--widths`` entry or an unknown policy in it.
+    """
+    layout = SIZE_LAYOUTS[args.benchmark]
+    sizes = matched_sizes(args.preset, layout)
+    for item in args.widths:
+        name, _, width = item.partition("=")
+        if name not in sizes or name == "disc" or not width.isdigit():
+            raise SystemExit(f"--widths takes POLICY=WIDTH for a baseline; got {item!r}.")
+        sizes[name] = (int(width), policy_size(name, int(width), args.preset, layout))
+    return sizes
 
 
 def fill_defaults(args: Args) -> Args:
@@ -409,7 +432,7 @@ def main(argv=None) -> dict:
     if not args.seeds or len(set(args.seeds)) != len(args.seeds):
         raise SystemExit(f"--seeds must name distinct seeds, got {args.seeds}.")
     _, categories, _, _, _ = BENCHMARKS[args.benchmark]
-    sizes = matched_sizes(args.preset, "metaworld_state")
+    sizes = sizes_with_overrides(args)
     runs: dict[str, dict[int, dict]] = {name: {} for name in args.policies}
     missing = []
     plan = [(name, seed) for seed in args.seeds for name in args.policies]  # seed-major

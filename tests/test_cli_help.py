@@ -34,6 +34,37 @@ def undocumented_flags(help_text: str) -> list[str]:
     return missing
 
 
+#: spellings of earlier versions: accepted as aliases, never a script's own name for a flag
+#: (docs/cli.md: one vocabulary for every recipe and benchmark)
+OLD_SPELLINGS = ("--output", "--store-dir", "--dp-steps")
+#: values --obs may take anywhere
+OBS_VOCABULARY = {"state", "pixels", "libero", "metaworld_state", "shared_scene_state"}
+
+
+def vocabulary_problems(help_text: str, long_running: bool = True) -> list[str]:
+    """Where a help page departs from the shared flag vocabulary (docs/cli.md)."""
+    problems = []
+    primary = re.findall(r"^  (--[\w-]+)", help_text, re.M)
+    problems += [f"{flag} is an old spelling" for flag in primary if flag in OLD_SPELLINGS]
+    if long_running and "--threads" not in primary:
+        problems.append("no --threads")
+    for choices in re.findall(r"--obs \{([^}]*)\}", help_text):
+        problems += [f"--obs {c} is not in the vocabulary" for c in
+                     set(choices.split(",")) - OBS_VOCABULARY]  # fmt: skip
+    return problems
+
+
+def test_the_vocabulary_checker_sees_old_names_and_missing_threads():
+    page = "options:\n  --output OUTPUT, --results OUTPUT  x\n  --obs {state,lidar}  y\n"
+    assert vocabulary_problems(page) == [
+        "--output is an old spelling",
+        "no --threads",
+        "--obs lidar is not in the vocabulary",
+    ]
+    good = "options:\n  --results R, --output R  x\n  --threads T  t\n  --obs {state,pixels}\n"
+    assert vocabulary_problems(good) == []
+
+
 def test_the_checker_finds_an_undocumented_flag():
     page = "options:\n  -h, --help  show this\n  --good X    does a thing\n  --bad X\n  --also\n"
     assert undocumented_flags(page) == ["--bad", "--also"]
@@ -56,6 +87,7 @@ def test_recipe_help_documents_every_flag(path, capsys):
     assert done.value.code == 0
     page = capsys.readouterr().out
     assert page.startswith("usage:") and undocumented_flags(page) == []
+    assert vocabulary_problems(page) == []
     assert "(default: None)" not in page and "default: the preset's) (default" not in page
 
 
@@ -73,6 +105,8 @@ def test_help_runs_and_every_flag_is_documented(cmd):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.startswith("usage:"), proc.stdout[:300]
     assert undocumented_flags(proc.stdout) == []
+    # benchmarks run long; the python -m tools are quick and need no --threads
+    assert vocabulary_problems(proc.stdout, long_running=cmd[1] != "-m") == []
     assert (
         "(default: None)" not in proc.stdout
         and "default: the preset's) (default" not in proc.stdout

@@ -74,6 +74,8 @@ def test_recipe_smoke_runs_the_whole_path(tmp_path):
             "--no-progress",
             "--results",
             str(out),
+            "--out-dir",
+            str(tmp_path / "run"),
             "--logger",
             "none",
         ],
@@ -93,6 +95,12 @@ def test_recipe_smoke_runs_the_whole_path(tmp_path):
     with av.open(video["path"]) as container:
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
     assert len(frames) == video["steps"] + 1 and frames[0].shape == (32, 32, 3)
+    # says what ran, and leaves no temporary data behind
+    assert record["observation"] == "agentview + wrist 32px + proprio"
+    (tmp,) = [
+        line.split(" in ")[-1] for line in proc.stdout.splitlines() if "smoke: removed" in line
+    ]
+    assert not Path(tmp).exists()
 
 
 def test_env_cost_benchmark_writes_every_field(tmp_path):

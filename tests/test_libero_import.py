@@ -172,4 +172,4 @@ def test_recipe_without_data_says_how_to_get_it():
         cwd=root,
     )
     assert proc.returncode == 2
-    assert "--data-dir" in proc.stderr and "not shipped by any package" in proc.stderr
+    assert "--hdf5-dir" in proc.stderr and "not shipped by any package" in proc.stderr
