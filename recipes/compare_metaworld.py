@@ -83,6 +83,9 @@ class Args:
         10, "DDIM steps when evaluating dp (none = the model's 100; 10 keeps a CPU run in hours)"
     )
     seeds: list[int] = arg(lambda: [0], "training seeds, the same for every policy")
+    confusion_episodes: int | None = arg(
+        None, "shared scene: scenes of each run's language-swap matrix (default: the recipe's, 20)"
+    )
     preset: str = arg("cpu", "DISC preset whose trainable count every baseline matches")
     threads: int | None = arg(
         None, "torch CPU threads per run (1 when another job shares a small machine)"
@@ -177,6 +180,8 @@ def policy_command(
         cmd += ["--tasks", *args.tasks]
     if width is not None:
         cmd += ["--width", str(width)]
+    if args.benchmark == "shared_scene" and args.confusion_episodes is not None:
+        cmd += ["--confusion-episodes", str(args.confusion_episodes)]
     if name == "dp" and args.dp_inference_steps is not None:
         cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
     if args.threads:
@@ -429,6 +434,8 @@ def main(argv=None) -> dict:
             f"--reuse takes POLICY=RESULTS.json or POLICY@SEED=RESULTS.json with POLICY among "
             f"--policies; got {bad}."
         )
+    if args.confusion_episodes is not None and args.benchmark != "shared_scene":
+        raise SystemExit("--confusion-episodes applies to --benchmark shared_scene only.")
     if not args.seeds or len(set(args.seeds)) != len(args.seeds):
         raise SystemExit(f"--seeds must name distinct seeds, got {args.seeds}.")
     _, categories, _, _, _ = BENCHMARKS[args.benchmark]
