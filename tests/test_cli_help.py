@@ -14,7 +14,14 @@ ENTRY_POINTS = [
     *(["python", str(p.relative_to(ROOT))] for p in sorted((ROOT / "benchmarks").glob("*.py"))),
     *(
         ["python", "-m", f"disc_modules.{m}"]
-        for m in ("presets", "policies", "stats", "manifold", "envs.shared_scene")
+        for m in (
+            "presets",
+            "policies",
+            "stats",
+            "manifold",
+            "envs.shared_scene",
+            "data.export_lerobot",
+        )
     ),
 ]
 
