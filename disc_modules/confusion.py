@@ -28,7 +28,14 @@ from disc_modules.envs.metaworld import MetaWorldConfig, config_seed
 from disc_modules.envs.shared_scene import BLOCKS, BOWLS, SHARED_SCENE_TASKS
 from disc_modules.evaluate import TemporalEnsemble
 
-__all__ = ["ACHIEVED_LABELS", "instruction_confusion", "confusion_markdown", "plot_confusion"]
+__all__ = [
+    "ACHIEVED_LABELS",
+    "instruction_confusion",
+    "mean_confusion",
+    "confusion_markdown",
+    "plot_confusion",
+    "plot_confusions",
+]
 
 #: column labels: the 9 (block, bowl) pairs in ``3 * block + bowl`` order, then nothing
 ACHIEVED_LABELS = tuple(f"{b}->{c}" for b in BLOCKS for c in BOWLS) + ("nothing",)
@@ -136,15 +143,39 @@ def confusion_markdown(confusion: dict) -> str:
     return "\n".join(lines)
 
 
+def mean_confusion(confusions: list[dict]) -> dict:
+    """Several matrices (e.g. one per training seed) summed into one, rates and diagonal redone."""
+    counts = np.sum([np.asarray(c["counts"]) for c in confusions], axis=0)
+    return {
+        **{k: confusions[0][k] for k in ("tasks", "labels")},
+        "counts": counts.tolist(),
+        "rates": (counts / counts.sum(1, keepdims=True)).tolist(),
+        "diagonal": float(np.trace(counts[:, :9]) / counts.sum()),
+    }
+
+
 def plot_confusion(confusion: dict, path, title: str = "") -> None:
     """Heat map of the row-normalised matrix (instructed rows, achieved columns)."""
+    plot_confusions({title: confusion}, path)
+
+
+def plot_confusions(confusions: dict[str, dict], path) -> None:
+    """One heat map per entry (``{panel title: confusion}``), side by side, saved to ``path``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, axes = plt.subplots(1, len(confusions), figsize=(7.5 * len(confusions), 5.5))
+    for ax, (title, confusion) in zip(np.atleast_1d(axes), confusions.items()):
+        _draw(ax, confusion, title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _draw(ax, confusion: dict, title: str) -> None:
     rates = np.asarray(confusion["rates"])
-    fig, ax = plt.subplots(figsize=(7.5, 5.5))
     ax.imshow(rates, vmin=0, vmax=1, cmap="viridis")
     ax.set_xticks(range(rates.shape[1]), confusion["labels"], rotation=60, ha="right", fontsize=8)
     short = [t.replace("-block-in-", "->").removesuffix("-bowl") for t in confusion["tasks"]]
@@ -157,6 +188,3 @@ def plot_confusion(confusion: dict, path, title: str = "") -> None:
                 ax.text(j, i, f"{100 * rates[i, j]:.0f}", ha="center", va="center", fontsize=7,
                         color="black" if rates[i, j] > 0.5 else "white")  # fmt: skip
     ax.set_title(title or f"instruction followed in {100 * confusion['diagonal']:.1f}% of episodes")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -417,6 +417,23 @@ def plot(summaries: dict[str, dict], path: Path, categories) -> Path:
     return path
 
 
+def plot_policy_confusions(runs: dict[str, dict[int, dict]], out: Path) -> Path | None:
+    """Each policy's language-swap matrix (seeds pooled), side by side: ``<out>_confusion.png``."""
+    from disc_modules.confusion import mean_confusion, plot_confusions
+
+    pooled = {}
+    for name, by_seed in runs.items():
+        matrices = [rec["confusion"] for rec in by_seed.values() if "confusion" in rec]
+        if matrices:
+            m = mean_confusion(matrices)
+            pooled[f"{name}: instruction followed {100 * m['diagonal']:.1f}%"] = m
+    if not pooled:
+        return None
+    path = out.with_name(out.stem + "_confusion.png")
+    plot_confusions(pooled, path)
+    return path
+
+
 def main(argv=None) -> dict:
     plain_logs()  # no ANSI colour codes in log files
     started = provenance()
@@ -496,6 +513,7 @@ def main(argv=None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps(record, indent=2))
     chart = plot(summaries, out.with_suffix(".png"), categories)
+    confusion_chart = plot_policy_confusions(runs, out)
     md = [
         f"# {benchmark}: DISC against the baselines, one harness",
         "",
@@ -514,6 +532,17 @@ def main(argv=None) -> dict:
         "",
         f"![success per category]({chart.name})",
         "",
+        *(
+            [
+                "Language swap (every instruction from the same scenes; rows: instructed, "
+                "columns: the first block to rest in a bowl; all seeds pooled):",
+                "",
+                f"![instructed x achieved]({confusion_chart.name})",
+                "",
+            ]
+            if confusion_chart
+            else []
+        ),
         *table(summaries, sizes, categories),
         "",
         *([f"Not run under these settings: {', '.join(missing)}.", ""] if missing else []),

@@ -201,7 +201,7 @@ class _ExpertByInstruction(TensorDictModuleBase):
         return td
 
 
-def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader():
+def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader(tmp_path):
     from disc_modules.confusion import confusion_markdown, instruction_confusion
     from disc_modules.envs.metaworld import MetaWorldConfig
 
@@ -220,6 +220,14 @@ def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader():
     assert counts[:, 8].sum() == 9 and reader["diagonal"] == pytest.approx(1 / 9)  # one stripe
     assert "| blue-block-in-white-bowl |" in confusion_markdown(reader)
     assert len(reader["labels"]) == len(BLOCKS) * len(BOWLS) + 1
+    # pooled over runs (seeds): counts add, the diagonal is redone
+    from disc_modules.confusion import mean_confusion, plot_confusions
+
+    pooled = mean_confusion([follower, reader])
+    assert np.asarray(pooled["counts"]).sum() == 18
+    assert pooled["diagonal"] == pytest.approx((9 + 1) / 18)
+    plot_confusions({"follower": follower, "pooled": pooled}, tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 0
 
 
 def test_the_camera_flag_picks_the_camera():
