@@ -296,3 +296,23 @@ def test_recipe_pixels_smoke(tmp_path):
     assert record["observation"] == "pixels" and record["args"]["image_size"] == 32
     assert record["per_task"]["blue-block-in-purple-bowl"]["mean_length"] <= 150
     assert "confusion" not in record
+
+
+def test_registered_with_gymnasium_and_seeded_by_reset():
+    import gymnasium as gym
+
+    from disc_modules.envs.shared_scene import GYM_ID
+
+    env = gym.make(GYM_ID, task="green-block-in-white-bowl")
+    try:
+        obs, _ = env.reset(seed=3)
+        assert obs.shape == (STATE_DIM,) and env.spec.max_episode_steps == 500
+        again, _ = env.reset(seed=3)
+        assert np.array_equal(obs, again)
+        raw = SharedSceneEnv("green-block-in-white-bowl")
+        assert np.array_equal(obs, _reset(raw, 3))  # reset(seed=s) == seed(s) + reset()
+        raw.close()
+        _, _, _, _, info = env.step(env.action_space.sample())
+        assert info["achieved"] == -1 and info["success"] == 0.0
+    finally:
+        env.close()

@@ -31,6 +31,9 @@ within :data:`INSIDE_HALF_WIDTH` of the bowl's centre along x and y, below
 bowl is a failure; ``info["achieved"]`` reports which (block, bowl) pair, if
 any, holds at each step (``-1`` none; ``3 * block + bowl`` otherwise).
 
+Registered with gymnasium as ``disc_modules/SharedScene-v0`` (``gymnasium.make(GYM_ID,
+task=...)``; ``reset(seed=s)`` seeds the layout).
+
 Layouts: :func:`sample_layout` draws the 6 positions from the env's seeded RNG
 and redraws, from the same stream, until no two items are closer than their
 minimum spacing, so a seed always gives the same non-overlapping scene.
@@ -65,6 +68,8 @@ __all__ = [
     "SharedSceneEnv",
     "SharedSceneExpert",
     "render_scenes",
+    "GYM_ID",
+    "register_gym_env",
 ]
 
 #: block colours, in the state's order
@@ -291,6 +296,8 @@ def _env_class():
             return self._get_obs()
 
         def reset(self, seed=None, options=None):
+            if seed is not None:  # gymnasium's way; the same as env.seed(seed) before reset()
+                self.seed(seed)
             self.curr_path_length = 0
             # MujocoEnv.reset: one reset_model (SawyerXYZEnv.reset would draw twice
             # and rewrite a frame-stacking slice that is laid out differently here)
@@ -386,6 +393,26 @@ class SharedSceneExpert:
                 grab = -1.0  # over the bowl and low: let go
         delta = np.clip(10.0 * (target - hand), -1.0, 1.0)
         return np.hstack([delta, grab]).astype(np.float32)
+
+
+#: gymnasium id: ``gymnasium.make(GYM_ID, task="red-block-in-yellow-bowl")``
+GYM_ID = "disc_modules/SharedScene-v0"
+
+
+def register_gym_env() -> None:
+    """Register :data:`GYM_ID` with gymnasium (done on import of this module; idempotent)."""
+    import gymnasium
+
+    if GYM_ID not in gymnasium.registry:
+        gymnasium.register(
+            GYM_ID,
+            entry_point="disc_modules.envs.shared_scene:SharedSceneEnv",
+            max_episode_steps=500,
+            kwargs={"task": SHARED_SCENE_TASKS[0]},
+        )
+
+
+register_gym_env()
 
 
 def render_scenes(
