@@ -30,6 +30,7 @@ from disc_modules.evaluate import TemporalEnsemble
 
 __all__ = [
     "ACHIEVED_LABELS",
+    "LIFTED_LABELS",
     "instruction_confusion",
     "mean_confusion",
     "confusion_markdown",
@@ -39,6 +40,8 @@ __all__ = [
 
 #: column labels: the 9 (block, bowl) pairs in ``3 * block + bowl`` order, then nothing
 ACHIEVED_LABELS = tuple(f"{b}->{c}" for b in BLOCKS for c in BOWLS) + ("nothing",)
+#: which block was picked up first (``info["lifted"]``), then none
+LIFTED_LABELS = (*BLOCKS, "none")
 
 
 def instruction_confusion(
@@ -91,7 +94,8 @@ def instruction_confusion(
     actor = TemporalEnsemble(policy, ensemble_decay) if chunk_mode == "ensemble" else policy
     max_steps = (env_config or MetaWorldConfig()).max_steps
     counts = np.zeros((len(tasks), len(ACHIEVED_LABELS)), dtype=np.int64)
-    per_episode = []
+    lifted_counts = np.zeros((len(tasks), len(LIFTED_LABELS)), dtype=np.int64)
+    per_episode, per_episode_lifted = [], []
     start = time.perf_counter()
     lines = StageLines(episodes, "confusion scene", enabled=not progress)
     policy.eval()
@@ -111,14 +115,31 @@ def instruction_confusion(
                 last = done.int().argmax(-1)
                 achieved = rollout["next", "achieved"][torch.arange(len(tasks)), last]
                 achieved = achieved.reshape(-1).tolist()
+                lifted = rollout["next", "lifted"][torch.arange(len(tasks)), last]
+                lifted = lifted.reshape(-1).tolist()
                 per_episode.append(achieved)
-                for i, a in enumerate(achieved):
+                per_episode_lifted.append(lifted)
+                for i, (a, b) in enumerate(zip(achieved, lifted)):
                     counts[i, a if a >= 0 else len(ACHIEVED_LABELS) - 1] += 1
+                    lifted_counts[i, b if b >= 0 else len(LIFTED_LABELS) - 1] += 1
                 lines.update(followed=float(np.trace(counts[:, :9]) / counts.sum()))
     finally:
         env.close()
     rates = counts / counts.sum(1, keepdims=True)
+    instructed_block = np.array([i // len(BOWLS) for i in range(len(tasks))])
+    picked = lifted_counts[:, : len(BLOCKS)]
     return {
+        "lifted_labels": list(LIFTED_LABELS),
+        "lifted_counts": lifted_counts.tolist(),
+        # the first block picked up was the instructed one / another one
+        "lifted_instructed": float(
+            picked[np.arange(len(tasks)), instructed_block].sum() / lifted_counts.sum()
+        ),  # fmt: skip
+        "lifted_other": float(
+            (picked.sum() - picked[np.arange(len(tasks)), instructed_block].sum())
+            / lifted_counts.sum()
+        ),  # fmt: skip
+        "per_episode_lifted": per_episode_lifted,
         "tasks": tasks,
         "labels": list(ACHIEVED_LABELS),
         "counts": counts.tolist(),
@@ -131,6 +152,30 @@ def instruction_confusion(
 
 def confusion_markdown(confusion: dict) -> str:
     """The matrix as a Markdown table (percent of each instructed task's episodes)."""
+    text = _matrix_markdown(confusion)
+    if "lifted_counts" in confusion:
+        text += (
+            f"\n\nFirst block picked up: the instructed one in "
+            f"**{100 * confusion['lifted_instructed']:.1f}%** of episodes, another one in "
+            f"{100 * confusion['lifted_other']:.1f}%, none in the rest.\n\n"
+            + _lifted_markdown(confusion)
+        )
+    return text
+
+
+def _lifted_markdown(confusion: dict) -> str:
+    counts = np.asarray(confusion["lifted_counts"])
+    rates = counts / counts.sum(1, keepdims=True)
+    lines = [
+        "| instructed \\ picked up first | " + " | ".join(confusion["lifted_labels"]) + " |",
+        "|---|" + "---|" * counts.shape[1],
+    ]
+    for task, row in zip(confusion["tasks"], rates):
+        lines.append(f"| {task} | " + " | ".join(f"{100 * v:.0f}" for v in row) + " |")
+    return "\n".join(lines)
+
+
+def _matrix_markdown(confusion: dict) -> str:
     labels = confusion["labels"]
     lines = [
         "| instructed \\ achieved | " + " | ".join(labels) + " |",
@@ -146,12 +191,22 @@ def confusion_markdown(confusion: dict) -> str:
 def mean_confusion(confusions: list[dict]) -> dict:
     """Several matrices (e.g. one per training seed) summed into one, rates and diagonal redone."""
     counts = np.sum([np.asarray(c["counts"]) for c in confusions], axis=0)
-    return {
+    out = {
         **{k: confusions[0][k] for k in ("tasks", "labels")},
         "counts": counts.tolist(),
         "rates": (counts / counts.sum(1, keepdims=True)).tolist(),
         "diagonal": float(np.trace(counts[:, :9]) / counts.sum()),
     }
+    if all("lifted_counts" in c for c in confusions):
+        lifted = np.sum([np.asarray(c["lifted_counts"]) for c in confusions], axis=0)
+        instructed = lifted[np.arange(len(lifted)), np.arange(len(lifted)) // len(BOWLS)].sum()
+        out.update(
+            lifted_labels=confusions[0]["lifted_labels"],
+            lifted_counts=lifted.tolist(),
+            lifted_instructed=float(instructed / lifted.sum()),
+            lifted_other=float((lifted[:, : len(BLOCKS)].sum() - instructed) / lifted.sum()),
+        )
+    return out
 
 
 def plot_confusion(confusion: dict, path, title: str = "") -> None:

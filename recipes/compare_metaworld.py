@@ -323,6 +323,14 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
     diag = [runs[s]["confusion"]["diagonal"] for s in seeds if "confusion" in runs[s]]
     if diag:
         out["instruction_followed"] = sum(diag) / len(diag)
+    went = [
+        runs[s]["confusion"]["lifted_instructed"]
+        for s in seeds
+        if "lifted_instructed" in runs[s].get("confusion", {})
+    ]
+    if went:  # the first block picked up was the instructed one (runs that record it)
+        out["picked_instructed_block"] = sum(went) / len(went)
+        out["picked_instructed_block_seeds"] = len(went)
     if disc_runs:
         both = [s for s in seeds if s in disc_runs]
         if both:
@@ -335,6 +343,13 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
                 "ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
             }
     return out
+
+
+def _picked(row: dict) -> str:
+    """`` (picked the instructed block first: x%)`` where the runs record it."""
+    if "picked_instructed_block" not in row:
+        return ""
+    return f" (picked the instructed block first: {100 * row['picked_instructed_block']:.0f}%)"
 
 
 def _interval(ci: list[float], scale: float = 100) -> str:
@@ -374,7 +389,7 @@ def table(
             + " | ".join(per_cat)
             + f" | {100 * row['success']:.1f} {_interval(row['ci95'])} | {seeds} | {gap} |"
             + (
-                f" {100 * row['instruction_followed']:.1f} |"
+                f" {100 * row['instruction_followed']:.1f}{_picked(row)} |"
                 if "instruction_followed" in row
                 else (" - |" if confusion else "")
             )

@@ -169,7 +169,7 @@ def test_torchrl_env_keys_and_pixels():
         assert td[STATE_KEY].shape == (STATE_DIM,)
         assert td[IMAGE_KEY].shape == (32, 32, 3) and td[IMAGE_KEY].float().std() > 1
         assert td[INSTRUCTION_KEY] == "put the blue block in the yellow bowl"
-        assert td["achieved"].item() == -1
+        assert td["achieved"].item() == -1 and td["lifted"].item() == -1
         td = env.rand_step(td)
         assert td["next", "achieved"].dtype == torch.int64
     finally:
@@ -214,10 +214,15 @@ def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader(tmp_pa
 
     follower = run(_ExpertByInstruction())
     assert follower["diagonal"] == 1.0
+    assert follower["lifted_instructed"] == 1.0 and follower["lifted_other"] == 0.0
     assert np.array_equal(np.asarray(follower["counts"])[:, :9], np.eye(9, dtype=int))
     reader = run(_ExpertByInstruction(fixed_task="blue-block-in-white-bowl"))
     counts = np.asarray(reader["counts"])
     assert counts[:, 8].sum() == 9 and reader["diagonal"] == pytest.approx(1 / 9)  # one stripe
+    # it always goes for the blue block: instructed for 3 of the 9 instructions
+    assert np.asarray(reader["lifted_counts"])[:, 2].sum() == 9
+    assert reader["lifted_instructed"] == pytest.approx(3 / 9)
+    assert "picked up first" in confusion_markdown(reader)
     assert "| blue-block-in-white-bowl |" in confusion_markdown(reader)
     assert len(reader["labels"]) == len(BLOCKS) * len(BOWLS) + 1
     # pooled over runs (seeds): counts add, the diagonal is redone
@@ -226,6 +231,7 @@ def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader(tmp_pa
     pooled = mean_confusion([follower, reader])
     assert np.asarray(pooled["counts"]).sum() == 18
     assert pooled["diagonal"] == pytest.approx((9 + 1) / 18)
+    assert pooled["lifted_instructed"] == pytest.approx((9 + 3) / 18)
     plot_confusions({"follower": follower, "pooled": pooled}, tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 0
 

@@ -28,8 +28,10 @@ instructed bowl, and putting it in the observation would tell the task.
 Success: the instructed block rests in the instructed bowl, i.e. its centre is
 within :data:`INSIDE_HALF_WIDTH` of the bowl's centre along x and y, below
 :data:`INSIDE_MAX_Z`, and neither finger pad touches it. A block in another
-bowl is a failure; ``info["achieved"]`` reports which (block, bowl) pair, if
-any, holds at each step (``-1`` none; ``3 * block + bowl`` otherwise).
+bowl is a failure; ``info["achieved"]`` reports the first (block, bowl) pair
+that held (``-1`` none; ``3 * block + bowl`` otherwise) and ``info["lifted"]``
+the first block picked up above :data:`LIFTED_Z` (``-1`` none): what the policy
+went for, whether or not it finished.
 
 Registered with gymnasium as ``disc_modules/SharedScene-v0`` (``gymnasium.make(GYM_ID,
 task=...)``; ``reset(seed=s)`` seeds the layout).
@@ -60,6 +62,7 @@ __all__ = [
     "STATE_LAYOUT",
     "INSIDE_HALF_WIDTH",
     "INSIDE_MAX_Z",
+    "LIFTED_Z",
     "is_shared_scene_task",
     "shared_scene_task",
     "task_pair",
@@ -96,6 +99,8 @@ STATE_LAYOUT = {
 INSIDE_HALF_WIDTH = 0.035
 #: ... and below this height (a block resting on the bowl floor sits at ~0.024)
 INSIDE_MAX_Z = 0.045
+#: a block whose centre rises above this height has been picked up (resting: 0.02)
+LIFTED_Z = 0.06
 
 #: placement area on the table (x, y) and minimum centre distances
 _AREA_LOW = np.array([-0.22, 0.50])
@@ -229,6 +234,7 @@ def _env_class():
             self._set_task_called = True
             self._partially_observable = False
             self._achieved = -1
+            self._lifted = -1
             self._block_geoms = [self.model.geom(f"objGeom{i}").id for i in range(3)]
 
         @property
@@ -292,6 +298,7 @@ def _env_class():
             mujoco.mj_forward(self.model, self.data)
             self._target_pos = np.array([*bowls[self._bowl], 0.05])
             self._achieved = -1
+            self._lifted = -1
             self._prev_obs = self._dynamic_obs()
             return self._get_obs()
 
@@ -322,10 +329,15 @@ def _env_class():
             if self._achieved < 0 and placed.any():
                 i, j = np.argwhere(placed)[0]
                 self._achieved = int(3 * i + j)
+            if self._lifted < 0:
+                heights = [self.data.body(f"obj{i}").xpos[2] for i in range(3)]
+                if max(heights) > LIFTED_Z:
+                    self._lifted = int(np.argmax(heights))
             success = bool(placed[self._block, self._bowl])
             return float(success), {
                 "success": float(success),
                 "achieved": self._achieved,
+                "lifted": self._lifted,
                 "near_object": 0.0,
                 "grasp_success": 0.0,
                 "grasp_reward": 0.0,

@@ -32,7 +32,8 @@ class SeededMetaWorld(gym.Env):
     * ``info["success"]`` is a float32 array; observations are float32 (and an
       upright uint8 image in pixel mode);
     * shared-scene tasks also report ``info["achieved"]`` (int64: the first
-      (block, bowl) pair placed so far, ``3 * block + bowl``, or ``-1``).
+      (block, bowl) pair placed so far, ``3 * block + bowl``, or ``-1``) and
+      ``info["lifted"]`` (the first block picked up, or ``-1``).
     """
 
     metadata = {"render_modes": []}
@@ -73,12 +74,13 @@ class SeededMetaWorld(gym.Env):
         self._episode += 1
         self._steps = 0
         state, _ = self.env.reset()
-        return self._obs(state), self._info(False, -1)
+        return self._obs(state), self._info(False, {})
 
-    def _info(self, success: bool, achieved: int) -> dict:
+    def _info(self, success: bool, env_info: dict) -> dict:
         info = {"success": np.asarray(success, np.float32)}
         if self.reports_achieved:
-            info["achieved"] = np.asarray(achieved, np.int64)
+            for key in ("achieved", "lifted"):
+                info[key] = np.asarray(env_info.get(key, -1), np.int64)
         return info
 
     def step(self, action):
@@ -91,7 +93,7 @@ class SeededMetaWorld(gym.Env):
             float(reward),
             success,
             truncated and not success,
-            self._info(success, info.get("achieved", -1)),
+            self._info(success, info),
         )
 
     def close(self):
@@ -118,6 +120,7 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
     info_spec = {"success": Unbounded((), dtype=torch.float32)}
     if gym_env.reports_achieved:
         info_spec["achieved"] = Unbounded((), dtype=torch.int64)
+        info_spec["lifted"] = Unbounded((), dtype=torch.int64)
     base.set_info_dict_reader(default_info_dict_reader(list(info_spec), spec=Composite(info_spec)))
     in_keys, out_keys = ["mw_state"], [STATE_KEY]
     if config.obs_mode == "pixels":
