@@ -26,3 +26,42 @@ def test_every_test_the_guarantees_page_cites_exists():
         for name in re.findall(r"^def (test_\w+)", path.read_text(), re.M)
     }
     assert len(cited) > 10 and not cited - defined, sorted(cited - defined)
+
+
+def _units(text: str) -> list[str]:
+    """Paragraphs, and each table row on its own: the span a number and its link share."""
+    out = []
+    for block in re.split(r"\n\s*\n", text):
+        out += block.splitlines() if block.lstrip().startswith("|") else [block]
+    return out
+
+
+def quoted_numbers_missing_from_results(text: str, root: Path = ROOT) -> list[tuple[str, list]]:
+    """``(unit, numbers)`` where a percentage (``94.1%``) is in none of the unit's linked results."""
+    problems = []
+    for unit in _units(text):
+        links = re.findall(r"\((?:\.\./)?(results/[^)#\s]+\.md)\)", unit)
+        if not links:
+            continue
+        linked = "".join((root / p).read_text() for p in links if (root / p).exists())
+        missing = [n for n in re.findall(r"(?<![\w.])\d+\.\d%", unit) if n[:-1] not in linked]
+        if missing:
+            problems.append((unit[:120], missing))
+    return problems
+
+
+def test_the_number_checker_sees_a_wrong_number(tmp_path):
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "r.md").write_text("Overall success: **94.1%**")
+    good = "DISC **94.1%** ([`r`](results/r.md))"
+    assert quoted_numbers_missing_from_results(good, tmp_path) == []
+    wrong = "DISC 95.0% ([`r`](results/r.md))\n\nunlinked 12.3% is not checked"
+    assert quoted_numbers_missing_from_results(wrong, tmp_path) == [
+        (wrong.split("\n")[0], ["95.0%"])
+    ]
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: p.name)
+def test_numbers_next_to_a_results_link_are_in_that_file(path):
+    """A success rate quoted beside a link to results/*.md appears in the linked file."""
+    assert quoted_numbers_missing_from_results(path.read_text()) == []
