@@ -81,6 +81,11 @@ def observation(instruction: str, device: torch.device, image_size: int) -> Tens
     ).to(device)
 
 
+def _report(name: str, row: dict) -> None:
+    """A line per measured row, as it lands (a long CPU run shows where it is)."""
+    print(f"[latency] {name}: median {row['median_ms']:.3f} ms", flush=True)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -160,6 +165,7 @@ def main(argv=None) -> dict:
         "widths": widths,
     }
 
+    print(f"[latency] sizes {results['sizes']}", flush=True)
     with torch.inference_mode():
         one, many = INSTRUCTIONS[:1], (INSTRUCTIONS * 2)[:90]
         results["text_encoding_1_ms"] = timeit(
@@ -168,21 +174,26 @@ def main(argv=None) -> dict:
             1,
             device,
         )
+        _report("text_encoding_1_ms", results["text_encoding_1_ms"])
         results["generation_1"] = timeit(lambda: disc.generate(one), args.runs, args.warmup, device)
+        _report("generation_1", results["generation_1"])
         results["generation_90"] = timeit(
             lambda: disc.generate(many), max(3, args.runs // 5), args.warmup, device
         )
+        _report("generation_90", results["generation_90"])
         params = disc.generate(one)
         feats = disc.obs_encoder(observation(one[0], device, args.image_size))
         results["target_step_b1"] = timeit(
             lambda: disc.spec.apply(params, feats), args.runs, args.warmup, device
         )
+        _report("target_step_b1", results["target_step_b1"])
         results["obs_encoding_b1"] = timeit(
             lambda: disc.obs_encoder(observation(one[0], device, args.image_size)),
             args.runs,
             args.warmup,
             device,
         )
+        _report("obs_encoding_b1", results["obs_encoding_b1"])
         results["head_disc"] = results["target_step_b1"]
         tokens, mask = (t.to(device) for t in text.encode(one))
         for name, policy in (("octo", octo), ("dp", dp)):
@@ -193,6 +204,7 @@ def main(argv=None) -> dict:
                 args.warmup,
                 device,
             )
+            _report(f"head_{name}", results[f"head_{name}"])
         for name, policy in (("disc", disc), ("octo", octo), ("dp", dp)):
             td = observation(one[0], device, args.image_size)
             step = torch.compile(policy) if args.compile else policy
@@ -200,6 +212,7 @@ def main(argv=None) -> dict:
             results[f"control_step_{name}"] = timeit(
                 lambda s=step, t=td: s(t.clone()), runs, args.warmup, device
             )
+            _report(f"control_step_{name}", results[f"control_step_{name}"])
     c = results
     results["ratios"] = {
         "disc_over_octo": c["control_step_disc"]["median_ms"] / c["control_step_octo"]["median_ms"],
@@ -232,10 +245,13 @@ def generation_only(args, disc, device: torch.device) -> dict:
     results = {}
     with torch.inference_mode():
         results["generation_1"] = timeit(lambda: disc.generate(one), args.runs, args.warmup, device)
+        _report("generation_1", results["generation_1"])
         runs = max(3, args.runs // 10)
         results["generation_90"] = timeit(lambda: disc.generate(many), runs, 1, device)
+        _report("generation_90", results["generation_90"])
         disc.generation_chunk = len(many)
         results["generation_90_one_batch"] = timeit(lambda: disc.generate(many), runs, 1, device)
+        _report("generation_90_one_batch", results["generation_90_one_batch"])
         disc.generation_chunk = chunk
     record = {
         **provenance(),

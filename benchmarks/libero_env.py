@@ -82,12 +82,17 @@ def main(argv=None) -> dict:
         args.suite, args.task, args.image_size, fast_render=args.fast_render, max_steps=10_000
     )
     build_s = time.perf_counter() - t0
+    print(f"[libero_env] env built in {build_s:.1f} s; timing resets and steps", flush=True)
     resets, steps = [], []
     try:
         for _ in range(args.resets):
             t0 = time.perf_counter()
             td = env.reset()
             resets.append(time.perf_counter() - t0)
+        print(
+            f"[libero_env] {args.resets} resets, median {statistics.median(resets):.2f} s",
+            flush=True,
+        )
         zero = torch.zeros(env.action_spec.shape)
         for _ in range(args.steps):
             td["action"] = zero
