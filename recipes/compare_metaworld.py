@@ -86,7 +86,9 @@ class Args:
     confusion_episodes: int | None = arg(
         None, "shared scene: scenes of each run's language-swap matrix (default: the recipe's, 20)"
     )
-    preset: str = arg("cpu", "DISC preset whose trainable count every baseline matches")
+    preset: str = arg(
+        "cpu", "DISC preset whose trainable count every baseline matches", choices=["cpu", "paper"]
+    )
     threads: int | None = arg(
         None, "torch CPU threads per run (1 when another job shares a small machine)"
     )
