@@ -295,6 +295,27 @@ def run_policy(args: Args, name: str, seed: int, width: int | None) -> dict:
     return record
 
 
+def train_minutes(record: dict) -> float:
+    """Training time of a run, summed from its training log (samples/s per logged window).
+
+    The recipe's ``train_seconds`` covers only the last process: a run that was
+    interrupted and resumed would report the resumed part alone. The CSV log
+    keeps every window (``step``, samples/s), so ``sum(steps x batch / rate)``
+    spans all segments (the one window cut by a resume is counted as full: at
+    most one window off). Falls back to ``train_seconds`` without a CSV log.
+    """
+    run = record.get("args", {})
+    log = Path(run.get("out_dir", "")) / "train" / "scalars" / "samples_per_s.csv"
+    if run.get("out_dir") and log.exists():
+        seconds, previous = 0.0, 0
+        for line in log.read_text().split():
+            step, rate = (float(v) for v in line.split(","))
+            seconds += (step - previous) * run.get("batch_size", 256) / max(rate, 1e-9)
+            previous = step
+        return seconds / 60
+    return (record.get("train_seconds") or 0.0) / 60
+
+
 def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> dict:
     """Mean over seeds, 95% interval over pooled episodes, per-seed success, paired gap to DISC.
 
@@ -319,7 +340,7 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
             c: sum(runs[s]["per_category"][c]["success"] for s in seeds) / len(seeds)
             for c in runs[seeds[0]]["per_category"]
         },
-        "train_minutes": sum((runs[s]["train_seconds"] or 0) for s in seeds) / 60 / len(seeds),
+        "train_minutes": sum(train_minutes(runs[s]) for s in seeds) / len(seeds),
         "eval_minutes": sum(runs[s]["eval_seconds"] for s in seeds) / 60 / len(seeds),
     }
     diag = [runs[s]["confusion"]["diagonal"] for s in seeds if "confusion" in runs[s]]
@@ -351,7 +372,11 @@ def _picked(row: dict) -> str:
     """`` (picked the instructed block first: x%)`` where the runs record it."""
     if "picked_instructed_block" not in row:
         return ""
-    return f" (picked the instructed block first: {100 * row['picked_instructed_block']:.0f}%)"
+    n, of = row["picked_instructed_block_seeds"], len(row["seeds"])
+    runs = "" if n == of else f", {n} of {of} runs record it"
+    return (
+        f" (picked the instructed block first: {100 * row['picked_instructed_block']:.0f}%{runs})"
+    )
 
 
 def _interval(ci: list[float], scale: float = 100) -> str:
@@ -535,7 +560,8 @@ def main(argv=None) -> dict:
         f"# {benchmark}: DISC against the baselines, one harness",
         "",
         f"{args.steps} training steps x {args.batch_size} transitions for every policy (seeds "
-        f"{', '.join(map(str, args.seeds))}; AdamW lr {args.lr}, {args.warmup_steps} warm-up, "
+        f"asked: {', '.join(map(str, args.seeds))}, the ones run per policy under 'per seed'; "
+        f"AdamW lr {args.lr}, {args.warmup_steps} warm-up, "
         f"cosine), the same {len(args.tasks)} x {args.demos} expert demos, {args.eval_episodes} "
         f"novel configurations per task (0..{args.eval_episodes - 1}), chunks: {args.chunk_mode}"
         + (
@@ -545,7 +571,9 @@ def main(argv=None) -> dict:
         ),
         "Success in %. Widths matched to DISC's trainable count (`python -m disc_modules.policies`). "
         "Overall: mean over the seeds run, 95% bootstrap interval over their pooled episodes; "
-        "minus DISC: paired difference on the same episodes (bold where the interval excludes 0).",
+        "minus DISC: paired difference on the same episodes (bold where the interval excludes 0). "
+        "Train min: mean per run, summed from each run's training log (across resumes); "
+        "eval min: evaluation (and language-swap pass) per run.",
         "",
         f"![success per category]({chart.name})",
         "",
