@@ -126,19 +126,8 @@ def instruction_confusion(
     finally:
         env.close()
     rates = counts / counts.sum(1, keepdims=True)
-    instructed_block = np.array([i // len(BOWLS) for i in range(len(tasks))])
-    picked = lifted_counts[:, : len(BLOCKS)]
     return {
-        "lifted_labels": list(LIFTED_LABELS),
-        "lifted_counts": lifted_counts.tolist(),
-        # the first block picked up was the instructed one / another one
-        "lifted_instructed": float(
-            picked[np.arange(len(tasks)), instructed_block].sum() / lifted_counts.sum()
-        ),  # fmt: skip
-        "lifted_other": float(
-            (picked.sum() - picked[np.arange(len(tasks)), instructed_block].sum())
-            / lifted_counts.sum()
-        ),  # fmt: skip
+        **_lifted_summary(lifted_counts),
         "per_episode_lifted": per_episode_lifted,
         "tasks": tasks,
         "labels": list(ACHIEVED_LABELS),
@@ -198,15 +187,26 @@ def mean_confusion(confusions: list[dict]) -> dict:
         "diagonal": float(np.trace(counts[:, :9]) / counts.sum()),
     }
     if all("lifted_counts" in c for c in confusions):
-        lifted = np.sum([np.asarray(c["lifted_counts"]) for c in confusions], axis=0)
-        instructed = lifted[np.arange(len(lifted)), np.arange(len(lifted)) // len(BOWLS)].sum()
         out.update(
-            lifted_labels=confusions[0]["lifted_labels"],
-            lifted_counts=lifted.tolist(),
-            lifted_instructed=float(instructed / lifted.sum()),
-            lifted_other=float((lifted[:, : len(BLOCKS)].sum() - instructed) / lifted.sum()),
+            _lifted_summary(np.sum([np.asarray(c["lifted_counts"]) for c in confusions], axis=0))
         )
     return out
+
+
+def _lifted_summary(lifted_counts: np.ndarray) -> dict:
+    """Shares of episodes whose first block picked up was the instructed one / another one.
+
+    ``lifted_counts``: ``(9, 4)``, instructed task x (block picked up first, or none).
+    """
+    rows = np.arange(len(lifted_counts))
+    instructed = lifted_counts[rows, rows // len(BOWLS)].sum()
+    total = lifted_counts.sum()
+    return {
+        "lifted_labels": list(LIFTED_LABELS),
+        "lifted_counts": lifted_counts.tolist(),
+        "lifted_instructed": float(instructed / total),
+        "lifted_other": float((lifted_counts[:, : len(BLOCKS)].sum() - instructed) / total),
+    }
 
 
 def plot_confusion(confusion: dict, path, title: str = "") -> None:

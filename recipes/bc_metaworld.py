@@ -19,7 +19,7 @@ import json
 import os
 import sys
 import warnings
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -455,7 +455,7 @@ def main(argv=None, args_class: type = Args) -> dict:
         check_args(args, argv)
         if not args.eval_only:
             settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
-            defaults = {f.name: getattr(args_class(), f.name) for f in fields(args_class)}
+            defaults = asdict(args_class())  # values of settings newer than a run's record
             check_run_settings(args.out_dir, settings, defaults)
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
