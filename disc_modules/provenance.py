@@ -16,7 +16,12 @@ __all__ = ["provenance", "provenance_line"]
 
 
 def provenance() -> dict:
-    """The exact command line, git commit (and whether the tree was dirty), machine and time."""
+    """The exact command line, git commit, machine and time.
+
+    ``git_dirty`` says whether tracked files differed from the commit when the run
+    started, and ``git_dirty_files`` names them (so a reader can tell a results file
+    edited beside the run from changed code).
+    """
     repo = Path(__file__).resolve().parent.parent  # the checkout this code runs from
 
     def git(*args: str) -> str:
@@ -27,10 +32,12 @@ def provenance() -> dict:
         except (OSError, subprocess.SubprocessError):
             return ""
 
+    dirty = git("diff", "--name-only", "HEAD").splitlines()  # tracked files, staged or not
     return {
         "command": " ".join(shlex.quote(a) for a in ["python", *sys.argv]),
         "git_commit": git("rev-parse", "HEAD") or "unknown",
-        "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "git_dirty": bool(dirty),
+        "git_dirty_files": dirty,
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
@@ -48,7 +55,9 @@ def provenance_line(record: dict) -> str:
     """One Markdown line naming the command, commit and machine of a :func:`provenance` record."""
     m = record["machine"]
     cuda = f", CUDA {m['cuda']}" if m.get("cuda") else ""
+    dirty = record.get("git_dirty_files") or []
+    changed = f" with uncommitted changes to {', '.join(dirty)}" if dirty else ""
     return (
-        f"Command: `{record['command']}`; commit `{record['git_commit']}`; "
+        f"Command: `{record['command']}`; commit `{record['git_commit']}`{changed}; "
         f"machine: {m['processor']}, {m['cpu_count']} CPUs{cuda}."
     )

@@ -251,7 +251,10 @@ def run(args: Args, started: dict) -> dict | None:
         raise SystemExit(f"error: {err}") from None
     if args.videos:
         check_video_writer()  # fail before training, not after
-    device = resolve_device(args.device)
+    try:
+        device = resolve_device(args.device)
+    except UsageError as err:
+        raise SystemExit(f"error: {err}") from None
     preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
     store = args.data_dir or f"data/libero/{args.suite}_{args.image_size}px"

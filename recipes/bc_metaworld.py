@@ -453,6 +453,7 @@ def main(argv=None, args_class: type = Args) -> dict:
         torch.set_num_threads(args.threads)
     try:
         check_args(args, argv)
+        device = resolve_device(args.device)
         if not args.eval_only:
             settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
             defaults = asdict(args_class())  # values of settings newer than a run's record
@@ -463,7 +464,6 @@ def main(argv=None, args_class: type = Args) -> dict:
         from disc_modules.video import check_video_writer
 
         check_video_writer()  # fail before training, not after
-    device = resolve_device(args.device)
     env_config = MetaWorldConfig(
         obs_mode=args.obs, camera=args.camera, image_size=args.image_size, max_steps=args.max_steps
     )

@@ -46,6 +46,10 @@ def undocumented_flags(help_text: str) -> list[str]:
 OLD_SPELLINGS = ("--output", "--store-dir", "--dp-steps")
 #: values --obs may take anywhere
 OBS_VOCABULARY = {"state", "pixels", "libero", "metaworld_state", "shared_scene_state"}
+#: flags whose values come from a fixed set: argparse must check them (``{a,b}`` on the page)
+#: before any work starts, so a typo fails at once instead of after demo collection
+CLOSED_FLAGS = ("--preset", "--logger", "--obs", "--chunk-mode", "--instructions",
+                "--benchmark", "--policy")  # fmt: skip
 
 
 def vocabulary_problems(help_text: str, long_running: bool = True) -> list[str]:
@@ -55,6 +59,9 @@ def vocabulary_problems(help_text: str, long_running: bool = True) -> list[str]:
     problems += [f"{flag} is an old spelling" for flag in primary if flag in OLD_SPELLINGS]
     if long_running and "--threads" not in primary:
         problems.append("no --threads")
+    for flag, value in re.findall(r"^  (--[\w-]+) (\S+)", help_text, re.M):
+        if flag in CLOSED_FLAGS and not value.startswith("{"):
+            problems.append(f"{flag} accepts any string")
     for choices in re.findall(r"--obs \{([^}]*)\}", help_text):
         problems += [f"--obs {c} is not in the vocabulary" for c in
                      set(choices.split(",")) - OBS_VOCABULARY]  # fmt: skip
@@ -62,10 +69,14 @@ def vocabulary_problems(help_text: str, long_running: bool = True) -> list[str]:
 
 
 def test_the_vocabulary_checker_sees_old_names_and_missing_threads():
-    page = "options:\n  --output OUTPUT, --results OUTPUT  x\n  --obs {state,lidar}  y\n"
+    page = (
+        "options:\n  --output OUTPUT, --results OUTPUT  x\n  --obs {state,lidar}  y\n"
+        "  --logger LOGGER  z\n"
+    )
     assert vocabulary_problems(page) == [
         "--output is an old spelling",
         "no --threads",
+        "--logger accepts any string",
         "--obs lidar is not in the vocabulary",
     ]
     good = "options:\n  --results R, --output R  x\n  --threads T  t\n  --obs {state,pixels}\n"

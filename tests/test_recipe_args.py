@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from disc_modules.cli import parse_dataclass
 
@@ -40,3 +41,15 @@ def test_ablation_variants_are_distinct_commands():
     assert len(commands) == len(ablation.VARIANTS)
     settings = ablation.recipe_args(ablation.RECIPE, ablation.variant_command(args, "win_only"))
     assert settings["num_steps"] == 0
+
+
+def test_a_bad_device_is_refused_by_name_before_any_work():
+    from disc_modules.guards import UsageError
+    from disc_modules.train.trainer import resolve_device
+
+    assert resolve_device("cpu").type == "cpu"
+    with pytest.raises(UsageError, match="'gpu' is not a device: use auto, cpu, cuda"):
+        resolve_device("gpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(UsageError, match="CUDA is not available here; use --device cpu"):
+            resolve_device("cuda:0")

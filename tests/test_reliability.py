@@ -359,3 +359,26 @@ def test_masked_text_positions_cannot_leak_into_the_parameters(text_encoder):
     poisoned.set(TASK_TOKENS_KEY, tokens)
     with pytest.raises(ValueError, match="NaN or inf at unmasked"):
         policy.hyper(poisoned)
+
+
+def test_provenance_names_the_files_that_differed_from_the_commit(monkeypatch):
+    import subprocess as sp
+
+    from disc_modules import provenance as prov
+
+    real_run = sp.run
+
+    def fake_git(cmd, **kwargs):
+        if cmd[0] != "git":
+            return real_run(cmd, **kwargs)
+        out = {"rev-parse": "abc123\n", "diff": "disc_modules/hyper.py\nresults/x.md\n"}
+        return sp.CompletedProcess(cmd, 0, stdout=out.get(cmd[3], ""), stderr="")
+
+    monkeypatch.setattr(prov.subprocess, "run", fake_git)
+    record = prov.provenance()
+    assert record["git_dirty"] is True
+    assert record["git_dirty_files"] == ["disc_modules/hyper.py", "results/x.md"]
+    line = prov.provenance_line(record)
+    assert "commit `abc123` with uncommitted changes to disc_modules/hyper.py, results/x.md" in line
+    clean = dict(record, git_dirty=False, git_dirty_files=[])
+    assert "uncommitted" not in prov.provenance_line(clean)

@@ -36,7 +36,7 @@ from torchrl.objectives import BCLoss
 
 from disc_modules.console import BCLOSS_ANNOTATION_WARNING, StageLines
 from disc_modules.data.sampler import TaskGroupedSampler
-from disc_modules.guards import atomic_write_text, check_pickle_free
+from disc_modules.guards import UsageError, atomic_write_text, check_pickle_free
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, TASK_ID_KEY
 
 __all__ = [
@@ -119,12 +119,22 @@ def train_config_from(args, device: torch.device | str) -> TrainConfig:
 
 
 def resolve_device(name: str) -> torch.device:
-    """``"auto"`` -> CUDA when available, else CPU (under torchrun: this rank's GPU)."""
+    """``"auto"`` -> CUDA when available, else CPU (under torchrun: this rank's GPU).
+
+    Raises:
+        UsageError: ``name`` is not a device string, or names CUDA on a machine without it.
+    """
     if name == "auto":
         if torch.cuda.is_available():
             return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         return torch.device("cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise UsageError(f"--device {name!r} is not a device: use auto, cpu, cuda or cuda:N") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(f"--device {name}: CUDA is not available here; use --device cpu (or auto)")
+    return device
 
 
 def make_replay_buffer(
