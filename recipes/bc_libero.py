@@ -31,7 +31,6 @@ import torch  # noqa: E402
 
 from disc_modules.cli import arg, parse_dataclass  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
-from disc_modules.data.chunks import add_action_chunks  # noqa: E402
 from disc_modules.data.libero_demos import (  # noqa: E402
     LIBERO_SUITES,
     LiberoImportConfig,
@@ -271,8 +270,9 @@ def run(args: Args, started: dict) -> dict | None:
             LiberoImportConfig(image_size=args.image_size, flip=args.flip),
             progress=args.progress,
         )
-        demos = load_libero(store)
-        data = add_action_chunks(demos.data, args.horizon)
+        # one memory-mapped copy with the chunks, sampled from disk: images never all in RAM
+        demos = load_libero(store, memmap_dir=Path(args.out_dir) / "buffer", horizon=args.horizon)
+        data = demos.data
         torch.manual_seed(args.seed)  # the initial weights are part of what --seed fixes
         with warnings.catch_warnings():
             if args.smoke:
@@ -303,7 +303,6 @@ def run(args: Args, started: dict) -> dict | None:
             config,
             args.out_dir,
             build,
-            Path(args.out_dir) / "buffer",
         )
         if checkpoint is None:  # a DDP rank other than 0
             return None

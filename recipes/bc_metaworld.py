@@ -220,15 +220,19 @@ def train(
         DemoConfig(tasks=args.tasks, demos_per_task=args.demos, env=env_config),
         progress=args.progress,
     )
-    demos = load_demos(data_dir, args.tasks, args.instruction_style)
-    data = add_action_chunks(demos.data, args.horizon)
+    if args.obs == "pixels":  # one memory-mapped copy with the chunks, sampled from disk
+        memmap_dir = Path(args.out_dir) / "buffer"
+        demos = load_demos(data_dir, args.tasks, args.instruction_style, memmap_dir, args.horizon)
+        data = demos.data
+    else:  # states fit in RAM (ML45: ~90 MB), which samples faster
+        demos = load_demos(data_dir, args.tasks, args.instruction_style)
+        data = add_action_chunks(demos.data, args.horizon)
     instructions = demos.instructions
     if args.paraphrases == "train":
         instructions = [instruction_set(t, "train") for t in demos.tasks]
     policy, build = make_policy(args, text, device)
-    scratch = Path(args.out_dir) / "buffer" if args.obs == "pixels" else None
     config = train_config_from(args, device)
-    path = fit_and_save(policy, data, instructions, config, args.out_dir, build, scratch)
+    path = fit_and_save(policy, data, instructions, config, args.out_dir, build)
     if path is None:  # a DDP rank other than 0
         sys.exit(0)
     return path

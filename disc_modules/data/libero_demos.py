@@ -490,11 +490,29 @@ def _pending(root: str | Path, manifest: dict, hashes: dict[str, str]) -> list[s
     ]
 
 
-def load_libero(root: str | Path, tasks: list[str] | None = None):
-    """Imported transitions plus per-task instructions (a :class:`~disc_modules.data.metaworld_demos.DemoSet`)."""
+def load_libero(
+    root: str | Path,
+    tasks: list[str] | None = None,
+    memmap_dir: str | Path | None = None,
+    horizon: int = 8,
+):
+    """Imported transitions plus per-task instructions (a :class:`~disc_modules.data.metaworld_demos.DemoSet`).
+
+    Args:
+        root: the store :func:`import_libero` wrote.
+        tasks: which tasks (default: every finished one).
+        memmap_dir: ``None`` reads every task into RAM; a directory gets one memory-mapped
+            copy with the action chunks of ``horizon`` already added (:func:`memmap_store`),
+            which a replay buffer samples without loading it (LIBERO-90's images exceed RAM).
+        horizon: H of the chunks (only with ``memmap_dir``).
+    """
+    from disc_modules.data.memmap_store import memmap_store
     from disc_modules.data.metaworld_demos import DemoSet
 
-    data, tasks, manifest = read_store(root, tasks)
+    if memmap_dir is not None:
+        data, tasks, manifest = memmap_store(root, memmap_dir, tasks, horizon)
+    else:
+        data, tasks, manifest = read_store(root, tasks)
     return DemoSet(data, tasks, [manifest["tasks"][t]["instruction"] for t in tasks], manifest)
 
 

@@ -331,7 +331,11 @@ class DemoSet:
 
 
 def load_demos(
-    root: str | Path, tasks: list[str] | None = None, instruction_style: str = "natural"
+    root: str | Path,
+    tasks: list[str] | None = None,
+    instruction_style: str = "natural",
+    memmap_dir: str | Path | None = None,
+    horizon: int = 8,
 ) -> DemoSet:
     """Read finished tasks from a demo directory (unfinished ones are never read).
 
@@ -339,6 +343,15 @@ def load_demos(
         root: the directory given to :func:`collect_demos`.
         tasks: which tasks (default: all finished ones, in manifest order).
         instruction_style: ``"natural"`` or ``"name"``.
+        memmap_dir: ``None`` reads the tasks into RAM; a directory gets one memory-mapped
+            copy with the action chunks of ``horizon`` already added (for pixel demos;
+            :func:`~disc_modules.data.memmap_store.memmap_store`).
+        horizon: H of the chunks (only with ``memmap_dir``).
     """
-    data, tasks, manifest = read_store(root, tasks)
+    if memmap_dir is not None:
+        from disc_modules.data.memmap_store import memmap_store
+
+        data, tasks, manifest = memmap_store(root, memmap_dir, tasks, horizon)
+    else:
+        data, tasks, manifest = read_store(root, tasks)
     return DemoSet(data, tasks, [task_instruction(t, instruction_style) for t in tasks], manifest)

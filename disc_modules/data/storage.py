@@ -54,6 +54,8 @@ __all__ = [
     "record_task",
     "finished_tasks",
     "read_store",
+    "tasks_to_read",
+    "open_task",
     "read_manifest",
     "check_task_name",
     "store_lock",
@@ -453,7 +455,9 @@ def read_store(
 
     ``task_id`` is remapped to the position in ``tasks`` and ``episode`` made
     unique over tasks. Nothing is ever unpickled: a task holding a pickled or
-    other non-tensor entry (which this library never writes) is refused.
+    other non-tensor entry (which this library never writes) is refused. For
+    image stores larger than RAM, :func:`disc_modules.data.memmap_store.memmap_store`
+    gives the same transitions as one memory-mapped TensorDict instead.
 
     Returns:
         ``(data [N], tasks, manifest)``.
@@ -461,6 +465,24 @@ def read_store(
     Raises:
         FileNotFoundError: no manifest, or a requested task is not finished.
         ValueError: a task directory holds non-tensor entries or cannot be read.
+    """
+    root = Path(root)
+    tasks, manifest = tasks_to_read(root, tasks)
+    parts, offset = [], 0
+    for i, task in enumerate(tasks):
+        td = open_task(root, task).clone()  # into RAM, detached from the files
+        td[TASK_ID_KEY] = torch.full_like(td[EPISODE_KEY], i)
+        td[EPISODE_KEY] = td[EPISODE_KEY] + offset
+        offset = int(td[EPISODE_KEY].max()) + 1
+        parts.append(td)
+    return torch.cat(parts), tasks, manifest
+
+
+def tasks_to_read(root: str | Path, tasks: list[str] | None = None) -> tuple[list[str], dict]:
+    """``tasks`` (default: every finished one) checked against the store, and its manifest.
+
+    Raises:
+        FileNotFoundError: no manifest, no finished task, or a requested task is not finished.
     """
     root = Path(root)
     manifest = read_manifest(root)
@@ -477,18 +499,16 @@ def read_store(
         raise FileNotFoundError(
             f"{root} has no finished data for {missing}; rerun the collection / import."
         )
-    parts, offset = [], 0
-    for i, task in enumerate(tasks):
-        td = _load_task(root / "tasks" / task)
-        td[TASK_ID_KEY] = torch.full_like(td[EPISODE_KEY], i)
-        td[EPISODE_KEY] = td[EPISODE_KEY] + offset
-        offset = int(td[EPISODE_KEY].max()) + 1
-        parts.append(td)
-    return torch.cat(parts), tasks, manifest
+    return tasks, manifest
+
+
+def open_task(root: str | Path, task: str) -> TensorDict:
+    """One finished task, memory-mapped from its files (nothing read yet; see :func:`read_store`)."""
+    return _load_task(Path(root) / "tasks" / task)
 
 
 def _load_task(path: Path) -> TensorDict:
-    """One task directory, in RAM, refusing pickled and other non-tensor entries."""
+    """One task directory, memory-mapped, refusing pickled and other non-tensor entries."""
     if (path / "other.pickle").exists() or any(path.rglob("*.pickle")):
         raise ValueError(
             f"{path} holds a pickled (non-tensor) entry, which this library never writes; "
@@ -525,4 +545,4 @@ def _load_task(path: Path) -> TensorDict:
             f"{path} has no {EPISODE_KEY!r} entry, which every task this library writes has; "
             "re-collect or re-import this task."
         )
-    return td.clone()  # into RAM, detached from the files
+    return td

@@ -31,10 +31,17 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.checkpoint import Checkpoint, GlobalRNGState, StopOnSignal
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    RandomSampler,
+    TensorDictReplayBuffer,
+    TensorStorage,
+)
 from torchrl.objectives import BCLoss
 
 from disc_modules.console import BCLOSS_ANNOTATION_WARNING, StageLines
+from disc_modules.data.memmap_store import is_memory_mapped
 from disc_modules.data.sampler import TaskGroupedSampler
 from disc_modules.guards import UsageError, atomic_write_text, check_pickle_free
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, TASK_ID_KEY
@@ -154,10 +161,17 @@ def make_replay_buffer(
         sampling: ``"grouped"`` or ``"uniform"``.
         tasks_per_batch: K for grouped sampling.
         scratch_dir: memory-map the storage there (for image data larger than RAM);
-            ``None`` keeps it in memory.
+            ``None`` keeps it in memory. Ignored when ``data`` is memory-mapped already
+            (:func:`~disc_modules.data.memmap_store.memmap_store`): the buffer then samples
+            its files as they are, without a copy.
     """
     n = data.batch_size[0]
-    storage = LazyMemmapStorage(n, scratch_dir=scratch_dir) if scratch_dir else LazyTensorStorage(n)
+    if is_memory_mapped(data):
+        storage = TensorStorage(data.exclude(INSTRUCTION_KEY))
+    elif scratch_dir:
+        storage = LazyMemmapStorage(n, scratch_dir=scratch_dir)
+    else:
+        storage = LazyTensorStorage(n)
     if sampling == "grouped":
         sampler = TaskGroupedSampler(data.get(TASK_ID_KEY), tasks_per_batch)
     elif sampling == "uniform":
@@ -165,7 +179,8 @@ def make_replay_buffer(
     else:
         raise ValueError(f"sampling must be 'grouped' or 'uniform', got {sampling!r}.")
     buffer = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size)
-    buffer.extend(data.exclude(INSTRUCTION_KEY))
+    if not is_memory_mapped(data):
+        buffer.extend(data.exclude(INSTRUCTION_KEY))
     return buffer
 
 
