@@ -238,10 +238,10 @@ def train(
     return path
 
 
-def _train_diagnostics(args: Args) -> list[dict] | None:
-    """The trainer's hypernetwork diagnostics (WIN spread, refinement update ratios)."""
+def _train_stats(args: Args) -> dict:
+    """What the trainer wrote: diagnostics (WIN spread, refinement update ratios), loop time."""
     stats = Path(args.out_dir) / "train_stats.json"
-    return json.loads(stats.read_text()).get("diagnostics") if stats.exists() else None
+    return json.loads(stats.read_text()) if stats.exists() else {}
 
 
 def write_results(
@@ -284,7 +284,15 @@ def write_results(
         "args": asdict(args),
         "eval_seconds": result["seconds"],
         "train_seconds": train_seconds,
-        "train_diagnostics": _train_diagnostics(args) if train_seconds is not None else None,
+        "train_diagnostics": _train_stats(args).get("diagnostics") if train_seconds else None,
+        # the step loop over every process of a resumed run (train_seconds: this process,
+        # demo collection included)
+        "train_loop_seconds": _train_stats(args).get("train_loop_seconds")
+        if train_seconds
+        else None,
+        "train_loop_complete": _train_stats(args).get("train_loop_complete")
+        if train_seconds
+        else None,
         **summary,
         "per_task": result["per_task"],
         "videos": result.get("videos", []),

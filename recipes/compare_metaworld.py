@@ -296,14 +296,17 @@ def run_policy(args: Args, name: str, seed: int, width: int | None) -> dict:
 
 
 def train_minutes(record: dict) -> float:
-    """Training time of a run, summed from its training log (samples/s per logged window).
+    """Training time of a run: the trainer's own total, else summed from its training log.
 
-    The recipe's ``train_seconds`` covers only the last process: a run that was
-    interrupted and resumed would report the resumed part alone. The CSV log
-    keeps every window (``step``, samples/s), so ``sum(steps x batch / rate)``
-    spans all segments (the one window cut by a resume is counted as full: at
-    most one window off). Falls back to ``train_seconds`` without a CSV log.
+    Runs recorded since the trainer checkpoints its loop time carry
+    ``train_loop_seconds`` (every process of a resumed run). For older ones the
+    recipe's ``train_seconds`` covers only the last process, so the CSV log's
+    windows (``step``, samples/s) are summed: ``sum(steps x batch / rate)`` spans
+    all segments (the one window cut by a resume is counted as full: at most one
+    window off). Falls back to ``train_seconds`` without a CSV log.
     """
+    if record.get("train_loop_seconds") and record.get("train_loop_complete"):
+        return record["train_loop_seconds"] / 60
     run = record.get("args", {})
     log = Path(run.get("out_dir", "")) / "train" / "scalars" / "samples_per_s.csv"
     if run.get("out_dir") and log.exists():

@@ -53,3 +53,16 @@ def test_a_bad_device_is_refused_by_name_before_any_work():
     if not torch.cuda.is_available():
         with pytest.raises(UsageError, match="CUDA is not available here; use --device cpu"):
             resolve_device("cuda:0")
+
+
+def test_runner_takes_the_trainers_total_time_over_the_log_sum(tmp_path):
+    compare = _recipe("compare_metaworld")
+    log = tmp_path / "run" / "train" / "scalars" / "samples_per_s.csv"
+    log.parent.mkdir(parents=True)
+    log.write_text("100,256\n200,128\n")  # 100 s + 200 s
+    old = {"args": {"out_dir": str(tmp_path / "run"), "batch_size": 256}, "train_seconds": 30}
+    assert compare.train_minutes(old) == pytest.approx(5.0)
+    new = dict(old, train_loop_seconds=420.0, train_loop_complete=True)
+    assert compare.train_minutes(new) == pytest.approx(7.0)
+    partial = dict(old, train_loop_seconds=60.0, train_loop_complete=False)  # pre-field resume
+    assert compare.train_minutes(partial) == pytest.approx(5.0)

@@ -110,10 +110,15 @@ def test_sigterm_writes_a_checkpoint_that_resumes_exactly(text_encoder, tmp_path
     finally:
         child.kill()
     progress = out / "checkpoints" / "last" / "components" / "0002-progress" / "state.json"
-    stopped_at = json.loads(progress.read_text())["items"][0][1]["value"]
+    saved = {k["value"]: v["value"] for k, v in json.loads(progress.read_text())["items"]}
+    stopped_at = saved["step"]
     assert 3 <= stopped_at < 60
+    assert saved["seconds"] > 0 and saved["complete"] is True
     resumed = make_trainer(text_encoder, out, steps=60)
-    assert resumed.train()["resumed"]
+    stats = resumed.train()
+    assert stats["resumed"] and stats["train_loop_complete"]
+    # the reported time spans both processes: the first one's seconds are carried over
+    assert stats["train_loop_seconds"] > saved["seconds"]
     straight = make_trainer(text_encoder, tmp_path / "straight", steps=60)
     straight.train()
     for key, value in straight.policy.state_dict().items():

@@ -185,16 +185,26 @@ def make_replay_buffer(
 
 
 class _Progress:
-    """Step counter checkpointed beside the model."""
+    """Step counter and training time, checkpointed beside the model.
+
+    ``seconds`` is the time spent in the step loop over every process of a run
+    (resumes included), so a resumed run's reported training time is the whole
+    run's; ``complete`` is ``False`` when a checkpoint from before this field
+    was resumed (its earlier seconds are unknown).
+    """
 
     def __init__(self) -> None:
         self.step = 0
+        self.seconds = 0.0
+        self.complete = True
 
     def state_dict(self) -> dict:
-        return {"step": self.step}
+        return {"step": self.step, "seconds": self.seconds, "complete": self.complete}
 
     def load_state_dict(self, state: dict) -> None:
         self.step = int(state["step"])
+        self.seconds = float(state.get("seconds", 0.0))
+        self.complete = bool(state.get("complete", self.step == 0))
 
 
 class _StepRNG(GlobalRNGState):
@@ -446,12 +456,16 @@ class BCTrainer:
             raise
         bar.close()
         self.save()
+        stats.update(
+            train_loop_seconds=self.progress.seconds, train_loop_complete=self.progress.complete
+        )
         return stats
 
     def _loop(self, stop: StopOnSignal, stats: dict, bar) -> None:
         """The step loop of :meth:`train`; updates ``stats`` in place."""
         c = self.config
         window_loss, window_n, t0 = 0.0, 0, time.perf_counter()
+        loop_start, seconds_before = t0, self.progress.seconds
         while self.progress.step < c.steps:
             if stop.requested:  # a signal arrived during the last step
                 self.stop_signal = stop.signal_name
@@ -461,6 +475,7 @@ class BCTrainer:
                 self.monitor.active = (self.progress.step + 1) % c.log_every == 0
             loss = self.train_step(self.sample())
             self.progress.step += 1
+            self.progress.seconds = seconds_before + time.perf_counter() - loop_start
             self.rng.snapshot = None  # at a step boundary: the live state is the right one
             window_loss += float(loss)
             window_n += 1
