@@ -222,7 +222,7 @@ class _StepRNG(GlobalRNGState):
         return self.snapshot if self.snapshot is not None else super().state_dict()
 
 
-def _param_groups(module: nn.Module, weight_decay: float) -> list[dict]:
+def param_groups(module: nn.Module, weight_decay: float) -> list[dict]:
     decay, no_decay = [], []
     for name, p in module.named_parameters():
         if not p.requires_grad:
@@ -300,7 +300,7 @@ class BCTrainer:
         # The fused kernel updates all parameters in one pass: on 2 CPU cores it took
         # 7 ms per step against 26 ms (foreach) for DISC's 444 tensors (docs/benchmarks.md).
         self.optimizer = torch.optim.AdamW(
-            _param_groups(self.loss_module, config.weight_decay),
+            param_groups(self.loss_module, config.weight_decay),
             lr=config.lr,
             fused=self.device.type in ("cpu", "cuda"),
         )

@@ -1,0 +1,91 @@
+"""The config is registered as "disc", LeRobot's factories find the plugin, bad layouts fail clearly."""
+
+import pytest
+from conftest import tiny_config
+from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
+from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
+
+from lerobot_policy_disc import DISCConfig
+from lerobot_policy_disc.modeling_disc import DISCPolicy
+
+
+def test_registered_and_found_by_lerobot_factories():
+    assert PreTrainedConfig.get_choice_class("disc") is DISCConfig
+    config = make_policy_config("disc", device="cpu")
+    assert isinstance(config, DISCConfig) and config.type == "disc"
+    assert get_policy_class("disc") is DISCPolicy
+    pre, post = make_pre_post_processors(tiny_config(), dataset_stats=None)
+    assert pre.name == "policy_preprocessor" and post.name == "policy_postprocessor"
+
+
+def test_chunk_and_presets():
+    config = tiny_config(horizon=5)
+    assert config.action_delta_indices == [0, 1, 2, 3, 4]
+    assert config.observation_delta_indices is None and config.reward_delta_indices is None
+    optim = config.get_optimizer_preset()
+    assert optim.lr == 1e-4 and optim.weight_decay == 1e-4
+    assert config.get_scheduler_preset().num_warmup_steps == 0
+    config.validate_features()
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            {"inputs": {"observation.environment_state": PolicyFeature(FeatureType.ENV, (4,))}},
+            "observation.environment_state",
+        ),
+        (
+            {"inputs": {"observation.images.top": PolicyFeature(FeatureType.VISUAL, (1, 8, 8))}},
+            r"\(3, H, W\)",
+        ),
+        ({"inputs": {"observation.velocity": PolicyFeature(FeatureType.STATE, (2,))}}, "velocity"),
+        ({"state": PolicyFeature(FeatureType.STATE, (2, 3))}, "vector"),
+        (
+            {"inputs": {"observation.pixels": PolicyFeature(FeatureType.VISUAL, (3, 8, 8))}},
+            "observation.pixels",
+        ),
+        (
+            {
+                "inputs": {
+                    "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 8, 8)),
+                    "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 8, 8)),
+                }
+            },
+            "same camera",
+        ),
+        ({"no_inputs": True}, "at least one input"),
+        ({"outputs": {"action.gripper": PolicyFeature(FeatureType.ACTION, (1,))}}, "exactly one"),
+    ],
+    ids=[
+        "env_state",
+        "grey_image",
+        "extra_state",
+        "matrix_state",
+        "odd_camera_name",
+        "camera_twice",
+        "no_input",
+        "two_outputs",
+    ],
+)
+def test_unsupported_layouts_raise_clear_errors(change, message):
+    config = tiny_config()
+    if "state" in change:
+        config.input_features["observation.state"] = change["state"]
+    if change.get("no_inputs"):
+        config.input_features = {}
+    config.input_features.update(change.get("inputs", {}))
+    config.output_features.update(change.get("outputs", {}))
+    with pytest.raises(ValueError, match=message):
+        config.validate_features()
+    with pytest.raises(ValueError, match=message):
+        DISCPolicy(config)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("preset", "huge"), ("horizon", 0), ("n_obs_steps", 2), ("chunk_mode", "x")],
+)
+def test_bad_settings_raise(field, value):
+    with pytest.raises(ValueError, match=field):
+        tiny_config(**{field: value})
