@@ -25,6 +25,7 @@ from disc_modules.policy import unique_instructions
 from disc_modules.presets import PRESETS, Preset, build_disc_policy
 from disc_modules.train.trainer import param_groups
 from disc_modules.vision import ObsEncoderConfig
+from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -34,6 +35,7 @@ from torch import Tensor
 from .configuration_disc import ACTION_FEATURE, STATE_FEATURE, DISCConfig
 
 __all__ = [
+    "LEROBOT_EPS",
     "DISCPolicy",
     "build_library_policy",
     "camera_key",
@@ -44,6 +46,9 @@ __all__ = [
 ACTION_IS_PAD = "action_is_pad"
 #: The instruction strings of a batch, as LeRobot's dataset and envs name them.
 TASK = "task"
+
+#: The ``eps`` LeRobot's normaliser adds to the std (``(x - mean) / (std + eps)``).
+LEROBOT_EPS = 1e-8
 
 _TEXT_ENCODERS: dict[tuple[str | None, int], FrozenTextEncoder] = {}
 
@@ -300,3 +305,85 @@ class DISCPolicy(PreTrainedPolicy):
         state[std_key] = torch.ones_like(state[std_key])
         policy.model.load_state_dict(state)
         return policy, stats
+
+    def to_library(
+        self,
+        dataset_stats: dict[str, dict[str, Tensor]] | None = None,
+        eps: float = LEROBOT_EPS,
+    ) -> LibraryDISCPolicy:
+        """The library policy of this plugin's weights, LeRobot's normalisation folded in.
+
+        The inverse of :meth:`from_library`: a new :class:`disc_modules.policy.DISCPolicy`
+        (same text encoder, a copy of the weights) whose in-model state statistics
+        are the ones LeRobot's preprocessor normalised with, so raw observations
+        into the library policy give the actions that the preprocessor, this
+        policy and the postprocessor give.
+
+        The library divides by its ``state_std`` buffer; it is set to
+        ``std + eps`` exactly as LeRobot's denominator (the library's own training
+        floors the std at ``1e-3`` instead; here the floor is ``eps``, so
+        near-constant state dimensions normalise as in LeRobot, not as in a
+        library-trained policy).
+
+        Args:
+            dataset_stats: ``{"observation.state": {"mean", "std"}}`` (LeRobot's
+                ``dataset.meta.stats`` or the saved preprocessor's, see
+                :func:`lerobot_policy_disc.export_library.preprocessor_stats`); may be
+                ``None`` only for a policy without a state or with identity state
+                normalisation.
+            eps: the normaliser's ``eps`` (LeRobot's default ``1e-8``).
+
+        Returns:
+            The library policy, in eval mode, on this policy's device.
+
+        Raises:
+            ValueError: a normalisation the library cannot hold in the model
+                (actions or images other than identity, a state mode other than
+                ``MEAN_STD`` / ``IDENTITY``), missing state statistics, or in-model
+                statistics of this policy that are not at identity.
+        """
+        mapping = {
+            str(getattr(k, "value", k)): v for k, v in self.config.normalization_mapping.items()
+        }
+        for kind in ("VISUAL", "ACTION"):
+            mode = NormalizationMode(mapping.get(kind, NormalizationMode.IDENTITY))
+            if mode is not NormalizationMode.IDENTITY:
+                raise ValueError(
+                    f"to_library: the policy was trained with {kind} normalisation {mode.value}; "
+                    "the library normalises only states inside the model (images by the "
+                    "encoder's ImageNet statistics, actions not at all), so it cannot hold it."
+                )
+        encoder = self.model.obs_encoder
+        if not (
+            torch.equal(encoder.state_mean, torch.zeros_like(encoder.state_mean))
+            and torch.equal(encoder.state_std, torch.ones_like(encoder.state_std))
+        ):
+            raise ValueError(
+                "to_library: this policy's in-model state statistics are not at identity; "
+                "the plugin normalises in LeRobot's processors only."
+            )
+        library = build_library_policy(self.config, self.text_encoder).to(self.model.device)
+        library.load_state_dict(self.model.state_dict())
+        state_mode = NormalizationMode(mapping.get("STATE", NormalizationMode.IDENTITY))
+        if self.config.state_dim is not None and state_mode is NormalizationMode.MEAN_STD:
+            stats = (dataset_stats or {}).get(STATE_FEATURE) or {}
+            if "mean" not in stats or "std" not in stats:
+                raise ValueError(
+                    f"to_library: the policy normalises {STATE_FEATURE!r} by mean/std; pass "
+                    f"dataset_stats with {{{STATE_FEATURE!r}: {{'mean', 'std'}}}} (the "
+                    "preprocessor's statistics)."
+                )
+            mean = torch.as_tensor(stats["mean"], dtype=torch.float32).reshape(-1)
+            std = torch.as_tensor(stats["std"], dtype=torch.float32).reshape(-1)
+            if mean.numel() != self.config.state_dim or std.numel() != self.config.state_dim:
+                raise ValueError(
+                    f"to_library: state statistics of width {mean.numel()}/{std.numel()}; the "
+                    f"policy reads a {self.config.state_dim}-dim state."
+                )
+            library.obs_encoder.set_state_stats(mean, std + eps, eps=eps)
+        elif self.config.state_dim is not None and state_mode is not NormalizationMode.IDENTITY:
+            raise ValueError(
+                f"to_library: state normalisation {state_mode.value} has no library "
+                "equivalent (the library standardises by mean/std)."
+            )
+        return library.eval()
