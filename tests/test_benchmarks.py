@@ -103,3 +103,37 @@ def test_attention_flops_follow_the_op_signatures():
         Event("aten::_scaled_dot_product_flash_attention_for_cpu_backward", [q, q, k, k])
     )
     assert bwd == 2 * fwd
+
+
+def test_demo_fit_measures_the_chunk_error_on_valid_steps_only():
+    import importlib.util
+
+    import torch
+    from tensordict import TensorDict
+
+    from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, STATE_KEY
+
+    spec = importlib.util.spec_from_file_location("_demo_fit", ROOT / "benchmarks" / "demo_fit.py")
+    demo_fit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo_fit)
+    chunk = torch.ones(3, 2, 4)
+    pad = torch.tensor([[False, False], [False, True], [False, True]])
+    batch = TensorDict(
+        {STATE_KEY: torch.zeros(3, 5), ACTION_CHUNK_KEY: chunk, ACTION_IS_PAD_KEY: pad}, [3]
+    )
+
+    def predicts(value):
+        def policy(td):
+            out = torch.full((3, 2, 4), float(value))
+            out[1, 1] = 100.0  # a padded step: must not count
+            return td.set(ACTION_CHUNK_KEY, out)
+
+        return policy
+
+    exact = demo_fit.chunk_errors(predicts(1.0), batch, ["a"] * 3)
+    assert exact == {"chunk_mse": 0.0, "first_action_mse": 0.0}
+    zero = demo_fit.chunk_errors(predicts(0.0), batch, ["a"] * 3)
+    assert zero == {"chunk_mse": 1.0, "first_action_mse": 1.0}
+    pad[1, 1] = False  # now the 100 counts: one of 5 valid steps, 99**2 each of 4 dims
+    wrong = demo_fit.chunk_errors(predicts(1.0), batch, ["a"] * 3)
+    assert wrong["chunk_mse"] == pytest.approx(99.0**2 / 5)
