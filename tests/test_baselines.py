@@ -97,3 +97,29 @@ def test_save_and_load_policy_round_trip(name, text_encoder, tmp_path):
         torch.testing.assert_close(
             policy(td.clone())[ACTION_CHUNK_KEY], again(td.clone())[ACTION_CHUNK_KEY]
         )
+
+
+def test_octo_drops_unused_padding_columns_without_changing_its_output(text_encoder):
+    policy = tiny("octo", text_encoder).eval()
+    tokens, mask = text_encoder.encode(["open the drawer", "press the red button on the wall"])
+    assert not bool(mask.all())  # the encoder pads: there are columns to drop
+    features = torch.randn(2, policy.obs_encoder.feature_dim)
+    seen = {}
+    layer = policy.transformer.layers[0]
+
+    def record_length(module, args):  # returns None: the input is left as it is
+        seen["len"] = args[0].shape[1]
+
+    handle = layer.register_forward_pre_hook(record_length)
+    with torch.no_grad():
+        out = policy.predict(tokens, mask, features)
+        handle.remove()
+        # the same rows with 12 more padded columns, and in the other order
+        wide = torch.cat([tokens, torch.randn(2, 12, tokens.shape[-1])], 1)
+        wide_mask = torch.cat([mask, torch.zeros(2, 12, dtype=torch.bool)], 1)
+        again = policy.predict(wide, wide_mask, features)
+        single = policy.predict(tokens[:1], mask[:1], features[:1])
+    used = int(mask.any(0).sum())
+    assert seen["len"] == used + policy.config.obs_tokens + 1 < tokens.shape[1]
+    torch.testing.assert_close(again, out, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(single, out[:1], rtol=1e-5, atol=1e-6)  # fewer columns still

@@ -58,6 +58,12 @@ class OctoStylePolicy(EntangledPolicy):
 
     def predict(self, tokens, mask, features):
         n, c = features.shape[0], self.config
+        # Token columns that no row uses (padding up to the encoder's max length: most
+        # instructions need 8-15 of its 32) are masked keys whose outputs are dropped, so
+        # cutting them changes nothing but the cost: ~2x fewer tokens per sample.
+        used = mask.any(0)
+        if not bool(used.all()):
+            tokens, mask = tokens[:, used], mask[:, used]
         lang = self.lang_proj(tokens) + self.type_embed[0]  # (N, L, d)
         obs = (
             self.obs_proj(features).view(n, c.obs_tokens, c.d_model) + self.type_embed[1]
