@@ -59,7 +59,7 @@ from disc_modules.report import write_report  # noqa: E402
 from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
 from disc_modules.video import check_video_writer, record_episode  # noqa: E402
 
-HOW_TO_GET_DATA = """No LIBERO demonstrations given (--hdf5-dir).
+HOW_TO_GET_DATA = """No LIBERO demonstrations given (--hdf5-dir, or --dataset for a LeRobot dataset).
 The demo HDF5 files are not shipped by any package. Download the suite you want
 (libero_90, libero_10, libero_spatial, libero_object, libero_goal) from the LIBERO
 release ('datasets'), or its no-op-filtered regeneration, unpack it, and run
@@ -72,6 +72,9 @@ class Args:
     """LIBERO behaviour cloning with DISC or a baseline (import, train, evaluate, report)."""
 
     hdf5_dir: str | None = arg(None, "folder holding the suite's official *.hdf5 demo files")
+    dataset: str | None = arg(
+        None, "a local LeRobot v3.0 dataset of the suite (instead of --hdf5-dir; docs/libero.md)"
+    )
     suite: str = arg("libero_90", "LIBERO suite", choices=list(LIBERO_SUITES))
     policy: str = arg(
         "disc", "policy family", choices=["disc", "hyperzero", "hypogen", "film", "octo", "dp"]
@@ -88,7 +91,10 @@ class Args:
         "no shadows / reflections / multisampling at evaluation (faster, differs from the demos)",
     )
     flip: str = arg(
-        "rotate180", "orientation fix applied at import", choices=["rotate180", "none", "vertical"]
+        "auto",
+        "orientation fix applied at import; auto: rotate180 for --hdf5-dir (LIBERO's files are "
+        "upside down), none for --dataset (LeRobot's LIBERO datasets are upright)",
+        choices=["auto", "rotate180", "none", "vertical"],
     )
     pretrained_resnet: str | None = arg(
         None, "ImageNet ResNet-18 weights file (.pth / .safetensors)"
@@ -193,6 +199,15 @@ def check_args(args: Args) -> None:
             raise UsageError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}.")
     if args.checkpoint_every < 1 or args.eval_workers < 1 or args.image_size < 8:
         raise UsageError("--checkpoint-every and --eval-workers must be >= 1, --image-size >= 8.")
+    if args.hdf5_dir and args.dataset:
+        raise UsageError("Pass --hdf5-dir (official HDF5 files) or --dataset (LeRobot), not both.")
+    if args.dataset and not (Path(args.dataset) / "meta" / "info.json").exists():
+        raise UsageError(
+            f"--dataset {args.dataset} has no meta/info.json: it is not a LeRobot v3.0 dataset "
+            "folder (for the official *.hdf5 files use --hdf5-dir)."
+        )
+    if args.flip == "auto":  # resolved here, so run settings record what was applied
+        args.flip = "none" if args.dataset else "rotate180"
     if args.hdf5_dir and Path(args.hdf5_dir).exists() and not Path(args.hdf5_dir).is_dir():
         raise UsageError(f"--hdf5-dir {args.hdf5_dir} is a file; pass the folder of *.hdf5 files.")
     if args.data_dir and any(Path(args.data_dir).glob("*.hdf5")):
@@ -211,7 +226,7 @@ def check_args(args: Args) -> None:
     check_writable_dir(args.out_dir, "--out-dir")
     if not args.eval_only:
         settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
-        check_run_settings(args.out_dir, settings)
+        check_run_settings(args.out_dir, settings, asdict(Args()))  # newer flags at defaults
 
 
 def main(argv=None) -> dict | None:
@@ -239,9 +254,21 @@ def main(argv=None) -> dict | None:
     return run(args, started)
 
 
+def _suite_tasks(suite: str) -> list[str] | None:
+    """The suite's task names (to name a LeRobot dataset's tasks), or ``None`` without LIBERO."""
+    try:
+        from disc_modules.envs.libero import libero_task_names
+    except ImportError:
+        return None
+    try:
+        return libero_task_names(suite)
+    except ImportError:  # the libero extra is not installed: tasks keep their instructions
+        return None
+
+
 def run(args: Args, started: dict) -> dict | None:
     """Import, train, evaluate and report (``main`` after the smoke set-up)."""
-    if not args.eval_only and not args.hdf5_dir:
+    if not args.eval_only and not (args.hdf5_dir or args.dataset):
         print(HOW_TO_GET_DATA, file=sys.stderr)
         sys.exit(2)
     try:
@@ -256,20 +283,26 @@ def run(args: Args, started: dict) -> dict | None:
         raise SystemExit(f"error: {err}") from None
     preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
-    store = args.data_dir or f"data/libero/{args.suite}_{args.image_size}px"
+    if args.dataset:
+        default_store = (
+            f"data/libero/lerobot_{Path(args.dataset).resolve().name}_{args.image_size}px"
+        )
+    else:
+        default_store = f"data/libero/{args.suite}_{args.image_size}px"
+    store = args.data_dir or default_store
     train_seconds = None
     if args.eval_only:
         checkpoint = Path(args.checkpoint)
         tasks = args.eval_tasks
     else:
         t0 = time.perf_counter()
-        import_libero(
-            args.hdf5_dir,
-            store,
-            args.suite,
-            LiberoImportConfig(image_size=args.image_size, flip=args.flip),
-            progress=args.progress,
-        )
+        import_config = LiberoImportConfig(image_size=args.image_size, flip=args.flip)
+        if args.dataset:
+            from disc_modules.data.libero_lerobot import import_lerobot_libero
+
+            import_lerobot_libero(args.dataset, store, _suite_tasks(args.suite), import_config)
+        else:
+            import_libero(args.hdf5_dir, store, args.suite, import_config, progress=args.progress)
         # one memory-mapped copy with the chunks, sampled from disk: images never all in RAM
         demos = load_libero(store, memmap_dir=Path(args.out_dir) / "buffer", horizon=args.horizon)
         data = demos.data

@@ -66,6 +66,7 @@ __all__ = [
     "LeRobotData",
     "export_lerobot",
     "read_lerobot",
+    "read_lerobot_tasks",
 ]
 
 CODEBASE_VERSION = "v3.0"
@@ -359,6 +360,22 @@ def _decode_video(path: Path) -> np.ndarray:
         ) from err
 
 
+def read_lerobot_tasks(root: str | Path) -> list[str]:
+    """The task strings of a local LeRobot v3 dataset, by ``task_index`` (reads only
+    ``meta/tasks.parquet``).
+
+    Raises:
+        LeRobotFormatError: the file is missing or damaged (names it).
+    """
+    _, pq = _pyarrow()
+    path = Path(root) / "meta" / "tasks.parquet"
+    table = _read_table(path, pq).to_pydict()
+    column = "task" if "task" in table else "__index_level_0__"
+    if column not in table or "task_index" not in table:
+        raise LeRobotFormatError(f"{path} has no task / task_index.")
+    return [t for _, t in sorted(zip(table["task_index"], table[column]))]
+
+
 def read_lerobot(root: str | Path) -> LeRobotData:
     """Read a local LeRobot v3.0 dataset into the demo store's layout.
 
@@ -392,11 +409,7 @@ def read_lerobot(root: str | Path) -> LeRobotData:
     if not fps:
         raise LeRobotFormatError(f"{info_path} has no fps.")
     episodes = _read_table(root / EPISODES_PATH, pq).to_pydict()
-    tasks_table = _read_table(root / "meta" / "tasks.parquet", pq).to_pydict()
-    task_col = "task" if "task" in tasks_table else "__index_level_0__"
-    if task_col not in tasks_table or "task_index" not in tasks_table:
-        raise LeRobotFormatError(f"{root / 'meta' / 'tasks.parquet'} has no task / task_index.")
-    tasks = [t for _, t in sorted(zip(tasks_table["task_index"], tasks_table[task_col]))]
+    tasks = read_lerobot_tasks(root)
 
     data_files = sorted({
         (c, f) for c, f in zip(episodes["data/chunk_index"], episodes["data/file_index"])
