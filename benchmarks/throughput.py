@@ -11,6 +11,8 @@ one optimiser step per measurement (forward, backward, AdamW):
 * ``disc/grouped_k8``  - K = 8 tasks x 32 samples (the recipe's default), one generation per task;
 * ``disc/grouped_k16`` - K = 16 tasks x 16 samples;
 * ``film``, ``octo``, ``dp`` - entangled baselines sized to DISC's trainable count;
+* ``octo/padded``      - Octo-style over the text encoder's full padded length (before
+  unused padding columns were dropped: the same output, the previous cost);
 * ``target/functional_call`` and ``target/baddbmm`` - the generated target alone
   (K = 8 x 32, fwd + bwd, and forward without gradients), the two executors of
   :mod:`disc_modules.target.apply`.
@@ -55,6 +57,7 @@ CONFIGS = (
     "disc/grouped_k16",
     "film",
     "octo",
+    "octo/padded",
     "dp",
     "target/functional_call",
     "target/baddbmm",
@@ -196,6 +199,8 @@ def measure_one(name: str, args) -> dict:
         return {**row, **_measure_target(name, policy, args, device, rate)}
     if family == "disc":
         policy.per_sample_generation = name == "disc/per_sample"
+    if name == "octo/padded":
+        policy.config.drop_unused_tokens = False
     grouped_k = {"disc/grouped_k8": 8, "disc/grouped_k16": 16}.get(name)
     if args.tiny and grouped_k:
         grouped_k = 4
@@ -323,7 +328,10 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--image-size", type=int, default=128, help="camera size for --obs libero")
     parser.add_argument(
-        "--configs", nargs="*", default=list(CONFIGS), help=f"subset of {list(CONFIGS)}"
+        "--configs",
+        nargs="*",
+        default=[c for c in CONFIGS if c != "octo/padded"],
+        help=f"subset of {list(CONFIGS)} (default: all but octo/padded)",
     )
     parser.add_argument(
         "--baseline-rev", default=None,

@@ -123,3 +123,10 @@ def test_octo_drops_unused_padding_columns_without_changing_its_output(text_enco
     assert seen["len"] == used + policy.config.obs_tokens + 1 < tokens.shape[1]
     torch.testing.assert_close(again, out, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(single, out[:1], rtol=1e-5, atol=1e-6)  # fewer columns still
+    policy.config.drop_unused_tokens = False  # the earlier behaviour: every padded column
+    handle = layer.register_forward_pre_hook(record_length)
+    with torch.no_grad():
+        padded = policy.predict(tokens, mask, features)
+    handle.remove()
+    assert seen["len"] == tokens.shape[1] + policy.config.obs_tokens + 1
+    torch.testing.assert_close(padded, out, rtol=1e-5, atol=1e-6)

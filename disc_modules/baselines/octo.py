@@ -19,12 +19,17 @@ class OctoConfig:
     num_layers: transformer layers (paper: 8).
     num_heads: attention heads (paper: 8).
     obs_tokens: tokens the observation features are projected into.
+    drop_unused_tokens: cut the text-token columns no row of the batch uses (padding)
+        before the transformer; the output is the same, the cost lower. ``False`` runs
+        all of the encoder's padded length (the earlier behaviour; ``benchmarks/throughput.py``
+        row ``octo/padded``).
     """
 
     d_model: int = 512
     num_layers: int = 8
     num_heads: int = 8
     obs_tokens: int = 4
+    drop_unused_tokens: bool = True
 
 
 class OctoStylePolicy(EntangledPolicy):
@@ -62,7 +67,7 @@ class OctoStylePolicy(EntangledPolicy):
         # instructions need 8-15 of its 32) are masked keys whose outputs are dropped, so
         # cutting them changes nothing but the cost: ~2x fewer tokens per sample.
         used = mask.any(0)
-        if not bool(used.all()):
+        if c.drop_unused_tokens and not bool(used.all()):
             tokens, mask = tokens[:, used], mask[:, used]
         lang = self.lang_proj(tokens) + self.type_embed[0]  # (N, L, d)
         obs = (
