@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 from dataclasses import asdict, dataclass
@@ -197,10 +198,22 @@ _SPEED_ONLY = (
 )  # fmt: skip
 
 
+def _comparison_command(record: dict) -> list[str] | None:
+    """The recipe flags a run was started with: written by the runner after the run, else
+    read from the run's own recorded command line (a runner stopped while its child
+    finished never wrote them)."""
+    if "comparison_command" in record:
+        return record["comparison_command"]
+    words = shlex.split(record.get("command", ""))
+    if len(words) > 2 and Path(words[1]).name in {p.name for p in RECIPES.values()}:
+        return words[2:]
+    return None
+
+
 def _same_run(args: Args, record: dict, cmd: list[str]) -> bool:
     """Whether ``record`` (a results file) came from ``cmd``'s settings; thread count aside."""
     done = record.get("args")
-    if not done or "comparison_command" not in record:
+    if not done or _comparison_command(record) is None:
         return False
     return same_recipe_settings(RECIPES[args.benchmark], done, cmd[2:], _SPEED_ONLY)
 
@@ -371,6 +384,74 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
     return out
 
 
+def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, dict]:
+    """Held-out wording per policy, from ``<results>_heldout/<policy>[_seed<k>].json``.
+
+    Those files are evaluation-only runs of a run's checkpoint with
+    ``--instructions heldout`` (``bc_shared_scene.py --eval-only ...``), on the same
+    configurations; the comparison does not make them, it tabulates the ones there.
+    Per policy: success pooled over the seeds that have one, 95% interval, and the
+    paired difference to the same seeds' canonical episodes.
+    """
+    from torchrl.collectors import bootstrap_estimate, paired_comparison
+
+    from disc_modules.stats import episode_outcomes
+
+    folder = Path(args.results).with_name(Path(args.results).stem + "_heldout")
+    out = {}
+    for name, by_seed in runs.items():
+        found = {
+            seed: json.loads((folder / f"{run_name(name, seed)}.json").read_text())
+            for seed in sorted(by_seed)
+            if (folder / f"{run_name(name, seed)}.json").exists()
+        }
+        if not found:
+            continue
+        held = torch.cat([episode_outcomes(found[s])[1] for s in found])
+        canon = torch.cat([episode_outcomes(by_seed[s])[1] for s in found])
+        if held.shape != canon.shape:
+            raise SystemExit(
+                f"{folder}: the held-out runs of {name} evaluated other configurations than "
+                "its canonical runs; rerun them with the same --eval-episodes."
+            )
+        est = bootstrap_estimate(held, statistic="mean", generator=torch.Generator().manual_seed(0))
+        cmp = paired_comparison(held, canon, generator=torch.Generator().manual_seed(0))
+        out[name] = {
+            "seeds": list(found),
+            "heldout": float(held.mean()),
+            "ci95": [float(est["ci_low"]), float(est["ci_high"])],
+            "canonical": float(canon.mean()),
+            "difference": float(cmp["estimate"]),
+            "difference_ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
+            "files": [str(folder / f"{run_name(name, s)}.json") for s in found],
+        }
+    return out
+
+
+def heldout_table(rows: dict[str, dict]) -> list[str]:
+    """Markdown rows of :func:`heldout_summary`."""
+    if not rows:
+        return []
+    lines = [
+        "Held-out wording (3 paraphrases per task that no training string uses; checkpoints "
+        "trained on the canonical instruction only; the same configurations):",
+        "",
+        "| policy | seeds | held-out [95% CI] | canonical, same seeds | held-out minus canonical (paired) |",
+        "|---|---|---|---|---|",
+    ]  # fmt: skip
+    for name, r in rows.items():
+        d = r["difference_ci95"]
+        text = f"{100 * r['difference']:+.1f} {_interval(d)}"
+        bold = d[0] > 0 or d[1] < 0
+        lines.append(
+            f"| {name} | {', '.join(map(str, r['seeds']))} | {100 * r['heldout']:.1f} "
+            f"{_interval(r['ci95'])} | {100 * r['canonical']:.1f} | "
+            + (f"**{text}**" if bold else text)
+            + " |"
+        )
+    return [*lines, ""]
+
+
 def _picked(row: dict) -> str:
     """`` (picked the instructed block first: x%)`` where the runs record it."""
     if "picked_instructed_block" not in row:
@@ -522,6 +603,7 @@ def main(argv=None) -> dict:
     if not runs:
         raise SystemExit(f"No finished results under {Path(args.results).with_suffix('')}/ yet.")
     summaries = {name: policy_summary(r, runs.get("disc")) for name, r in runs.items()}
+    heldout = heldout_summary(args, runs)
     out = Path(args.results)
     benchmark = (
         "Meta-World ML45 (train tasks), state observations"
@@ -533,6 +615,7 @@ def main(argv=None) -> dict:
         "benchmark": benchmark,
         "settings": asdict(args),
         "not_run": missing,
+        "heldout_wording": heldout,
         "seeds": {"train_seeds": args.seeds, "eval_configurations": f"0..{args.eval_episodes - 1}"},
         "policies": {
             name: {
@@ -546,7 +629,7 @@ def main(argv=None) -> dict:
                         "command": rec["command"]
                         if "reused_from" in rec
                         else f"python recipes/{RECIPES[args.benchmark].name} "
-                        + " ".join(rec["comparison_command"]),
+                        + " ".join(_comparison_command(rec)),
                         "results_file": rec.get("reused_from", str(result_path(args, name, seed))),
                     }
                     for seed, rec in sorted(runs[name].items())
@@ -593,6 +676,7 @@ def main(argv=None) -> dict:
         ),
         *table(summaries, sizes, categories),
         "",
+        *heldout_table(heldout),
         *([f"Not run under these settings: {', '.join(missing)}.", ""] if missing else []),
         provenance_line(started),
         "Per-run commands and per-task results: "

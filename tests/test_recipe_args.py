@@ -66,3 +66,12 @@ def test_runner_takes_the_trainers_total_time_over_the_log_sum(tmp_path):
     assert compare.train_minutes(new) == pytest.approx(7.0)
     partial = dict(old, train_loop_seconds=60.0, train_loop_complete=False)  # pre-field resume
     assert compare.train_minutes(partial) == pytest.approx(5.0)
+
+
+def test_runner_reads_the_flags_of_a_run_whose_runner_was_stopped():
+    compare = _recipe("compare_metaworld")
+    written = {"comparison_command": ["--policy", "dp"], "command": "python x.py"}
+    assert compare._comparison_command(written) == ["--policy", "dp"]
+    orphan = {"command": "python /work/jobs/recipes/bc_shared_scene.py --policy dp --seed 0"}
+    assert compare._comparison_command(orphan) == ["--policy", "dp", "--seed", "0"]
+    assert compare._comparison_command({"command": "python other.py --policy dp"}) is None
