@@ -17,6 +17,14 @@ def add_action_chunks(data: TensorDictBase, horizon: int = 8) -> TensorDictBase:
     collected / imported). Steps past the episode end repeat its last action
     and are marked ``True`` in ``"action_is_pad"``, so the loss ignores them.
 
+    The same targets as TorchRL's ``ActionChunkTransform(horizon)`` applied to each
+    episode as one ``[1, T, A]`` window (tested in ``tests/test_data_chunks.py``).
+    Why not that transform itself (TorchRL 0.15 source,
+    ``envs/transforms/_action.py``): it works on time-structured ``[B, T, A]``
+    windows, while the store holds flat transitions of episodes of different
+    lengths; using it means one call per episode (thousands per store) or padding
+    every episode to the longest, where this is one gather over the whole store.
+
     Args:
         data: TensorDict ``[N]`` with ``"action"`` ``(N, A)`` and ``"episode"`` ``(N,)``.
         horizon: H.

@@ -14,10 +14,15 @@ class TaskGroupedSampler(Sampler):
     """Samples ``tasks_per_batch`` distinct tasks, then ``batch_size / tasks_per_batch``
     transitions uniformly within each.
 
-    TorchRL's samplers draw transitions (``RandomSampler``) or trajectory
-    slices (``SliceSampler``); none groups a batch by a label, which is what
-    makes one weight generation per task per step possible. Draws use the
-    global torch RNG, so a checkpointed RNG state resumes the same batches.
+    One weight generation per task per step needs batches grouped by task.
+    TorchRL 0.15's ``PromptGroupSampler(num_groups=K, group_key="task_id")`` draws
+    the same layout (K distinct groups, batch / K items each; within a group without
+    replacement, here with), but it builds its group index from ``storage[:]``
+    (``data/replay_buffers/samplers/llm.py``, ``_maybe_build_index``), which reads
+    every entry of the storage, images included, into memory: that defeats the
+    memory-mapped store (:mod:`disc_modules.data.memmap_store`). This sampler is
+    given the ``task_id`` column alone. Draws use the global torch RNG, so a
+    checkpointed RNG state resumes the same batches.
 
     Args:
         task_ids: ``(N,)`` task of each stored transition (storage order).
