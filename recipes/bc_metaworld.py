@@ -34,17 +34,12 @@ from disc_modules.data.chunks import add_action_chunks  # noqa: E402
 from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
 from disc_modules.data.paraphrases import instruction_set  # noqa: E402
 from disc_modules.envs.metaworld import (  # noqa: E402
-    ML45_CATEGORIES,
     MetaWorldConfig,
     check_tasks,
     config_seed,
     metaworld_tasks,
+    suite_of,
     task_category,
-)
-from disc_modules.envs.shared_scene import (  # noqa: E402
-    SHARED_SCENE_CATEGORIES,
-    STATE_DIM,
-    is_shared_scene_task,
 )
 from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
 from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
@@ -180,9 +175,7 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
         # `is` tests: num_steps=0 (WIN only) is a setting, though 0 == False
         if getattr(args, name) is not None and getattr(args, name) is not False
     }
-    obs_config = metaworld_obs_config(
-        args.obs == "pixels", state_dim=STATE_DIM if shared_scene(args) else 39
-    )
+    obs_config = metaworld_obs_config(args.obs == "pixels", state_dim=suite(args).state_dim)
     if args.obs == "pixels":
         warnings.warn(
             "pixels: the ResNet-18 starts from random init (no ImageNet weights offline).",
@@ -213,8 +206,7 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
 def train(
     args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, device: torch.device
 ) -> Path:
-    suite = "shared_scene" if shared_scene(args) else "metaworld"
-    data_dir = args.data_dir or f"data/{suite}/{args.obs}_d{args.demos}"
+    data_dir = args.data_dir or f"data/{suite(args).name}/{args.obs}_d{args.demos}"
     collect_demos(
         data_dir,
         DemoConfig(tasks=args.tasks, demos_per_task=args.demos, env=env_config),
@@ -299,7 +291,7 @@ def write_results(
     }
     if result.get("confusion") is not None:
         record["confusion"] = result["confusion"]
-    categories = SHARED_SCENE_CATEGORIES if shared_scene(args) else ML45_CATEGORIES
+    categories = suite(args).categories
     path = write_report(results, record, categories, task_category, overwrite=args.overwrite)
     if result.get("confusion") is not None:
         write_confusion(path, record)
@@ -331,9 +323,14 @@ def write_confusion(path: Path, record: dict) -> None:
     atomic_write_text(md, text)
 
 
+def suite(args: Args):
+    """The :class:`~disc_modules.envs.suites.TaskSuite` of the run's tasks (one, by check_args)."""
+    return suite_of(args.tasks[0])
+
+
 def shared_scene(args: Args) -> bool:
-    """Whether the run's tasks are the shared-scene ones (checked not to be mixed by check_args)."""
-    return bool(args.tasks) and all(is_shared_scene_task(t) for t in args.tasks)
+    """Whether the run's tasks are the shared-scene ones."""
+    return bool(args.tasks) and suite(args).name == "shared_scene"
 
 
 def results_path(args: Args) -> Path:
@@ -369,11 +366,12 @@ def check_args(args: Args, argv=None) -> None:
         raise UsageError(str(err)) from None
     if not args.tasks:
         raise UsageError("--tasks is empty; name at least one task (or omit it for the 45).")
-    kinds = {is_shared_scene_task(t) for t in args.tasks}
-    if len(kinds) > 1:
+    suites = {suite_of(t) for t in args.tasks}
+    if len(suites) > 1:
+        sizes = " and ".join(f"{s.name}: {s.state_dim}" for s in suites)
         raise UsageError(
-            "--tasks mixes shared-scene and Meta-World tasks (their states differ: 59 and 39 "
-            "values); train them in separate runs."
+            f"--tasks mixes tasks of several suites (their states differ, {sizes} values); "
+            "train them in separate runs."
         )
     if args.confusion_episodes < 0:
         raise UsageError(f"--confusion-episodes must be >= 0, got {args.confusion_episodes}.")

@@ -289,7 +289,7 @@ def test_recipe_smoke(tmp_path):
          "--tasks", "reach", "red-block-in-yellow-bowl", "--out-dir", str(tmp_path / "x")],
         capture_output=True, text=True, cwd=REPO, timeout=120,
     )  # fmt: skip
-    assert bad.returncode != 0 and "mixes shared-scene and Meta-World" in bad.stderr
+    assert bad.returncode != 0 and "mixes tasks of several suites" in bad.stderr
 
 
 def test_recipe_pixels_smoke(tmp_path):

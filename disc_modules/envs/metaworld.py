@@ -3,7 +3,10 @@
 The 9 shared-scene tasks (:mod:`disc_modules.envs.shared_scene`: 3 blocks x 3
 bowls in one scene, built on Meta-World's Sawyer) are served by the same
 functions, so every recipe, collector and evaluator runs them unchanged: pass
-their names (``metaworld_tasks("shared_scene")``) where ML45 names go.
+their names (``metaworld_tasks("shared_scene")``) where ML45 names go. Each
+family is a :class:`~disc_modules.envs.suites.TaskSuite` registered at the end
+of this module (:data:`METAWORLD_SUITE`, :data:`SHARED_SCENE_SUITE`); the
+functions look a task's suite up (:func:`suite_of`) instead of branching on it.
 """
 
 from __future__ import annotations
@@ -17,12 +20,14 @@ import numpy as np
 
 from disc_modules.envs.shared_scene import (
     SHARED_SCENE_CATEGORIES,
+    SHARED_SCENE_TASKS,
     SharedSceneEnv,
     SharedSceneExpert,
-    is_shared_scene_task,
     shared_scene_instruction,
     task_pair,
 )
+from disc_modules.envs.shared_scene import STATE_DIM as SHARED_SCENE_STATE_DIM
+from disc_modules.envs.suites import TaskSuite, find_suite, register_suite, registered_suites
 
 __all__ = [
     "MetaWorldConfig",
@@ -35,6 +40,9 @@ __all__ = [
     "make_gym_env",
     "expert_policy",
     "task_index",
+    "suite_of",
+    "METAWORLD_SUITE",
+    "SHARED_SCENE_SUITE",
     "DEMO_SEED_BASE",
     "EVAL_SEED_BASE",
     "SHARED_SCENE_DEMO_SEED_BASE",
@@ -73,8 +81,6 @@ def metaworld_tasks(split: str = "ml45_train") -> list[str]:
     ``"ml45_train"`` (45), ``"ml45_test"`` (5), ``"all"`` (the 50 Meta-World
     tasks) or ``"shared_scene"`` (the 9 tasks of :mod:`disc_modules.envs.shared_scene`).
     """
-    from disc_modules.envs.shared_scene import SHARED_SCENE_TASKS
-
     table = _task_table()
     if split == "all":
         return table["ml45_train"] + table["ml45_test"]
@@ -86,13 +92,24 @@ def metaworld_tasks(split: str = "ml45_train") -> list[str]:
 
 
 def _known_tasks() -> list[str]:
-    return metaworld_tasks("all") + metaworld_tasks("shared_scene")
+    return [task for suite in registered_suites() for task in suite.tasks]
+
+
+def suite_of(task: str) -> TaskSuite:
+    """The :class:`~disc_modules.envs.suites.TaskSuite` serving ``task``.
+
+    Raises:
+        ValueError: no registered suite has ``task`` (the message lists the known tasks).
+    """
+    suite = find_suite(task)
+    if suite is None:
+        raise ValueError(f"Unknown Meta-World task {task!r}; known: {', '.join(_known_tasks())}.")
+    return suite
 
 
 def check_tasks(tasks: list[str]) -> None:
     """Raise ``ValueError`` naming every unknown task and listing the valid ones."""
-    known = set(_known_tasks())
-    unknown = [t for t in tasks if t.removesuffix("-v3") not in known]
+    unknown = [t for t in tasks if find_suite(t) is None]
     if unknown:
         raise ValueError(
             f"Unknown Meta-World tasks {unknown}; choose from {', '.join(_known_tasks())}."
@@ -100,10 +117,8 @@ def check_tasks(tasks: list[str]) -> None:
 
 
 def _check_task(task: str) -> str:
-    task = task.removesuffix("-v3")
-    if task not in _task_table()["tasks"] and not is_shared_scene_task(task):
-        raise ValueError(f"Unknown Meta-World task {task!r}; known: {', '.join(_known_tasks())}.")
-    return task
+    suite_of(task)
+    return task.removesuffix("-v3")
 
 
 def task_instruction(task: str, style: str = "natural") -> str:
@@ -113,17 +128,13 @@ def task_instruction(task: str, style: str = "natural") -> str:
         return task.replace("-", " ")
     if style != "natural":
         raise ValueError(f"instruction style must be 'natural' or 'name', got {style!r}.")
-    if is_shared_scene_task(task):
-        return shared_scene_instruction(task)
-    return _task_table()["tasks"][task]["instruction"]
+    return suite_of(task).instruction(task)
 
 
 def task_category(task: str) -> str:
     """The paper's category of ``task`` (one of :data:`ML45_CATEGORIES`); shared scene: its block."""
     task = _check_task(task)
-    if is_shared_scene_task(task):
-        return SHARED_SCENE_CATEGORIES[task_pair(task)[0]]
-    return _task_table()["tasks"][task]["category"]
+    return suite_of(task).category(task)
 
 
 def task_index(task: str) -> int:
@@ -141,11 +152,18 @@ def config_seed(task: str, attempt: int, purpose: str = "demo") -> int:
         raise ValueError(f"attempt must lie in [0, {_SEEDS_PER_TASK}), got {attempt}.")
     if purpose not in ("demo", "eval"):
         raise ValueError(f"purpose must be 'demo' or 'eval', got {purpose!r}.")
-    if is_shared_scene_task(_check_task(task)):
-        base = {"demo": SHARED_SCENE_DEMO_SEED_BASE, "eval": SHARED_SCENE_EVAL_SEED_BASE}
-        return base[purpose] + attempt
+    task = _check_task(task)
+    return suite_of(task).seed(task, attempt, purpose)
+
+
+def _metaworld_seed(task: str, attempt: int, purpose: str) -> int:
     base = {"demo": DEMO_SEED_BASE, "eval": EVAL_SEED_BASE}[purpose]
-    return base + _SEEDS_PER_TASK * metaworld_tasks("all").index(_check_task(task)) + attempt
+    return base + _SEEDS_PER_TASK * metaworld_tasks("all").index(task) + attempt
+
+
+def _shared_scene_seed(task: str, attempt: int, purpose: str) -> int:
+    base = {"demo": SHARED_SCENE_DEMO_SEED_BASE, "eval": SHARED_SCENE_EVAL_SEED_BASE}
+    return base[purpose] + attempt
 
 
 @dataclass
@@ -182,21 +200,12 @@ def make_gym_env(task: str, config: MetaWorldConfig | None = None, render: bool 
     for videos of state-based runs), ``env.render()`` returns a
     ``(S, S, 3)`` uint8 image of ``config.camera``.
     """
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
-
     config = config or MetaWorldConfig()
     task = _check_task(task)
     pixels = config.obs_mode == "pixels" or render
     if config.obs_mode not in ("state", "pixels"):
         raise ValueError(f"obs_mode must be 'state' or 'pixels', got {config.obs_mode!r}.")
-    if is_shared_scene_task(task):
-        env = SharedSceneEnv(task, render_mode="rgb_array" if pixels else None)
-    else:
-        env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](
-            seed=0, render_mode="rgb_array" if pixels else None
-        )
-        env._freeze_rand_vec = False  # draw a new configuration at each reset ...
-        env.seeded_rand_vec = True  # ... from env.np_random, i.e. from env.seed(...)
+    env = suite_of(task).make_env(task, "rgb_array" if pixels else None)
     env.max_path_length = config.max_steps
     if pixels:
         env.camera_name = config.camera
@@ -239,9 +248,8 @@ SHARED_SCENE_EXPERT_VERSION = "shared-scene-v1"
 
 def expert_version(task: str) -> str:
     """``"metaworld"`` for Meta-World's own expert, else the replacement's version."""
-    if is_shared_scene_task(task):
-        return SHARED_SCENE_EXPERT_VERSION
-    return EXPERT_VERSIONS.get(task, "metaworld")
+    task = _check_task(task)
+    return suite_of(task).expert_version(task)
 
 
 def expert_policy(task: str):
@@ -258,11 +266,24 @@ def expert_policy(task: str):
       successes, at most 119 steps, on the same 30 demo seeds). Diagnosis in
       docs/metaworld.md.
     """
+    task = _check_task(task)
+    return suite_of(task).expert(task)
+
+
+def _metaworld_env(task: str, render_mode: str | None):
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](
+        seed=0, render_mode=render_mode
+    )
+    env._freeze_rand_vec = False  # draw a new configuration at each reset ...
+    env.seeded_rand_vec = True  # ... from env.np_random, i.e. from env.seed(...)
+    return env
+
+
+def _metaworld_expert(task: str):
     from metaworld.policies import ENV_POLICY_MAP
 
-    task = _check_task(task)
-    if is_shared_scene_task(task):
-        return SharedSceneExpert(task)
     if task == "peg-insert-side":
         return _peg_insert_side_expert()
     return ENV_POLICY_MAP[f"{task}-v3"]()
@@ -288,3 +309,36 @@ def _peg_insert_side_expert():
             return hole
 
     return PegInsertSideWithGraspHysteresis()
+
+
+#: the 50 Meta-World v3 tasks (ML45 train + test), goal-observable, 39-value state
+METAWORLD_SUITE = register_suite(
+    TaskSuite(
+        name="metaworld",
+        tasks=tuple(metaworld_tasks("all")),
+        categories=ML45_CATEGORIES,
+        state_dim=39,
+        instruction=lambda task: _task_table()["tasks"][task]["instruction"],
+        category=lambda task: _task_table()["tasks"][task]["category"],
+        seed=_metaworld_seed,
+        make_env=_metaworld_env,
+        expert=_metaworld_expert,
+        expert_version=lambda task: EXPERT_VERSIONS.get(task, "metaworld"),
+    )
+)
+#: the 9 shared-scene tasks (:mod:`disc_modules.envs.shared_scene`), 59-value state
+SHARED_SCENE_SUITE = register_suite(
+    TaskSuite(
+        name="shared_scene",
+        tasks=tuple(SHARED_SCENE_TASKS),
+        categories=SHARED_SCENE_CATEGORIES,
+        state_dim=SHARED_SCENE_STATE_DIM,
+        instruction=shared_scene_instruction,
+        category=lambda task: SHARED_SCENE_CATEGORIES[task_pair(task)[0]],
+        seed=_shared_scene_seed,
+        make_env=lambda task, render_mode: SharedSceneEnv(task, render_mode=render_mode),
+        expert=SharedSceneExpert,
+        expert_version=lambda task: SHARED_SCENE_EXPERT_VERSION,
+        reports_achieved=True,
+    )
+)

@@ -14,9 +14,9 @@ from disc_modules.envs.metaworld import (
     MetaWorldConfig,
     make_gym_env,
     render_image,
+    suite_of,
     task_instruction,
 )
-from disc_modules.envs.shared_scene import is_shared_scene_task
 from disc_modules.envs.transforms import InstructionTransform
 from disc_modules.keys import IMAGE_KEY, STATE_KEY
 
@@ -47,7 +47,7 @@ class SeededMetaWorld(gym.Env):
         self.video = video
         self._episode = 0
         self._steps = 0
-        self.reports_achieved = is_shared_scene_task(task)
+        self.reports_achieved = suite_of(task).reports_achieved
         state_dim = self.env.observation_space.shape[0]  # 39 (Meta-World) or 59 (shared scene)
         spaces = {"mw_state": gym.spaces.Box(-np.inf, np.inf, (state_dim,), np.float32)}
         if config.obs_mode == "pixels":
