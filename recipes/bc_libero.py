@@ -256,13 +256,11 @@ def main(argv=None) -> dict | None:
 
 def _suite_tasks(suite: str) -> list[str] | None:
     """The suite's task names (to name a LeRobot dataset's tasks), or ``None`` without LIBERO."""
-    try:
+    try:  # without the libero extra, tasks keep their instructions as names
         from disc_modules.envs.libero import libero_task_names
-    except ImportError:
-        return None
-    try:
+
         return libero_task_names(suite)
-    except ImportError:  # the libero extra is not installed: tasks keep their instructions
+    except ImportError:
         return None
 
 

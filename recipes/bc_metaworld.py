@@ -241,6 +241,7 @@ def write_results(
 ) -> Path:
     """``started``: :func:`provenance` taken when the run began (the code that trained)."""
     results = results_path(args)
+    trained = _train_stats(args) if train_seconds else {}  # read once; eval-only runs: none
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
     if shared_scene(args):
         benchmark = "Shared scene (3 blocks x 3 bowls, Meta-World Sawyer)"
@@ -276,15 +277,11 @@ def write_results(
         "args": asdict(args),
         "eval_seconds": result["seconds"],
         "train_seconds": train_seconds,
-        "train_diagnostics": _train_stats(args).get("diagnostics") if train_seconds else None,
+        "train_diagnostics": trained.get("diagnostics"),
         # the step loop over every process of a resumed run (train_seconds: this process,
         # demo collection included)
-        "train_loop_seconds": _train_stats(args).get("train_loop_seconds")
-        if train_seconds
-        else None,
-        "train_loop_complete": _train_stats(args).get("train_loop_complete")
-        if train_seconds
-        else None,
+        "train_loop_seconds": trained.get("train_loop_seconds"),
+        "train_loop_complete": trained.get("train_loop_complete"),
         **summary,
         "per_task": result["per_task"],
         "videos": result.get("videos", []),

@@ -32,6 +32,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from disc_modules.data.lerobot_format import EPISODES_PATH
 from disc_modules.data.libero_demos import (
     LIBERO_ACTION_BOUND,
     LiberoDataError,
@@ -83,11 +84,7 @@ def suite_task_for(instruction: str, suite_tasks: list[str] | None) -> str:
 def _fingerprint(dataset: Path) -> str:
     """SHA-256 of the dataset's metadata files (they change whenever its data does)."""
     digest = hashlib.sha256()
-    for part in (
-        "meta/info.json",
-        "meta/tasks.parquet",
-        "meta/episodes/chunk-000/file-000.parquet",
-    ):
+    for part in ("meta/info.json", "meta/tasks.parquet", EPISODES_PATH):
         path = dataset / part
         digest.update(part.encode())
         digest.update(path.read_bytes() if path.exists() else b"missing")
