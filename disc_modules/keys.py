@@ -31,6 +31,7 @@ __all__ = [
     "TASK_ID_KEY",
     "EPISODE_KEY",
     "STEP_KEY",
+    "EXPERT_STATE_KEY",
     # disc namespace
     "DISC",
     "TASK_TOKENS_KEY",
@@ -53,6 +54,10 @@ TASK_ID_KEY = "task_id"
 EPISODE_KEY = "episode"
 #: Time step of a transition inside its episode.
 STEP_KEY = "step"
+#: The simulator's own (float64) state, written by demo-collection envs for the
+#: scripted expert only (never stored, never read by a policy): Meta-World's experts
+#: computed on the float32 observation give other actions on most steps.
+EXPERT_STATE_KEY = "expert_state"
 
 DISC = "disc"
 #: Frozen text-encoder token features, ``(B, L, task_dim)``.

@@ -30,6 +30,7 @@ from disc_modules.data.libero_demos import (
 )
 from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos
 from disc_modules.data.storage import (
+    DONE_KEYS,
     StoreLockedError,
     open_store,
     read_store,
@@ -68,7 +69,8 @@ def marked_task(marker: float, n: int = 6, keys: int = 1) -> TensorDict:
 
 def markers_of(td: TensorDict) -> set[float]:
     """The distinct values of the marker entries of ``td`` (one value: a single writer)."""
-    keys = [k for k in td.keys(True, True) if k not in (TASK_ID_KEY, EPISODE_KEY, STEP_KEY)]
+    derived = (TASK_ID_KEY, EPISODE_KEY, STEP_KEY, *DONE_KEYS)  # not written from the marker
+    keys = [k for k in td.keys(True, True) if k not in derived]
     return {float(v) for k in keys for v in td.get(k).unique()}
 
 

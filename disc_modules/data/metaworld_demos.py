@@ -8,7 +8,14 @@ keeps finished tasks and redoes the rest.
 Each transition holds the TorchRL VLA keys ``("observation","state")`` (39
 float32; 59 in the shared scene), ``("observation","image")`` in pixel mode (S, S, 3 uint8),
 ``"action"`` (4, clipped to [-1, 1]), plus ``"task_id"``, ``"episode"`` (unique
-over the storage) and ``"step"``. Episodes end at the expert's first success.
+over the storage), ``"step"`` and TorchRL's ``("next", "done" | "terminated" |
+"truncated")`` (``(1,)`` bool). Episodes end at the expert's first success.
+
+Each attempt is a TorchRL ``env.rollout`` of :class:`ScriptedExpertActor` on
+:func:`make_expert_env`. Tasks run in a process pool, one task per worker, not in a
+collector over a ``ParallelEnv``: the task is what is written atomically and
+resumed, and its failed attempts are retried along its own seed sequence, which a
+collector's fixed-size batches across envs would cut across.
 
 Collection is safe to start from several processes: it holds the store's write
 lock (a second collector into the same directory waits, then reuses what the
@@ -31,11 +38,11 @@ from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 
 from disc_modules.data.storage import (
+    DONE_KEYS,
     distributed_rank,
     finished_tasks,
     open_store,
@@ -45,17 +52,16 @@ from disc_modules.data.storage import (
     wait_for_tasks,
     write_task,
 )
+from disc_modules.envs.expert_actor import ScriptedExpertActor
 from disc_modules.envs.metaworld import (
     MetaWorldConfig,
     config_seed,
-    expert_policy,
     expert_version,
-    make_gym_env,
     metaworld_tasks,
-    render_image,
     task_index,
     task_instruction,
 )
+from disc_modules.envs.torchrl_metaworld import make_expert_env
 from disc_modules.keys import ACTION_KEY, EPISODE_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, TASK_ID_KEY
 
 __all__ = ["DemoConfig", "collect_demos", "collect_task", "load_demos", "DemoSet"]
@@ -86,61 +92,53 @@ def collect_task(
 ) -> tuple[TensorDict, dict]:
     """Roll out the scripted expert on seeded configurations until ``num_demos`` succeed.
 
+    Each attempt is one TorchRL ``env.rollout`` of :class:`ScriptedExpertActor` on
+    :func:`make_expert_env`, which moves to the next configuration seed at every
+    reset; an attempt that reaches the step limit without success is dropped and
+    the next seed is tried. The transitions are the same, bit for bit, as the
+    plain gym loop's of earlier versions (tested against it).
+
     Returns:
-        ``(transitions, info)``: a TensorDict ``[N]`` and a dict with the seeds
-        of the kept demos, the failed seeds, and the number of attempts.
+        ``(transitions, info)``: a TensorDict ``[N]`` with the stored keys (module
+        docstring) and the rollouts' ``("next", "done" | "terminated" | "truncated")``,
+        and a dict with the seeds of the kept demos, the failed seeds, and the
+        number of attempts.
     """
-    env = make_gym_env(task, env_config)
-    policy = expert_policy(task)
-    pixels = env_config.obs_mode == "pixels"
+    seeds = [config_seed(task, attempt, "demo") for attempt in range(max_attempts)]
+    env = make_expert_env(task, seeds, env_config)
+    actor = ScriptedExpertActor(task)
+    keep = [STATE_KEY, ACTION_KEY, *DONE_KEYS]
+    if env_config.obs_mode == "pixels":
+        keep.append(IMAGE_KEY)
     episodes, kept_seeds, failed_seeds = [], [], []
     attempt = 0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the experts warn that their gains exceed [-1, 1]
         while len(episodes) < num_demos and attempt < max_attempts:
-            seed = config_seed(task, attempt, "demo")
-            attempt += 1
-            env.seed(seed)
-            state, _ = env.reset()
-            states, actions, images = [], [], []
-            success = False
-            for _ in range(env_config.max_steps):
-                action = np.clip(policy.get_action(state), -1.0, 1.0).astype(np.float32)
-                states.append(state.astype(np.float32))
-                actions.append(action)
-                if pixels:
-                    images.append(render_image(env))
-                state, _, _, _, info = env.step(action)
-                if info["success"]:
-                    success = True
-                    break
-            if success:
-                episodes.append((states, actions, images))
-                kept_seeds.append(seed)
+            # the env's reset ``attempt`` draws seeds[attempt]
+            rollout = env.rollout(env_config.max_steps, actor, break_when_any_done=True)
+            if bool(rollout["next", "terminated"][-1]):  # terminated = the first success
+                episodes.append(rollout.select(*keep))
+                kept_seeds.append(seeds[attempt])
             else:
-                failed_seeds.append(seed)
+                failed_seeds.append(seeds[attempt])
+            attempt += 1
     env.close()
     if len(episodes) < num_demos:
         raise RuntimeError(
             f"{task}: only {len(episodes)}/{num_demos} expert demos succeeded in {max_attempts} attempts; "
             "raise max_attempts_per_task."
         )
-    lengths = [len(a) for _, a, _ in episodes]
-    data = {
-        STATE_KEY: torch.from_numpy(np.concatenate([np.stack(s) for s, _, _ in episodes])),
-        ACTION_KEY: torch.from_numpy(np.concatenate([np.stack(a) for _, a, _ in episodes])),
-        TASK_ID_KEY: torch.full((sum(lengths),), task_id, dtype=torch.long),
-        EPISODE_KEY: torch.repeat_interleave(torch.arange(len(episodes)), torch.tensor(lengths)),
-        STEP_KEY: torch.cat([torch.arange(n) for n in lengths]),
-    }
-    if pixels:
-        data[IMAGE_KEY] = torch.from_numpy(np.concatenate([np.stack(i) for _, _, i in episodes]))
-    td = TensorDict(data, batch_size=[sum(lengths)])
+    lengths = torch.tensor([ep.shape[0] for ep in episodes])
+    td = torch.cat(episodes)
+    td.set(TASK_ID_KEY, torch.full((td.shape[0],), task_id, dtype=torch.long))
+    td.set(EPISODE_KEY, torch.repeat_interleave(torch.arange(len(episodes)), lengths))
+    td.set(STEP_KEY, torch.cat([torch.arange(int(n)) for n in lengths]))
     info = {
         "demo_seeds": kept_seeds,
         "failed_seeds": failed_seeds,
         "attempts": attempt,
-        "transitions": sum(lengths),
+        "transitions": td.shape[0],
     }
     return td, info
 

@@ -56,6 +56,8 @@ __all__ = [
     "read_store",
     "tasks_to_read",
     "open_task",
+    "add_done_flags",
+    "DONE_KEYS",
     "read_manifest",
     "check_task_name",
     "store_lock",
@@ -545,4 +547,30 @@ def _load_task(path: Path) -> TensorDict:
             f"{path} has no {EPISODE_KEY!r} entry, which every task this library writes has; "
             "re-collect or re-import this task."
         )
+    return add_done_flags(td)
+
+
+#: TorchRL's end-of-step flags, ``(N, 1)`` bool each, held by every task read.
+DONE_KEYS = (("next", "done"), ("next", "terminated"), ("next", "truncated"))
+
+
+def add_done_flags(td: TensorDictBase) -> TensorDictBase:
+    """Give a task written without TorchRL's done flags (an older store, an import) them.
+
+    Every stored episode is a finished demonstration, so its last step is ``done``
+    and ``terminated`` and no step is ``truncated``: the flags a TorchRL rollout of
+    the demo would have recorded. Tasks that hold them already are left alone, so
+    old and new tasks of one store read with the same entries.
+    """
+    present = [key in td.keys(True, True) for key in DONE_KEYS]
+    if all(present):
+        return td
+    if any(present):
+        raise ValueError(f"Task holds only some of {DONE_KEYS}; re-collect or re-import this task.")
+    episode = td.get(EPISODE_KEY)  # (N,)
+    last = torch.ones_like(episode, dtype=torch.bool)
+    last[:-1] = episode[1:] != episode[:-1]
+    td.set(DONE_KEYS[0], last.unsqueeze(-1))
+    td.set(DONE_KEYS[1], last.unsqueeze(-1).clone())
+    td.set(DONE_KEYS[2], torch.zeros_like(last).unsqueeze(-1))
     return td

@@ -18,9 +18,9 @@ from disc_modules.envs.metaworld import (
     task_instruction,
 )
 from disc_modules.envs.transforms import InstructionTransform
-from disc_modules.keys import IMAGE_KEY, STATE_KEY
+from disc_modules.keys import EXPERT_STATE_KEY, IMAGE_KEY, STATE_KEY
 
-__all__ = ["SeededMetaWorld", "MetaWorldTorchRLEnv", "make_torchrl_env"]
+__all__ = ["SeededMetaWorld", "MetaWorldTorchRLEnv", "make_torchrl_env", "make_expert_env"]
 
 
 class SeededMetaWorld(gym.Env):
@@ -33,23 +33,35 @@ class SeededMetaWorld(gym.Env):
       upright uint8 image in pixel mode);
     * shared-scene tasks also report ``info["achieved"]`` (int64: the first
       (block, bowl) pair placed so far, ``3 * block + bowl``, or ``-1``) and
-      ``info["lifted"]`` (the first block picked up, or ``-1``).
+      ``info["lifted"]`` (the first block picked up, or ``-1``);
+    * ``expert_state=True`` also returns the simulator's float64 state
+      (``"mw_expert_state"``) for the scripted expert of demo collection.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, task: str, seeds: list[int], config: MetaWorldConfig, video: bool = False):
+    def __init__(
+        self,
+        task: str,
+        seeds: list[int],
+        config: MetaWorldConfig,
+        video: bool = False,
+        expert_state: bool = False,
+    ):
         if not seeds:
             raise ValueError("SeededMetaWorld needs at least one configuration seed.")
         self.env = make_gym_env(task, config, render=video)
         self.seeds = list(seeds)
         self.config = config
         self.video = video
+        self.expert_state = expert_state
         self._episode = 0
         self._steps = 0
         self.reports_achieved = suite_of(task).reports_achieved
         state_dim = self.env.observation_space.shape[0]  # 39 (Meta-World) or 59 (shared scene)
         spaces = {"mw_state": gym.spaces.Box(-np.inf, np.inf, (state_dim,), np.float32)}
+        if expert_state:
+            spaces["mw_expert_state"] = gym.spaces.Box(-np.inf, np.inf, (state_dim,), np.float64)
         if config.obs_mode == "pixels":
             s = config.image_size
             spaces["mw_image"] = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
@@ -61,6 +73,8 @@ class SeededMetaWorld(gym.Env):
 
     def _obs(self, state: np.ndarray) -> dict:
         obs = {"mw_state": state.astype(np.float32)}
+        if self.expert_state:
+            obs["mw_expert_state"] = np.asarray(state, np.float64)
         if self.config.obs_mode == "pixels" or self.video:
             image = render_image(self.env)
             if self.config.obs_mode == "pixels":
@@ -100,20 +114,16 @@ class SeededMetaWorld(gym.Env):
         self.env.close()
 
 
-def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
+def _wrapped(
     task: str,
     seeds: list[int],
     config: MetaWorldConfig,
-    instruction: str | list[str],
+    video: bool,
+    expert_state: bool,
     device: str | torch.device = "cpu",
-    video: bool = False,
-) -> TransformedEnv:
-    """``GymWrapper(SeededMetaWorld)`` with VLA keys, the success flag and the instruction.
-
-    ``video=True`` adds the camera frame as ``"pixels"`` (HWC uint8) for
-    :func:`disc_modules.video.record_episode`.
-    """
-    gym_env = SeededMetaWorld(task, seeds, config, video)
+) -> tuple[GymWrapper, RenameTransform]:
+    """``GymWrapper(SeededMetaWorld)`` reading the info entries, and its key renaming."""
+    gym_env = SeededMetaWorld(task, seeds, config, video, expert_state)
     base = GymWrapper(gym_env, device=device)
     # reads info["success"] (and "achieved"); the spec is given so that no dummy
     # rollout (which would consume a configuration seed) is needed to discover it
@@ -129,14 +139,45 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
     if video:
         in_keys.append("mw_pixels")
         out_keys.append("pixels")
+    if expert_state:
+        in_keys.append("mw_expert_state")
+        out_keys.append(EXPERT_STATE_KEY)
+    return base, RenameTransform(in_keys=in_keys, out_keys=out_keys)
+
+
+def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
+    task: str,
+    seeds: list[int],
+    config: MetaWorldConfig,
+    instruction: str | list[str],
+    device: str | torch.device = "cpu",
+    video: bool = False,
+) -> TransformedEnv:
+    """``GymWrapper(SeededMetaWorld)`` with VLA keys, the success flag and the instruction.
+
+    ``video=True`` adds the camera frame as ``"pixels"`` (HWC uint8) for
+    :func:`disc_modules.video.record_episode`.
+    """
+    base, rename = _wrapped(task, seeds, config, video, expert_state=False, device=device)
     return TransformedEnv(
         base,
         Compose(
-            RenameTransform(in_keys=in_keys, out_keys=out_keys),
+            rename,
             InstructionTransform(instruction),
             InitTracker(),  # "is_init" marks episode starts (temporal ensembling resets on it)
         ),
     )
+
+
+def make_expert_env(task: str, seeds: list[int], config: MetaWorldConfig) -> TransformedEnv:
+    """The demo-collection env of ``task``: the VLA observation keys plus ``"expert_state"``.
+
+    Reset ``k`` starts from configuration ``seeds[k % len(seeds)]``; episodes end at
+    the first success (``terminated``) or at ``config.max_steps`` (``truncated``).
+    No instruction or init flag is attached: the scripted expert reads neither.
+    """
+    base, rename = _wrapped(task, seeds, config, video=False, expert_state=True)
+    return TransformedEnv(base, rename)
 
 
 def make_torchrl_env(
