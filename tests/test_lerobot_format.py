@@ -51,6 +51,30 @@ def make_store(root: Path, images: bool = False) -> Path:
     return root
 
 
+def test_reading_some_tasks_decodes_only_their_frames(tmp_path, monkeypatch):
+    import disc_modules.data.lerobot_format as lerobot_format
+
+    out = export_lerobot(make_store(tmp_path / "store", images=True), tmp_path / "ds", fps=80)
+    full = read_lerobot(out).data
+    kept = []
+    real = lerobot_format._decode_frames
+
+    def counting(path, ranges):
+        frames = real(path, ranges)
+        kept.append(sum(len(v) for v in frames.values()))
+        return frames
+
+    monkeypatch.setattr(lerobot_format, "_decode_frames", counting)
+    for task in (1, 0):
+        kept.clear()
+        part = read_lerobot(out, task_indices=[task]).data
+        expected = full[full[TASK_ID_KEY] == task]
+        assert part.shape == expected.shape
+        for key in expected.keys(True, True):
+            assert torch.equal(part[key], expected[key]), (task, key)
+        assert kept == [expected.shape[0]] * 2  # one pass per camera, this task's frames only
+
+
 @pytest.mark.parametrize("images", [False, True], ids=["state", "two_cameras"])
 def test_round_trip_is_key_by_key_equal(tmp_path, images):
     store = make_store(tmp_path / "store", images)

@@ -37,11 +37,38 @@ def test_a_lerobot_dataset_imports_as_the_store_it_was_exported_from(tmp_path, m
     for key in (STATE_KEY, ACTION_KEY, IMAGE_KEY, WRIST_IMAGE_KEY, EPISODE_KEY):
         assert torch.equal(imported[key], original[key].to(imported[key].dtype)), key
 
-    def no_decoding(root):
+    def no_decoding(root, task_indices=None):
         raise AssertionError("the dataset was decoded again")
 
     monkeypatch.setattr(lerobot_format, "read_lerobot", no_decoding)
     import_lerobot_libero(dataset, tmp_path / "store", SUITE, config)  # all done: no decode
+
+
+def test_an_interrupted_import_keeps_its_tasks_and_reads_only_the_rest(tmp_path, monkeypatch):
+    dataset = export_lerobot(make_store(tmp_path / "source", images=True), tmp_path / "ds", fps=20)
+    config = LiberoImportConfig(image_size=16, flip="none")
+    real, reads = lerobot_format.read_lerobot, []
+
+    def killed_on_task_1(root, task_indices=None):
+        reads.append(task_indices)
+        if task_indices == [1]:
+            raise KeyboardInterrupt  # the import is stopped while reading the second task
+        return real(root, task_indices)
+
+    monkeypatch.setattr(lerobot_format, "read_lerobot", killed_on_task_1)
+    with pytest.raises(KeyboardInterrupt):
+        import_lerobot_libero(dataset, tmp_path / "store", SUITE, config)
+    assert reads == [[0], [1]]  # one task at a time, never the whole dataset
+    assert read_store(tmp_path / "store")[1] == SUITE[:1]  # the first task is kept
+    monkeypatch.setattr(lerobot_format, "read_lerobot", real)
+    reads.clear()
+    monkeypatch.setattr(
+        lerobot_format,
+        "read_lerobot",
+        lambda root, task_indices=None: reads.append(task_indices) or real(root, task_indices),
+    )
+    manifest = import_lerobot_libero(dataset, tmp_path / "store", SUITE, config)
+    assert reads == [[1]] and sorted(manifest["tasks"]) == sorted(SUITE[:2])
 
 
 def test_bad_actions_in_a_dataset_are_refused_with_the_task_named(tmp_path):

@@ -346,18 +346,37 @@ def _read_table(path: Path, pq):
         ) from err
 
 
-def _decode_video(path: Path) -> np.ndarray:
+def _decode_frames(path: Path, ranges: list[tuple[int, int]]) -> dict[tuple[int, int], np.ndarray]:
+    """The frames ``[a, b)`` of each range in ``ranges`` from one video, decoding it once.
+
+    Decoding stops after the last frame any range needs, and only the frames the
+    ranges cover are kept, so memory holds the wanted frames and nothing more.
+    A range the video is too short for comes back shorter (the caller says so).
+    """
     import av
 
     if not path.exists():
         raise LeRobotFormatError(f"{path} is missing; the dataset's videos are incomplete.")
+    wanted = np.zeros(max(b for _, b in ranges), bool)
+    for a, b in ranges:
+        wanted[a:b] = True
+    kept: dict[int, np.ndarray] = {}
     try:
         with av.open(str(path)) as container:
-            return np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])
+            for index, frame in enumerate(container.decode(video=0)):
+                if index >= len(wanted):
+                    break
+                if wanted[index]:
+                    kept[index] = frame.to_ndarray(format="rgb24")  # (H, W, 3) uint8
     except (av.error.FFmpegError, ValueError) as err:
         raise LeRobotFormatError(
             f"{path} cannot be decoded ({err}); the video is damaged."
         ) from err
+    out = {}
+    for a, b in ranges:
+        frames = [kept[i] for i in range(a, b) if i in kept]
+        out[(a, b)] = np.stack(frames) if frames else np.zeros((0, 0, 0, 3), np.uint8)
+    return out
 
 
 def read_lerobot_tasks(root: str | Path) -> list[str]:
@@ -376,11 +395,18 @@ def read_lerobot_tasks(root: str | Path) -> list[str]:
     return [t for _, t in sorted(zip(table["task_index"], table[column]))]
 
 
-def read_lerobot(root: str | Path) -> LeRobotData:
+def read_lerobot(root: str | Path, task_indices: list[int] | None = None) -> LeRobotData:
     """Read a local LeRobot v3.0 dataset into the demo store's layout.
 
     Frames of a camera are taken from its video by each episode's
-    ``from_timestamp`` (rounded to frames at the dataset's fps).
+    ``from_timestamp`` (rounded to frames at the dataset's fps). Only the frames
+    of the episodes read are decoded and kept: an import of a large dataset reads
+    it a few tasks at a time (``task_indices``) with memory for those tasks only.
+
+    Args:
+        root: the dataset folder.
+        task_indices: read only the frames of these ``task_index`` values (``None``:
+            every frame). ``task_id`` keeps the dataset's indices.
 
     Raises:
         LeRobotFormatError: a missing ``meta/info.json``, another codebase version,
@@ -419,6 +445,15 @@ def read_lerobot(root: str | Path) -> LeRobotData:
         for c, f in data_files
     ]
     table = pa.concat_tables(tables)
+    for name in ("task_index", "episode_index", "frame_index"):
+        if name not in table.column_names:
+            raise LeRobotFormatError(f"{root}: no {name!r} column in the data files.")
+    selected = np.ones(table.num_rows, bool)  # (N_dataset,) rows that are read
+    if task_indices is not None:
+        selected = np.isin(np.asarray(table.column("task_index")), task_indices)
+        rows = np.flatnonzero(selected)
+        table = table.take(pa.array(rows))
+        position = np.cumsum(selected) - 1  # dataset row -> row of the table read
     wanted = {v: k for k, v in LEROBOT_NAMES.items() if k in _VECTORS}
     out = {}
     for name, key in wanted.items():
@@ -430,28 +465,37 @@ def read_lerobot(root: str | Path) -> LeRobotData:
     for name, key in (("task_index", TASK_ID_KEY), ("episode_index", EPISODE_KEY),
                       ("frame_index", STEP_KEY)):  # fmt: skip
         out[key] = torch.from_numpy(np.asarray(table.column(name)).astype(np.int64))
+    # episodes read: (episode, first dataset row, length); their rows are contiguous
+    starts = np.asarray(episodes["dataset_from_index"], np.int64)
+    read = [
+        (e, int(start), int(length))
+        for e, (start, length) in enumerate(zip(starts, episodes["length"]))
+        if start < len(selected) and selected[start]
+    ]
     for key in _CAMERAS:
         name = LEROBOT_NAMES[key]
         if name not in features:
             continue
         frames = np.zeros((table.num_rows, *features[name]["shape"]), np.uint8)
-        decoded: dict[Path, np.ndarray] = {}
-        for e, length in enumerate(episodes["length"]):
-            row = episodes["dataset_from_index"][e]
+        by_file: dict[Path, list[tuple[int, int, int, int]]] = {}
+        for e, start, length in read:
             path = root / info["video_path"].format(
                 video_key=name,
                 chunk_index=episodes[f"videos/{name}/chunk_index"][e],
                 file_index=episodes[f"videos/{name}/file_index"][e],
             )
-            if path not in decoded:
-                decoded[path] = _decode_video(path)
             first = round(episodes[f"videos/{name}/from_timestamp"][e] * fps)
-            clip = decoded[path][first : first + length]
-            if len(clip) != length:
-                raise LeRobotFormatError(
-                    f"{path} has {len(decoded[path])} frames; episode {e} needs {first} to "
-                    f"{first + length}: the video is shorter than its metadata says."
-                )
-            frames[row : row + length] = clip
+            by_file.setdefault(path, []).append((e, start, first, length))
+        for path, clips in by_file.items():
+            decoded = _decode_frames(path, [(first, first + n) for _, _, first, n in clips])
+            for e, start, first, length in clips:
+                clip = decoded[(first, first + length)]
+                if len(clip) != length:
+                    raise LeRobotFormatError(
+                        f"{path} is too short for episode {e}, which needs frames {first} "
+                        f"to {first + length}: the video is shorter than its metadata says."
+                    )
+                row = start if task_indices is None else int(position[start])
+                frames[row : row + length] = clip
         out[key] = torch.from_numpy(frames)
     return LeRobotData(TensorDict(out, batch_size=[table.num_rows]), tasks, info)

@@ -18,9 +18,11 @@ repeats some across scenes) is refused, since the demos cannot tell the scenes
 apart; one that matches none keeps its own name (``turn_on_the_stove``) and can
 be trained on but not evaluated.
 
-The dataset is decoded into memory (``read_lerobot``), task by task written
-to the store; a re-run with the same dataset (fingerprint of its metadata
-files) finds every task done and decodes nothing.
+The dataset is read one task at a time (``read_lerobot(..., task_indices=[i])``
+decodes only that task's frames), so memory holds one task, not the dataset;
+each task is written to the store as soon as it is read, and a re-run with the
+same dataset (fingerprint of its metadata files) keeps the tasks already written
+and decodes nothing for them.
 """
 
 from __future__ import annotations
@@ -142,10 +144,11 @@ def import_lerobot_libero(
         }
         if all(name in done for name in names):
             return manifest  # this dataset is in already: decode nothing
-        data = read_lerobot(dataset).data
         for i, (task, instruction) in enumerate(zip(names, texts)):
-            rows = data[data.get(TASK_ID_KEY) == i]
-            if task in done or rows.shape[0] == 0:
+            if task in done:
+                continue
+            rows = read_lerobot(dataset, task_indices=[i]).data  # this task's frames only
+            if rows.shape[0] == 0:
                 continue
             where = f"task {i} ({instruction!r})"
             actions = rows.get(ACTION_KEY)
