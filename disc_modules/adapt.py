@@ -30,14 +30,13 @@ Example:
     >>> actor = AdaptedPolicy(policy, params)  # for evaluate_tasks / TemporalEnsemble
 
 Entangled baselines (FiLM, Octo-style, Diffusion Policy) have no generated
-parameters; they would adapt with LoRA adapters
-(:func:`disc_modules.baselines.add_lora`), which is not implemented here.
+parameters; they adapt with LoRA adapters on the same protocol
+(:func:`disc_modules.adapt_lora.adapt_lora`).
 """
 
 from __future__ import annotations
 
 import copy
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -46,7 +45,6 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from disc_modules.console import BCLOSS_ANNOTATION_WARNING
 from disc_modules.data.chunks import add_action_chunks
 from disc_modules.keys import (
     ACTION_CHUNK_KEY,
@@ -144,9 +142,8 @@ def check_adaptable(policy: nn.Module) -> DISCPolicy:
         raise TypeError(
             f"{type(policy).__name__} has no hypernetwork: few-shot adaptation fine-tunes the "
             "target parameters a hypernetwork generates (DISC, HyperZero, HyPoGen). Entangled "
-            "baselines (FiLM, Octo-style, Diffusion Policy) would adapt with LoRA adapters "
-            "(disc_modules.baselines.add_lora), which is not implemented yet; pass a DISC "
-            "policy or checkpoint."
+            "baselines (FiLM, Octo-style, Diffusion Policy) adapt with LoRA adapters: "
+            "disc_modules.adapt_lora.adapt_lora (recipes/fewshot_metaworld.py --inits lora)."
         )
     return policy
 
@@ -340,13 +337,9 @@ class _TargetActor(TensorDictModuleBase):
 
 def _bc_loss_module(actor: _TargetActor):
     """TorchRL's ``BCLoss`` as the trainer builds it: l2 on the chunk, pad mask excluded."""
-    from torchrl.objectives import BCLoss
+    from disc_modules.train.trainer import make_loss_module
 
-    with warnings.catch_warnings():  # as the trainer: TorchRL's own annotation notice
-        warnings.filterwarnings("ignore", BCLOSS_ANNOTATION_WARNING, UserWarning)
-        loss = BCLoss(actor, loss_function="l2")
-    loss.set_keys(action=ACTION_CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
-    return loss
+    return make_loss_module(actor)
 
 
 @torch.no_grad()

@@ -37,6 +37,10 @@ def parse_dataclass(cls, argv: Sequence[str] | None = None, description: str | N
             continue
         if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
             inner = [t for t in targs if t is not type(None)][0]
+            if typing.get_origin(inner) in (list, tuple):  # list[X] | None: a list or unset
+                item = typing.get_args(inner)[0]
+                parser.add_argument(flag, nargs="*", type=item, default=default, help=help_text)
+                continue
             choices = f.metadata.get("choices")
             parser.add_argument(
                 flag,

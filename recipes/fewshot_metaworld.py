@@ -26,9 +26,14 @@ Results go to ``<out-dir>/results.json`` (+ ``.md`` and one ``<stem>_K<k>.png``
 per K) unless ``--results`` names a file, and never replace an existing file
 unless ``--overwrite`` is given (checked before any work).
 
-Only policies with a hypernetwork (DISC, HyperZero, HyPoGen) adapt this way.
-The entangled baselines' LoRA adaptation (``disc_modules.baselines.add_lora``)
-is not implemented yet.
+Policies with a hypernetwork (DISC, HyperZero, HyPoGen) adapt their generated
+parameters this way. An entangled baseline's checkpoint (FiLM, Octo-style,
+Diffusion Policy) adapts with LoRA adapters instead (``--inits lora``, its only
+starting point: the trained policy with zero-initialised adapters;
+:func:`disc_modules.adapt_lora.adapt_lora`), on the same demo subsets, batches,
+Adam rate and evaluation, with as many trainable values as DISC generates per task
+(``--lora-budget``, default: the generated-target size of DISC at the checkpoint's
+preset).
 """
 
 from __future__ import annotations
@@ -55,6 +60,8 @@ from disc_modules.adapt import (  # noqa: E402
     least_similar_instruction,
     select_demos,
 )
+from disc_modules.adapt_lora import LORA_INIT, adapt_lora, lora_bc_loss  # noqa: E402
+from disc_modules.baselines.lora import LoRAConfig  # noqa: E402
 from disc_modules.cli import arg, parse_dataclass  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.data.chunks import add_action_chunks  # noqa: E402
@@ -87,11 +94,12 @@ HYPERNETWORK_POLICIES = ("disc", "hyperzero", "hypogen")
 
 @dataclass
 class Args:
-    """Few-shot adaptation of a trained DISC policy on Meta-World's ML45 test tasks."""
+    """Few-shot adaptation of a trained policy on Meta-World's ML45 test tasks."""
 
     checkpoint: str = arg(
         "results/metaworld_ml45_state.safetensors",
-        "trained policy (.safetensors from recipes/bc_metaworld.py) with a hypernetwork",
+        "trained policy (.safetensors from recipes/bc_metaworld.py): with a hypernetwork, or "
+        "an entangled baseline (adapted with LoRA)",
     )
     tasks: list[str] = arg(
         lambda: metaworld_tasks("ml45_test"), "tasks to adapt to (default: the 5 ML45 test tasks)"
@@ -105,13 +113,24 @@ class Args:
         lambda: [0, 1, 2],
         "adaptation seeds: each draws its own demo subset, random init and batch order",
     )
-    inits: list[str] = arg(lambda: list(INITS), f"starting points, any of {', '.join(INITS)}")
+    inits: list[str] | None = arg(
+        None,
+        f"starting points: any of {', '.join(INITS)} for a policy with a hypernetwork "
+        f"(default: all), {LORA_INIT} for an entangled baseline (its only one)",
+    )
+    lora_budget: int | None = arg(
+        None,
+        "entangled baselines: trainable LoRA values (default: the generated-target size of "
+        "DISC at the checkpoint's preset, e.g. 150,048 for cpu)",
+    )
     eval_episodes: int = arg(20, "held-out evaluation configurations per task and step")
     demos_pool: int = arg(20, "expert demos collected per test task, the pool K is drawn from")
     data_dir: str | None = arg(
         None, "demo directory (default: data/metaworld/state_test_d<demos-pool>)"
     )
-    lr: float = arg(AdaptConfig.lr, "Adam learning rate of the target parameters")
+    lr: float = arg(
+        AdaptConfig.lr, "Adam learning rate of the target parameters (or LoRA adapters)"
+    )
     batch_size: int = arg(AdaptConfig.batch_size, "transitions per update (at most)")
     chunk_mode: str = arg(
         "ensemble", "chunk execution at evaluation", choices=["ensemble", "first"]
@@ -165,6 +184,14 @@ def check_args(args: Args) -> dict:
         check_tasks(args.tasks)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    try:
+        build = read_build(args.checkpoint)
+    except (FileNotFoundError, PolicyFileError) as err:
+        raise UsageError(f"--checkpoint: {err}") from err
+    policy = build.get("policy", "disc")
+    allowed = INITS if policy in HYPERNETWORK_POLICIES else (LORA_INIT,)
+    if args.inits is None:
+        args.inits = list(allowed)
     for flag in ("tasks", "shots", "steps_at", "seeds", "inits"):
         values = getattr(args, flag)
         name = "--" + flag.replace("_", "-")
@@ -172,9 +199,17 @@ def check_args(args: Args) -> dict:
             raise UsageError(f"{name} is empty; give at least one value (or omit it).")
         if len(set(values)) != len(values):
             raise UsageError(f"{name} repeats a value ({values}); name each once.")
-    bad = [i for i in args.inits if i not in INITS]
+    bad = [i for i in args.inits if i not in allowed]
     if bad:
-        raise UsageError(f"--inits {bad}: choose from {', '.join(INITS)}.")
+        kind = "has a hypernetwork" if policy in HYPERNETWORK_POLICIES else "is entangled"
+        raise UsageError(
+            f"--inits {bad}: the {policy!r} checkpoint {kind}; choose from {', '.join(allowed)}."
+        )
+    if args.lora_budget is not None and (policy in HYPERNETWORK_POLICIES or args.lora_budget < 1):
+        raise UsageError(
+            f"--lora-budget {args.lora_budget}: give a positive count, and only with an "
+            "entangled baseline's checkpoint (a hypernetwork policy adapts its generated target)."
+        )
     if min(args.shots) < 1:
         raise UsageError(f"--shots must be >= 1, got {args.shots}.")
     if max(args.shots) > args.demos_pool:
@@ -195,17 +230,6 @@ def check_args(args: Args) -> dict:
         raise UsageError(f"--lr must be positive, got {args.lr}.")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}.")
-    try:
-        build = read_build(args.checkpoint)
-    except (FileNotFoundError, PolicyFileError) as err:
-        raise UsageError(f"--checkpoint: {err}") from err
-    policy = build.get("policy", "disc")
-    if policy not in HYPERNETWORK_POLICIES:
-        raise UsageError(
-            f"--checkpoint {args.checkpoint} is a {policy!r} policy, which has no hypernetwork: "
-            f"this recipe fine-tunes generated target parameters ({', '.join(HYPERNETWORK_POLICIES)}). "
-            "LoRA adaptation of the entangled baselines is not implemented yet."
-        )
     if (build.get("obs_config") or {}).get("image_keys"):
         raise UsageError(
             f"--checkpoint {args.checkpoint} reads images; this recipe collects state demos "
@@ -237,9 +261,14 @@ def grid(args: Args) -> list[tuple[str, int, int, str]]:
 
 
 def params_digest(task: str, params) -> str:
-    """SHA-256 of a task and the bytes of its target parameters (the evaluation cache key)."""
+    """SHA-256 of a task and the bytes of its adapted tensors (the evaluation cache key):
+    the target parameters (a TensorDict), or a LoRA-adapted policy's adapter weights."""
     h = hashlib.sha256(task.encode())
-    for key, value in sorted(params.flatten_keys(".").items()):
+    if isinstance(params, torch.nn.Module):
+        items = [(n, p) for n, p in params.named_parameters() if p.requires_grad]
+    else:
+        items = list(params.flatten_keys(".").items())
+    for key, value in sorted(items, key=lambda kv: kv[0]):
         h.update(key.encode())
         h.update(str((value.dtype, tuple(value.shape))).encode())
         h.update(value.detach().cpu().contiguous().numpy().tobytes())
@@ -259,7 +288,8 @@ class Evaluator:
         )
 
     def __call__(self, task: str, params) -> dict:
-        """``{"success", "outcomes", "mean_length", "seconds", "reused"}`` of ``params`` on ``task``."""
+        """``{"success", "outcomes", "mean_length", "seconds", "reused"}`` on ``task`` of target
+        ``params``, or of a LoRA-adapted policy (an ``nn.Module``)."""
         path = self.cache / f"{params_digest(task, params)}.json"
         if path.exists():
             return {**json.loads(path.read_text()), "reused": True}
@@ -268,7 +298,9 @@ class Evaluator:
         def env_fn():
             return make_torchrl_env(task, seeds, MetaWorldConfig(obs_mode="state"), self.style)
 
-        actor = AdaptedPolicy(self.policy, params)
+        actor = (
+            params if isinstance(params, torch.nn.Module) else AdaptedPolicy(self.policy, params)
+        )
         out = evaluate_tasks(actor, [env_fn], [task], self.config, progress=False)
         row = out["per_task"][task]
         record = {
@@ -304,33 +336,44 @@ def run_cell(
     instruction = task_instruction(task, evaluator.style)
     subset = select_demos(pool, shots, seed)
     episodes = list(dict.fromkeys(subset.get(EPISODE_KEY).tolist()))
+    lora = init == LORA_INIT
     config = AdaptConfig(
         steps=max(args.steps_at),
         lr=args.lr,
         batch_size=args.batch_size,
         eval_at=tuple(sorted(args.steps_at)),
-        init=init,
+        init="generated" if lora else init,  # a LoRA run starts from the trained policy
         seed=seed,
     )
     steps: dict[str, dict] = {}
     eval_seconds = 0.0
 
-    def on_eval(step: int, params) -> None:
+    def on_eval(step: int, adapted) -> None:
         nonlocal eval_seconds
         t0 = time.perf_counter()
-        result = evaluator(task, params)
+        result = evaluator(task, adapted)
         eval_seconds += time.perf_counter() - t0
-        steps[str(step)] = {**result, "bc_loss": bc_loss(policy, params, subset)}
+        loss = (
+            lora_bc_loss(adapted, subset, instruction) if lora else bc_loss(policy, adapted, subset)
+        )
+        steps[str(step)] = {**result, "bc_loss": loss}
 
     t0 = time.perf_counter()
-    adapt(
-        policy,
-        instruction,
-        subset,
-        config,
-        on_eval,
-        unrelated_instruction=unrelated[task]["instruction"],
-    )
+    if lora:
+        adapted = adapt_lora(
+            policy, instruction, subset, config, LoRAConfig(budget=args.lora_budget), on_eval
+        )
+        adapters = {"rank": adapted.lora_report.rank, "trainable": adapted.lora_report.trainable}
+    else:
+        adapt(
+            policy,
+            instruction,
+            subset,
+            config,
+            on_eval,
+            unrelated_instruction=unrelated[task]["instruction"],
+        )
+        adapters = None
     total = time.perf_counter() - t0
     return {
         "task": task,
@@ -342,7 +385,9 @@ def run_cell(
             "generated": instruction,
             "unrelated": unrelated[task]["instruction"],
             "random": None,
+            LORA_INIT: None,
         }[init],
+        "lora": adapters,
         "demo_episodes": episodes,
         "demo_configuration_seeds": [demo_seeds[e] for e in episodes],
         "transitions": subset.batch_size[0],
@@ -427,9 +472,12 @@ def plot(args: Args, summary: dict, path: Path) -> list[Path]:
 def markdown(args: Args, record: dict, charts: list[Path]) -> str:
     steps = sorted(args.steps_at)
     lines = [
-        "# Meta-World ML45 test tasks: few-shot adaptation of the generated target",
+        "# Meta-World ML45 test tasks: few-shot adaptation"
+        + (" with LoRA adapters" if LORA_INIT in args.inits else " of the generated target"),
         "",
-        f"Checkpoint `{args.checkpoint}`; {len(args.tasks)} tasks, K demos drawn from "
+        f"Checkpoint `{args.checkpoint}`"
+        + (f" (LoRA: {args.lora_budget:,} trainable values)" if LORA_INIT in args.inits else "")
+        + f"; {len(args.tasks)} tasks, K demos drawn from "
         f"{args.demos_pool} per task, seeds {args.seeds}; Adam lr {args.lr}, batches of at most "
         f"{args.batch_size}; {args.eval_episodes} held-out configurations per task and step, "
         f"chunks: {args.chunk_mode} (decay {args.ensemble_decay}).",
@@ -477,6 +525,17 @@ def write_results(args: Args, record: dict) -> Path:
 
 
 # -------------------------------------------------------------------- main
+def disc_target_size(build: dict, policy, text: FrozenTextEncoder) -> int:
+    """Values DISC generates per task at the checkpoint's preset, observations and chunk."""
+    from disc_modules.policies import build_policy
+
+    disc = build_policy(
+        "disc", text, policy.obs_encoder.config, policy.action_dim, policy.horizon,
+        build.get("preset", "cpu"),
+    )  # fmt: skip
+    return disc.spec.num_params
+
+
 def unrelated_tasks(args: Args, text: FrozenTextEncoder, style: str) -> dict:
     """For each task, the ML45 training task whose instruction is least similar (cosine)."""
     train = metaworld_tasks("ml45_train")
@@ -510,6 +569,9 @@ def main(argv=None) -> dict:
         policy = load_policy(args.checkpoint, text).eval()
     except PolicyFileError as err:
         raise SystemExit(f"error: {err}") from None
+    if LORA_INIT in args.inits and args.lora_budget is None:
+        args.lora_budget = disc_target_size(build, policy, text)
+        print(f"[fewshot] LoRA budget {args.lora_budget:,} (DISC's generated target)", flush=True)
     collect_demos(
         data_dir(args),
         DemoConfig(
@@ -574,7 +636,9 @@ def main(argv=None) -> dict:
             "batch_size": args.batch_size,
             "eval_at": sorted(args.steps_at),
             "optimizer": "Adam",
-            "loss": "torchrl BCLoss l2 on the action chunk, padded steps masked",
+            "loss": "the policy's training loss: torchrl BCLoss l2 on the action chunk, padded "
+            "steps masked (Diffusion Policy: its noise-prediction loss)",
+            "lora_budget": args.lora_budget if LORA_INIT in args.inits else None,
         },
         "seeds": {
             "adaptation_seeds": args.seeds,

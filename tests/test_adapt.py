@@ -262,16 +262,44 @@ def test_recipe_refuses_before_any_work(text_encoder, tmp_path):
     def check(*flags):
         recipe.check_args(parse_dataclass(recipe.Args, [*flags, *out]))
 
-    with pytest.raises(UsageError, match="'film' policy, which has no hypernetwork.*LoRA"):
-        check("--checkpoint", str(film))
+    with pytest.raises(UsageError, match=r"'film' checkpoint is entangled; choose from lora"):
+        check("--checkpoint", str(film), "--inits", "generated")
+    with pytest.raises(UsageError, match="--lora-budget 5: .*only with an entangled"):
+        check("--checkpoint", str(disc), "--lora-budget", "5")
+    args = parse_dataclass(recipe.Args, ["--checkpoint", str(film), *out])
+    recipe.check_args(args)
+    assert args.inits == ["lora"]  # an entangled checkpoint's only starting point
     with pytest.raises(UsageError, match=r"--shots 5 is more than the 2 demos"):
         check("--checkpoint", str(disc), "--shots", "1", "5", "--demos-pool", "2")
     with pytest.raises(UsageError, match="--inits"):
         check("--checkpoint", str(disc), "--inits", "generated", "zeros")
-    (tmp_path / "out").mkdir()
+    (tmp_path / "out").mkdir(exist_ok=True)
     (tmp_path / "out" / "results.json").write_text("{}")
     with pytest.raises(UsageError, match="already exists"):
         check("--checkpoint", str(disc))
+
+
+@pytest.mark.slow
+@pytest.mark.metaworld
+def test_recipe_adapts_an_entangled_baseline_with_lora(text_encoder, tmp_path):
+    checkpoint = _checkpoint(text_encoder, tmp_path / "film.safetensors", "film")
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable, str(ROOT / "recipes" / "fewshot_metaworld.py"),
+        "--checkpoint", str(checkpoint), "--tasks", "door-lock", "--shots", "1",
+        "--steps-at", "0", "3", "--seeds", "0", "--eval-episodes", "1", "--demos-pool", "1",
+        "--lora-budget", "3000", "--data-dir", str(tmp_path / "demos"), "--out-dir", str(out),
+        "--threads", "1", "--no-progress",
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    cell = json.loads((out / "cells" / "door-lock_K1_seed0_lora.json").read_text())
+    assert cell["lora"]["trainable"] > 0 and set(cell["steps"]) == {"0", "3"}
+    assert cell["steps"]["3"]["bc_loss"] < cell["steps"]["0"]["bc_loss"]
+    record = json.loads((out / "results.json").read_text())
+    assert record["grid"]["inits"] == ["lora"] and record["adapt_config"]["lora_budget"] == 3000
+    assert "with LoRA adapters" in (out / "results.md").read_text()
 
 
 @pytest.mark.slow

@@ -51,6 +51,7 @@ __all__ = [
     "BCTrainer",
     "make_replay_buffer",
     "resolve_device",
+    "make_loss_module",
     "train_config_from",
     "fit_and_save",
 ]
@@ -222,6 +223,19 @@ class _StepRNG(GlobalRNGState):
         return self.snapshot if self.snapshot is not None else super().state_dict()
 
 
+def make_loss_module(policy: nn.Module):
+    """The training loss of ``policy``: its own ``make_loss()`` (Diffusion Policy's
+    noise prediction) or TorchRL's ``BCLoss`` (l2 on the action chunk, padded steps
+    masked). Either writes ``"loss_bc"``."""
+    if hasattr(policy, "make_loss"):
+        return policy.make_loss()
+    with warnings.catch_warnings():  # TorchRL's own annotation notice, nothing to act on
+        warnings.filterwarnings("ignore", BCLOSS_ANNOTATION_WARNING, UserWarning)
+        loss = BCLoss(policy, loss_function="l2")
+    loss.set_keys(action=ACTION_CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
+    return loss
+
+
 def param_groups(module: nn.Module, weight_decay: float) -> list[dict]:
     decay, no_decay = [], []
     for name, p in module.named_parameters():
@@ -283,13 +297,7 @@ class BCTrainer:
             pool = [t for p in self.instructions for t in p]
             for i in range(0, len(pool), 256):  # the whole pool embedded once, then cached
                 policy.text_encoder.encode(pool[i : i + 256])
-        if hasattr(policy, "make_loss"):  # e.g. Diffusion Policy's noise-prediction loss
-            self.loss_module = policy.make_loss()
-        else:
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", BCLOSS_ANNOTATION_WARNING, UserWarning)
-                self.loss_module = BCLoss(self.policy, loss_function="l2")
-            self.loss_module.set_keys(action=ACTION_CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
+        self.loss_module = make_loss_module(self.policy)
         if config.compile:
             for child in self.policy.children():
                 child.compile()
