@@ -192,10 +192,10 @@ class DISCPolicy(TensorDictModuleBase):
         """Target parameters for each instruction: TensorDict with batch ``[K]``.
 
         Without gradients, many instructions are generated ``generation_chunk``
-        at a time: one batch of 90 through the paper preset's self-attention WIN
-        cost 163 ms per instruction on 2 CPU cores against 90 ms for one
-        (``benchmarks/latency.py``, generation rows), the working set of a large
-        batch falling out of cache. Training batches (K <= 16) are one call.
+        at a time: a whole batch's activations (90 x 1,336 row tokens in the paper
+        preset) fall out of cache, and one batch of 90 cost more per instruction
+        than chunks of 8 (``results/latency_cpu_generation.md``). Training
+        batches (K <= 16) are one call.
         """
         chunk = self.generation_chunk
         if not torch.is_grad_enabled() and len(instructions) > chunk:

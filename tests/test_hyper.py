@@ -7,6 +7,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from disc_modules import HyperPolicy, TargetSpec
+from disc_modules.hyper.win import _decoder_layer
 from disc_modules.keys import PARAMS_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
 from tests.conftest import task_batch
 
@@ -293,3 +294,34 @@ def test_step_gate_scales_the_update(gate):
         assert (gates < 1.0).all() and (gates > 0.9).all()
     else:  # uncapped
         torch.testing.assert_close(gates, torch.full_like(gates, math.exp(3.0)))
+
+
+def test_win_self_attention_runs_the_decoder_layers_own_function():
+    """The WIN's scaled-dot-product decoder equals nn.TransformerDecoder on the same weights,
+    in training (autograd) and on the inference fast path, with padded task tokens."""
+    from disc_modules.hyper.win import WeightInitNetwork
+
+    torch.manual_seed(0)
+    win = WeightInitNetwork(small_spec(), d_model=32, num_heads=4, num_layers=2)
+    x = torch.randn(3, 18, 32, requires_grad=True)  # (B, N_rows, d)
+    memory = torch.randn(3, 5, 32)  # (B, L, d)
+    mask = torch.tensor([[1, 1, 1, 1, 1], [1, 1, 0, 0, 0], [1, 0, 0, 0, 0]], dtype=torch.bool)
+
+    def ours(inp):
+        for layer in win.decoder.layers:
+            inp = _decoder_layer(layer, inp, memory, mask)
+        return inp
+
+    def reference(inp):
+        return win.decoder(inp, memory, memory_key_padding_mask=~mask)
+
+    win.train()
+    out, ref = ours(x), reference(x)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    grads = torch.autograd.grad(out.square().sum(), [x, *win.decoder.parameters()])
+    grads_ref = torch.autograd.grad(ref.square().sum(), [x, *win.decoder.parameters()])
+    for g, g_ref in zip(grads, grads_ref):
+        torch.testing.assert_close(g, g_ref, atol=1e-4, rtol=1e-4)
+    win.eval()
+    with torch.inference_mode():  # nn.MultiheadAttention's native kernel on this path
+        torch.testing.assert_close(ours(x.detach()), reference(x.detach()), atol=1e-5, rtol=1e-5)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
@@ -113,7 +114,8 @@ class WeightInitNetwork(TensorDictModuleBase):
         )  # (N_rows, d)
         x = queries.unsqueeze(0).expand(batch, -1, -1)  # (B, N_rows, d)
         if self.decoder is not None:
-            x = self.decoder(x, embed, memory_key_padding_mask=~mask)
+            for layer in self.decoder.layers:
+                x = _decoder_layer(layer, x, embed, mask)
         else:
             for block in self.cross:
                 x = block(x, embed, key_mask=mask)
@@ -132,3 +134,54 @@ class WeightInitNetwork(TensorDictModuleBase):
                 delta.set(key, base * (1.0 + delta.get(key)))
         tensordict.set(self.out_keys[0], delta)
         return tensordict
+
+
+def _decoder_layer(
+    layer: nn.TransformerDecoderLayer, x: torch.Tensor, memory: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """``layer(x, memory, memory_key_padding_mask=~mask)`` (pre-norm), on scaled dot-product
+    attention.
+
+    The same function of the same weights as the module's own forward (tested), which
+    on the inference path runs ``nn.MultiheadAttention``'s native kernel: that kernel
+    materialises the ``(B, H, N_rows, N_rows)`` score matrix of the row self-attention
+    (the paper preset: 4 x 1,336^2 floats per instruction), so a batch of instructions
+    fell out of cache and cost more per instruction than one. ``F.scaled_dot_product_attention``
+    runs a fused (flash) kernel on CPU and GPU that never holds the whole matrix.
+
+    Args:
+        layer: a ``norm_first=True`` decoder layer.
+        x: row tokens ``(B, N_rows, d)``.
+        memory: task tokens ``(B, L, d)``.
+        mask: ``(B, L)`` bool, ``True`` = real token.
+
+    Returns:
+        ``(B, N_rows, d)``.
+    """
+    train = layer.training
+    attn, cross = layer.self_attn, layer.multihead_attn
+    d, heads = x.shape[-1], attn.num_heads
+
+    def split(t: torch.Tensor) -> torch.Tensor:  # (B, S, d) -> (B, H, S, d/H)
+        return t.unflatten(-1, (heads, d // heads)).transpose(1, 2)
+
+    def merge(t: torch.Tensor) -> torch.Tensor:  # (B, H, S, d/H) -> (B, S, d)
+        return t.transpose(1, 2).flatten(-2)
+
+    h = layer.norm1(x)
+    q, k, v = F.linear(h, attn.in_proj_weight, attn.in_proj_bias).chunk(3, -1)
+    a = F.scaled_dot_product_attention(
+        split(q), split(k), split(v), dropout_p=attn.dropout if train else 0.0
+    )
+    x = x + layer.dropout1(attn.out_proj(merge(a)))
+    h = layer.norm2(x)
+    w, b = cross.in_proj_weight, cross.in_proj_bias
+    q = F.linear(h, w[:d], b[:d])
+    k, v = F.linear(memory, w[d:], b[d:]).chunk(2, -1)
+    a = F.scaled_dot_product_attention(
+        split(q), split(k), split(v), attn_mask=mask[:, None, None, :],
+        dropout_p=cross.dropout if train else 0.0,
+    )  # fmt: skip
+    x = x + layer.dropout2(cross.out_proj(merge(a)))
+    h = layer.norm3(x)
+    return x + layer.dropout3(layer.linear2(layer.dropout(layer.activation(layer.linear1(h)))))
