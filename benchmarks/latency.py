@@ -239,20 +239,46 @@ def main(argv=None) -> dict:
 
 
 def generation_only(args, disc, device: torch.device) -> dict:
-    """Weight generation per instruction: alone, 90 chunked (``disc.generation_chunk``), 90 at once."""
-    one, many = INSTRUCTIONS[:1], (INSTRUCTIONS * 2)[:90]
+    """Weight generation per instruction for 90 instructions: one at a time, in chunks of
+    ``disc.generation_chunk`` (the default) and in one batch.
+
+    The three are timed in interleaved rounds (each round generates the 90 instructions
+    each way in turn), so load that drifts on a shared machine reaches all three alike
+    and their ratio holds within one run. Median over ``max(3, --runs // 10)`` rounds.
+    """
+    many = (INSTRUCTIONS * 2)[:90]
     chunk = disc.generation_chunk
-    results = {}
+    ways = {"generation_1": 1, "generation_90": chunk, "generation_90_one_batch": len(many)}
+
+    def generate(size: int) -> None:
+        disc.generation_chunk = size
+        if size == 1:
+            for instruction in many:
+                disc.generate([instruction])
+        else:
+            disc.generate(many)
+
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    times: dict[str, list[float]] = {name: [] for name in ways}
+    rounds = max(3, args.runs // 10)
     with torch.inference_mode():
-        results["generation_1"] = timeit(lambda: disc.generate(one), args.runs, args.warmup, device)
-        _report("generation_1", results["generation_1"])
-        runs = max(3, args.runs // 10)
-        results["generation_90"] = timeit(lambda: disc.generate(many), runs, 1, device)
-        _report("generation_90", results["generation_90"])
-        disc.generation_chunk = len(many)
-        results["generation_90_one_batch"] = timeit(lambda: disc.generate(many), runs, 1, device)
-        _report("generation_90_one_batch", results["generation_90_one_batch"])
-        disc.generation_chunk = chunk
+        for size in ways.values():  # warm-up, untimed
+            generate(size)
+        for r in range(rounds):
+            for name, size in ways.items():
+                sync()
+                t0 = time.perf_counter()
+                generate(size)
+                sync()
+                times[name].append(1e3 * (time.perf_counter() - t0) / len(many))
+            print(f"[latency] generation round {r + 1}/{rounds}", flush=True)
+    disc.generation_chunk = chunk
+    results = {}
+    for name, values in times.items():
+        q = statistics.quantiles(values, n=4)
+        results[name] = {"median_ms": statistics.median(values), "iqr_ms": q[2] - q[0],
+                         "runs": rounds, "unit": "ms per instruction, 90 instructions"}  # fmt: skip
+    alone = results["generation_1"]["median_ms"]
     record = {
         **provenance(),
         "device": str(device),
@@ -261,28 +287,31 @@ def generation_only(args, disc, device: torch.device) -> dict:
         "seed": None,
         **results,
         "per_instruction_ms": {
-            "alone": results["generation_1"]["median_ms"],
-            f"90 in chunks of {chunk}": results["generation_90"]["median_ms"] / 90,
-            "90 in one batch": results["generation_90_one_batch"]["median_ms"] / 90,
+            "one at a time": alone,
+            f"in chunks of {chunk}": results["generation_90"]["median_ms"],
+            "in one batch": results["generation_90_one_batch"]["median_ms"],
         },
+        "chunked_over_alone": results["generation_90"]["median_ms"] / alone,
+        "one_batch_over_alone": results["generation_90_one_batch"]["median_ms"] / alone,
     }
     out = Path(args.output or f"results/latency_{device.type}_generation.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps(record, indent=1))
+    rows = [("one at a time", "generation_1"), (f"in chunks of {chunk} (default)", "generation_90"),
+            ("in one batch", "generation_90_one_batch")]  # fmt: skip
     lines = [
-        f"# DISC weight generation ({device}, preset {args.preset})",
+        f"# DISC weight generation for 90 instructions ({device}, preset {args.preset})",
         "",
-        "| instructions | median ms (whole call) | ms per instruction |",
-        "|---|---|---|",
-        f"| 1 | {results['generation_1']['median_ms']:.1f} | {results['generation_1']['median_ms']:.1f} |",
-        f"| 90, in chunks of {chunk} | {results['generation_90']['median_ms']:.0f} | "
-        f"{results['generation_90']['median_ms'] / 90:.1f} |",
-        f"| 90, one batch | {results['generation_90_one_batch']['median_ms']:.0f} | "
-        f"{results['generation_90_one_batch']['median_ms'] / 90:.1f} |",
+        f"Interleaved rounds ({rounds}): each round generates the 90 instructions each way.",
+        "",
+        "| how | ms per instruction (median) | IQR | relative to one at a time |",
+        "|---|---|---|---|",
+        *(f"| {label} | {results[k]['median_ms']:.1f} | {results[k]['iqr_ms']:.1f} | "
+          f"{results[k]['median_ms'] / alone:.2f} |" for label, k in rows),
         "",
         provenance_line(record),
         "",
-    ]
+    ]  # fmt: skip
     atomic_write_text(out.with_suffix(".md"), "\n".join(lines))
     print("\n".join(lines))
     return record

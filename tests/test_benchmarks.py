@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
 
 
-def run(script: str, out: Path) -> dict:
+def run(script: str, out: Path, *extra: str) -> dict:
     proc = subprocess.run(
         [
             sys.executable,
@@ -21,6 +21,7 @@ def run(script: str, out: Path) -> dict:
             "cpu",
             "--output",
             str(out),
+            *extra,
         ],
         capture_output=True,
         text=True,
@@ -30,6 +31,16 @@ def run(script: str, out: Path) -> dict:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(out.read_text())
+
+
+def test_latency_generation_rounds_tiny(tmp_path):
+    r = run("latency.py", tmp_path / "gen.json", "--generation-only", "--runs", "3")
+    for key in ("generation_1", "generation_90", "generation_90_one_batch"):
+        assert r[key]["median_ms"] > 0 and r[key]["runs"] == 3
+    assert (
+        r["chunked_over_alone"] == r["generation_90"]["median_ms"] / r["generation_1"]["median_ms"]
+    )
+    assert "relative to one at a time" in (tmp_path / "gen.md").read_text()
 
 
 def test_latency_tiny(tmp_path):
