@@ -308,7 +308,7 @@ def run_policy(args: Args, name: str, seed: int, width: int | None) -> dict:
     return record
 
 
-def train_minutes(record: dict) -> float:
+def train_minutes(record: dict) -> float | None:
     """Training time of a run: the trainer's own total, else summed from its training log.
 
     Runs recorded since the trainer checkpoints its loop time carry
@@ -316,7 +316,8 @@ def train_minutes(record: dict) -> float:
     recipe's ``train_seconds`` covers only the last process, so the CSV log's
     windows (``step``, samples/s) are summed: ``sum(steps x batch / rate)`` spans
     all segments (the one window cut by a resume is counted as full: at most one
-    window off). Falls back to ``train_seconds`` without a CSV log.
+    window off). Falls back to ``train_seconds`` without a CSV log, and is ``None``
+    when the record has no training time at all (an ``--eval-only`` results file).
     """
     if record.get("train_loop_seconds") and record.get("train_loop_complete"):
         return record["train_loop_seconds"] / 60
@@ -329,7 +330,18 @@ def train_minutes(record: dict) -> float:
             seconds += (step - previous) * run.get("batch_size", 256) / max(rate, 1e-9)
             previous = step
         return seconds / 60
-    return (record.get("train_seconds") or 0.0) / 60
+    seconds = record.get("train_seconds")
+    return None if seconds is None else seconds / 60
+
+
+def _mean_known(values: list[float | None]) -> float | None:
+    """The mean of the known values (``None``: none known)."""
+    known = [v for v in values if v is not None]
+    return sum(known) / len(known) if known else None
+
+
+def _minutes(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f}"
 
 
 def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> dict:
@@ -356,7 +368,7 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
             c: sum(runs[s]["per_category"][c]["success"] for s in seeds) / len(seeds)
             for c in runs[seeds[0]]["per_category"]
         },
-        "train_minutes": sum(train_minutes(runs[s]) for s in seeds) / len(seeds),
+        "train_minutes": _mean_known([train_minutes(runs[s]) for s in seeds]),
         "eval_minutes": sum(runs[s]["eval_seconds"] for s in seeds) / 60 / len(seeds),
     }
     diag = [runs[s]["confusion"]["diagonal"] for s in seeds if "confusion" in runs[s]]
@@ -504,7 +516,7 @@ def table(
                 if "instruction_followed" in row
                 else (" - |" if confusion else "")
             )
-            + f" {row['train_minutes']:.1f} | {row['eval_minutes']:.1f} |"
+            + f" {_minutes(row['train_minutes'])} | {row['eval_minutes']:.1f} |"
         )
     return lines
 

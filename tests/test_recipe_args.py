@@ -66,6 +66,9 @@ def test_runner_takes_the_trainers_total_time_over_the_log_sum(tmp_path):
     assert compare.train_minutes(new) == pytest.approx(7.0)
     partial = dict(old, train_loop_seconds=60.0, train_loop_complete=False)  # pre-field resume
     assert compare.train_minutes(partial) == pytest.approx(5.0)
+    eval_only = {"args": {"out_dir": str(tmp_path / "eval")}, "train_seconds": None}
+    assert compare.train_minutes(eval_only) is None  # unknown, not 0 minutes
+    assert compare._mean_known([None, 4.0, 6.0]) == 5.0 and compare._minutes(None) == "n/a"
 
 
 def test_runner_reads_the_flags_of_a_run_whose_runner_was_stopped():
