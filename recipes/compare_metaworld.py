@@ -24,6 +24,7 @@ bootstrapped.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shlex
@@ -118,6 +119,13 @@ class Args:
         "resulting trainable count)",
     )
     progress: bool = arg(True, "one progress bar over the runs (runs done / total, current, ETA)")
+    checkpoints_from: str | None = arg(
+        None,
+        "COMPARISON.json of a finished comparison: evaluate its checkpoints (each run's "
+        "recorded policy file, SHA-256 checked) with this command's evaluation settings "
+        "(--eval-episodes, --chunk-mode, ...) instead of training; the training settings "
+        "must be the ones that comparison used",
+    )
 
 
 def sizes_with_overrides(args: Args) -> dict[str, tuple[int | None, int]]:
@@ -155,10 +163,43 @@ def result_path(args: Args, name: str, seed: int) -> Path:
     return Path(args.results).with_suffix("") / f"{run_name(name, seed)}.json"
 
 
+def training_checkpoint(args: Args, name: str, seed: int) -> Path:
+    """The policy file that ``--checkpoints-from``'s comparison trained for (``name``, ``seed``).
+
+    Raises:
+        SystemExit: the comparison has no such run, or its policy file is missing or changed.
+    """
+    source = Path(args.checkpoints_from)
+    if not source.exists():
+        raise SystemExit(f"--checkpoints-from {source}: no such comparison file.")
+    comparison = json.loads(source.read_text())
+    run = comparison.get("policies", {}).get(name, {}).get("runs", {}).get(str(seed))
+    if run is None:
+        raise SystemExit(
+            f"--checkpoints-from {source} has no {name} seed {seed} run; run that comparison "
+            "with this policy and seed first."
+        )
+    record = json.loads(Path(run["results_file"]).read_text())
+    path = Path(record["checkpoint"])
+    if not path.exists():
+        raise SystemExit(
+            f"{name} seed {seed}: its policy file {path} (recorded in {run['results_file']}) "
+            "is missing; rerun the training comparison, which resumes and writes it."
+        )
+    expected = record.get("checkpoint_sha256")
+    if expected and hashlib.sha256(path.read_bytes()).hexdigest() != expected:
+        raise SystemExit(
+            f"{name} seed {seed}: {path} is not the file {run['results_file']} was evaluated "
+            "with (SHA-256 differs); it was retrained or replaced since."
+        )
+    return path
+
+
 def policy_command(
     args: Args, name: str, width: int | None, result: Path, seed: int | None = None
 ) -> list[str]:
-    """The recipe command line that trains and evaluates one policy at one seed."""
+    """The recipe command line that trains and evaluates one policy at one seed (with
+    ``--checkpoints-from``: that evaluates the comparison's trained policy file)."""
     seed = args.seeds[0] if seed is None else seed
     cmd = [
         sys.executable,
@@ -189,6 +230,8 @@ def policy_command(
         cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
+    if args.checkpoints_from:
+        cmd += ["--eval-only", "--checkpoint", str(training_checkpoint(args, name, seed))]
     return cmd
 
 

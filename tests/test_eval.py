@@ -318,3 +318,25 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
     assert "| film |" in (tmp_path / "cmp.md").read_text()
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
     assert again.returncode == 0 and again.stdout.count("reusing") == 2, again.stdout[-2000:]
+    # the trained checkpoints evaluated again with other evaluation settings, no training
+    first = [
+        sys.executable, str(ROOT / "recipes" / "compare_metaworld.py"),
+        "--policies", "film", "--tasks", "drawer-open", "button-press", "--demos", "2",
+        "--steps", "2", "--warmup-steps", "1", "--batch-size", "8", "--tasks-per-batch", "2",
+        "--eval-episodes", "1", "--chunk-mode", "first",
+        "--checkpoints-from", str(tmp_path / "cmp.json"), "--out-dir", str(tmp_path / "runs_first"),
+        "--results", str(tmp_path / "first.json"),
+    ]  # fmt: skip
+    proc = subprocess.run(first, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = json.loads((tmp_path / "first" / "film.json").read_text())
+    trained = json.loads((tmp_path / "cmp" / "film.json").read_text())
+    assert record["args"]["eval_only"] and record["chunk_mode"] == "first"
+    assert record["checkpoint"] == trained["checkpoint"]
+    assert "| n/a |" in (tmp_path / "first.md").read_text()  # no training time of its own
+    Path(trained["checkpoint"]).write_bytes(b"retrained")  # the file no longer matches
+    again = subprocess.run(
+        [*first[:-1], str(tmp_path / "other.json")], capture_output=True, text=True,
+        timeout=600, cwd=tmp_path, env=env,
+    )  # fmt: skip
+    assert again.returncode != 0 and "SHA-256 differs" in again.stderr
