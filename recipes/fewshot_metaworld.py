@@ -560,7 +560,7 @@ def main(argv=None) -> dict:
         build = check_args(args)
         sha = hashlib.sha256(Path(args.checkpoint).read_bytes()).hexdigest()
         settings = run_settings(args, sha)
-        check_run_settings(args.out_dir, settings)
+        check_run_settings(args.out_dir, settings, {"lora_budget": None})  # newer than some runs
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
     style = build.get("instruction_style", "natural")
@@ -659,6 +659,15 @@ def main(argv=None) -> dict:
             "eval": sum(c["eval_seconds"] for c in cells.values()),
         },
         "cells": [cell_name(*c) for c in grid(args)],
+        # per cell and step, each evaluation episode's outcome (configuration k at index k)
+        # and the demos adapted on: what recipes/fewshot_compare.py pairs two grids by
+        "outcomes": {
+            cell_name(*c): {
+                "demo_configuration_seeds": cells[c]["demo_configuration_seeds"],
+                "steps": {step: v["outcomes"] for step, v in cells[c]["steps"].items()},
+            }
+            for c in grid(args)
+        },
     }
     path = write_results(args, record)
     print(path.with_suffix(".md").read_text())
