@@ -508,9 +508,10 @@ def markdown(args: Args, record: dict, charts: list[Path]) -> str:
         for k in args.shots:
             row = [f"{100 * record['per_task'][task][i][str(k)][last]:.0f}" for i in args.inits]
             lines.append(f"| {task} | {k} | " + " | ".join(row) + " |")
-    lines += ["", "Unrelated starting instruction (least similar ML45 training task):", ""]
-    for task, u in record["unrelated"].items():
-        lines.append(f"- {task}: {u['task']} ({u['instruction']!r})")
+    if "unrelated" in args.inits:
+        lines += ["", "Unrelated starting instruction (least similar ML45 training task):", ""]
+        for task, u in record["unrelated"].items():
+            lines.append(f"- {task}: {u['task']} ({u['instruction']!r})")
     lines += ["", provenance_line(record), ""]
     return "\n".join(lines)
 
