@@ -36,6 +36,7 @@ class Args:
     second: str = arg("", "FILE:INIT, e.g. results/fewshot_metaworld_reduced_film_lora.json:lora")
     results: str = arg("results/fewshot_compare.json", "output JSON (a .md is written beside)")
     overwrite: bool = arg(False, "replace an existing results file")
+    threads: int | None = arg(None, "torch CPU threads for the bootstrap (default: all cores)")
 
 
 def _side(spec: str) -> tuple[str, dict, str]:
@@ -154,6 +155,8 @@ def markdown(record: dict) -> str:
 
 def main(argv=None) -> dict:
     args = parse_dataclass(Args, argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     try:
         if not args.first or not args.second:
             raise UsageError("give --first FILE:INIT and --second FILE:INIT.")
