@@ -248,7 +248,11 @@ def generation_only(args, disc, device: torch.device) -> dict:
     """
     many = (INSTRUCTIONS * 2)[:90]
     chunk = disc.generation_chunk
-    ways = {"generation_1": 1, "generation_90": chunk, "generation_90_one_batch": len(many)}
+    ways = {
+        "per_instruction_one_at_a_time": 1,
+        "per_instruction_chunked": chunk,
+        "per_instruction_one_batch": len(many),
+    }
 
     def generate(size: int) -> None:
         disc.generation_chunk = size
@@ -278,7 +282,7 @@ def generation_only(args, disc, device: torch.device) -> dict:
         q = statistics.quantiles(values, n=4)
         results[name] = {"median_ms": statistics.median(values), "iqr_ms": q[2] - q[0],
                          "runs": rounds, "unit": "ms per instruction, 90 instructions"}  # fmt: skip
-    alone = results["generation_1"]["median_ms"]
+    alone = results["per_instruction_one_at_a_time"]["median_ms"]
     record = {
         **provenance(),
         "device": str(device),
@@ -288,17 +292,18 @@ def generation_only(args, disc, device: torch.device) -> dict:
         **results,
         "per_instruction_ms": {
             "one at a time": alone,
-            f"in chunks of {chunk}": results["generation_90"]["median_ms"],
-            "in one batch": results["generation_90_one_batch"]["median_ms"],
+            f"in chunks of {chunk}": results["per_instruction_chunked"]["median_ms"],
+            "in one batch": results["per_instruction_one_batch"]["median_ms"],
         },
-        "chunked_over_alone": results["generation_90"]["median_ms"] / alone,
-        "one_batch_over_alone": results["generation_90_one_batch"]["median_ms"] / alone,
+        "chunked_over_alone": results["per_instruction_chunked"]["median_ms"] / alone,
+        "one_batch_over_alone": results["per_instruction_one_batch"]["median_ms"] / alone,
     }
     out = Path(args.output or f"results/latency_{device.type}_generation.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps(record, indent=1))
-    rows = [("one at a time", "generation_1"), (f"in chunks of {chunk} (default)", "generation_90"),
-            ("in one batch", "generation_90_one_batch")]  # fmt: skip
+    rows = [("one at a time", "per_instruction_one_at_a_time"),
+            (f"in chunks of {chunk} (default)", "per_instruction_chunked"),
+            ("in one batch", "per_instruction_one_batch")]  # fmt: skip
     lines = [
         f"# DISC weight generation for 90 instructions ({device}, preset {args.preset})",
         "",

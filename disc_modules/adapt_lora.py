@@ -78,8 +78,8 @@ def _loss(loss_module, data: TensorDictBase, instruction: str) -> torch.Tensor:
 def lora_bc_loss(policy: nn.Module, demos: TensorDictBase, instruction: str) -> float:
     """The training loss of ``policy`` (adapted or not) on all of ``demos`` for ``instruction``.
 
-    For Diffusion Policy the loss draws noise and timesteps from the global RNG,
-    so it is a one-sample estimate.
+    For Diffusion Policy the loss is a one-sample estimate over noise and timesteps,
+    drawn from a fixed seed (the same draw at every call, the global RNG untouched).
     """
     from disc_modules.train.trainer import make_loss_module
 
@@ -88,7 +88,9 @@ def lora_bc_loss(policy: nn.Module, demos: TensorDictBase, instruction: str) -> 
     was_training = policy.training
     policy.eval()
     try:
-        return float(_loss(make_loss_module(policy), data, instruction))
+        with torch.random.fork_rng(devices=_cuda_devices(policy)):
+            torch.manual_seed(0)  # Diffusion Policy's noise: the same draw at every call
+            return float(_loss(make_loss_module(policy), data, instruction))
     finally:
         policy.train(was_training)
 
@@ -140,26 +142,39 @@ def adapt_lora(
     text_encoder = policy.text_encoder
     # the frozen text encoder lives outside the module tree: share it, do not copy it
     adapted = copy.deepcopy(policy, memo={id(text_encoder): text_encoder})
-    report: LoRAReport = add_lora(adapted, lora or LoRAConfig(rank=8))
-    adapted.lora_report = report
-    adapted.eval()
-    data = _batch_data(adapted, demos)
-    loss_module = make_loss_module(adapted)
-    trainable = [p for p in adapted.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(trainable, lr=config.lr)
-    generator = _generator(config.seed, "batches")
-    n = data.batch_size[0]
-    batch = min(config.batch_size, n)
-    eval_at = set(config.eval_at)
-    for step in range(config.steps + 1):
-        if on_eval is not None and step in eval_at:
-            on_eval(step, adapted)
-            adapted.eval()  # whatever the callback did with the mode
-        if step == config.steps:
-            break
-        index = torch.randperm(n, generator=generator)[:batch].to(data.device)
-        loss = _loss(loss_module, data[index], instruction)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    # Every random draw of the run comes from the seed, not from the process's state: the
+    # adapters' initialisation and Diffusion Policy's training noise from the "init"
+    # stream, the batch order from its own generator; a callback (rollouts, DDIM noise)
+    # runs in a fork of its own, so a cached evaluation that draws nothing changes nothing.
+    with torch.random.fork_rng(devices=_cuda_devices(adapted)):
+        torch.manual_seed(int(torch.randint(2**62, (), generator=_generator(config.seed, "init"))))
+        report: LoRAReport = add_lora(adapted, lora or LoRAConfig(rank=8))
+        adapted.lora_report = report
+        adapted.eval()
+        data = _batch_data(adapted, demos)
+        loss_module = make_loss_module(adapted)
+        trainable = [p for p in adapted.parameters() if p.requires_grad]
+        optimizer = torch.optim.Adam(trainable, lr=config.lr)
+        generator = _generator(config.seed, "batches")
+        n = data.batch_size[0]
+        batch = min(config.batch_size, n)
+        eval_at = set(config.eval_at)
+        for step in range(config.steps + 1):
+            if on_eval is not None and step in eval_at:
+                with torch.random.fork_rng(devices=_cuda_devices(adapted)):
+                    on_eval(step, adapted)
+                adapted.eval()  # whatever the callback did with the mode
+            if step == config.steps:
+                break
+            index = torch.randperm(n, generator=generator)[:batch].to(data.device)
+            loss = _loss(loss_module, data[index], instruction)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
     return adapted
+
+
+def _cuda_devices(module: nn.Module) -> list[int]:
+    """The CUDA device of ``module`` for ``fork_rng`` (none on CPU)."""
+    device = next(module.parameters()).device
+    return [device.index or 0] if device.type == "cuda" else []

@@ -163,6 +163,11 @@ def result_path(args: Args, name: str, seed: int) -> Path:
     return Path(args.results).with_suffix("") / f"{run_name(name, seed)}.json"
 
 
+#: what a trained policy file depends on: ``--checkpoints-from`` must repeat these
+TRAINING_SETTINGS = ("steps", "warmup_steps", "batch_size", "tasks_per_batch", "lr", "demos",
+                     "preset", "benchmark")  # fmt: skip
+
+
 def training_checkpoint(args: Args, name: str, seed: int) -> Path:
     """The policy file that ``--checkpoints-from``'s comparison trained for (``name``, ``seed``).
 
@@ -173,13 +178,32 @@ def training_checkpoint(args: Args, name: str, seed: int) -> Path:
     if not source.exists():
         raise SystemExit(f"--checkpoints-from {source}: no such comparison file.")
     comparison = json.loads(source.read_text())
+    trained = comparison.get("settings", {})
+    differ = [
+        f"--{k.replace('_', '-')}: {trained[k]!r} there, {getattr(args, k)!r} here"
+        for k in TRAINING_SETTINGS
+        if k in trained and trained[k] != getattr(args, k)
+    ]
+    if differ:
+        raise SystemExit(
+            f"--checkpoints-from {source} trained with other settings ({'; '.join(differ)}); "
+            "give this command the training settings of that comparison."
+        )
     run = comparison.get("policies", {}).get(name, {}).get("runs", {}).get(str(seed))
     if run is None:
         raise SystemExit(
             f"--checkpoints-from {source} has no {name} seed {seed} run; run that comparison "
             "with this policy and seed first."
         )
-    record = json.loads(Path(run["results_file"]).read_text())
+    results_file = Path(run.get("results_file", ""))
+    if not results_file.is_file():
+        raise SystemExit(
+            f"{name} seed {seed}: its results file {str(results_file)!r} (recorded in {source}, "
+            "relative to the repository root) is missing; run from the repository root."
+        )
+    record = json.loads(results_file.read_text())
+    if "checkpoint" not in record:
+        raise SystemExit(f"{results_file} records no policy file ('checkpoint'); rerun that run.")
     path = Path(record["checkpoint"])
     if not path.exists():
         raise SystemExit(
@@ -187,7 +211,10 @@ def training_checkpoint(args: Args, name: str, seed: int) -> Path:
             "is missing; rerun the training comparison, which resumes and writes it."
         )
     expected = record.get("checkpoint_sha256")
-    if expected and hashlib.sha256(path.read_bytes()).hexdigest() != expected:
+    if not expected:
+        print(f"[compare] {name} seed {seed}: {results_file} records no SHA-256 of {path}; "
+              "its identity is not checked", flush=True)  # fmt: skip
+    elif hashlib.sha256(path.read_bytes()).hexdigest() != expected:
         raise SystemExit(
             f"{name} seed {seed}: {path} is not the file {run['results_file']} was evaluated "
             "with (SHA-256 differs); it was retrained or replaced since."

@@ -12,7 +12,10 @@ seeds are compared): episode ``k`` of a cell is then the same configuration in b
 which makes the difference paired. For every (K, step): both success rates with 95%
 bootstrap intervals and the paired difference ``first - second`` (TorchRL's
 ``bootstrap_estimate`` / ``paired_comparison``), in bold where its interval
-excludes 0. Writes JSON + Markdown; refuses to replace a file without ``--overwrite``.
+excludes 0. The bootstrap resamples episodes pooled over cells: episodes of one cell
+share an adapted policy, so with few adaptation seeds the intervals cover evaluation
+noise and not the spread between adaptation runs (the Markdown says so). Writes JSON
++ Markdown; refuses to replace a file without ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -135,7 +138,10 @@ def markdown(record: dict) -> str:
         f"{len(grid['tasks'])} ML45 test tasks, seeds {grid['seeds']}, the same K-demo "
         "subsets and evaluation configurations per cell. Success in % with 95% bootstrap "
         "intervals over episodes; difference = first - second on the same episodes, bold "
-        "where its interval excludes 0.",
+        "where its interval excludes 0. The episodes of one cell share one adapted policy, "
+        f"and there {'is one adaptation seed' if len(grid['seeds']) == 1 else 'are few seeds'}: "
+        "the intervals cover evaluation noise, not the spread between adaptation runs, "
+        "so they are narrower than an interval over runs would be.",
         "",
         f"| K | step | {a} | {b} | difference [95% CI] | episodes |",
         "|---|---|---|---|---|---|",

@@ -86,3 +86,30 @@ def test_the_budget_sets_the_rank_and_diffusion_policy_adapts(text_encoder):
 def test_a_policy_with_a_hypernetwork_is_refused(text_encoder):
     with pytest.raises(TypeError, match="DISCPolicy is not an entangled baseline.*adapt.adapt"):
         adapt_lora(tiny_policy(text_encoder), INSTRUCTION, task_demos(), AdaptConfig(1, eval_at=()))
+
+
+@pytest.mark.parametrize("name", ["film", "dp"])
+def test_a_run_is_a_function_of_its_seed_not_of_the_process_state(text_encoder, name):
+    policy = baseline(name, text_encoder, width=8 if name == "dp" else 32)
+    config = AdaptConfig(steps=3, eval_at=(0, 3), lr=1e-2, seed=4)
+    draws = []
+
+    def eval_that_draws(step, adapted):  # an evaluation using the global RNG (DDIM noise)
+        draws.append(torch.rand(()))
+
+    def run(on_eval):
+        adapted = adapt_lora(policy, INSTRUCTION, task_demos(), config, LoRAConfig(rank=2), on_eval)
+        return {n: p.detach().clone() for n, p in adapters(adapted).items()}
+
+    torch.manual_seed(1)
+    first = run(None)
+    torch.manual_seed(2)  # another process state before the run ...
+    second = run(eval_that_draws)  # ... and a callback that draws from the global RNG
+    assert first.keys() == second.keys()
+    assert all(torch.equal(first[k], second[k]) for k in first)
+    assert len(draws) == 2
+    other_seed = adapt_lora(
+        policy, INSTRUCTION, task_demos(), AdaptConfig(steps=3, eval_at=(), lr=1e-2, seed=5),
+        LoRAConfig(rank=2),
+    )  # fmt: skip
+    assert not all(torch.equal(first[k], p) for k, p in adapters(other_seed).items())

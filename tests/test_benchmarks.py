@@ -35,11 +35,11 @@ def run(script: str, out: Path, *extra: str) -> dict:
 
 def test_latency_generation_rounds_tiny(tmp_path):
     r = run("latency.py", tmp_path / "gen.json", "--generation-only", "--runs", "3")
-    for key in ("generation_1", "generation_90", "generation_90_one_batch"):
+    keys = ("per_instruction_one_at_a_time", "per_instruction_chunked", "per_instruction_one_batch")
+    for key in keys:
         assert r[key]["median_ms"] > 0 and r[key]["runs"] == 3
-    assert (
-        r["chunked_over_alone"] == r["generation_90"]["median_ms"] / r["generation_1"]["median_ms"]
-    )
+    alone, chunked = (r[k]["median_ms"] for k in keys[:2])
+    assert r["chunked_over_alone"] == chunked / alone
     assert "relative to one at a time" in (tmp_path / "gen.md").read_text()
 
 

@@ -107,6 +107,17 @@ def test_rollout_demos_carry_torchrl_done_flags():
 
 
 def test_failed_attempts_are_dropped_and_their_seeds_recorded():
+    # at a 45-step limit some reach attempts time out: they are dropped, the next seed tried
+    config = MetaWorldConfig(max_steps=45)
+    td, info = collect_task("reach", 0, num_demos=3, max_attempts=30, env_config=config)
+    seeds = [config_seed("reach", a, "demo") for a in range(info["attempts"])]
+    assert info["failed_seeds"] and sorted(info["demo_seeds"] + info["failed_seeds"]) == seeds
+    assert len(info["demo_seeds"]) == 3 and info["demo_seeds"][-1] == seeds[-1]
+    assert td[EPISODE_KEY].unique().numel() == 3 and int(td[STEP_KEY].max()) < 45
+    reference, attempts = gym_loop_demos("reach", 3, config)  # the same seeds kept
+    assert attempts == info["attempts"] and torch.equal(
+        td[ACTION_KEY], torch.from_numpy(reference[ACTION_KEY])
+    )
     # 5 steps are too few for the expert to reach: every attempt fails, none is kept
     with pytest.raises(RuntimeError, match="0/1 expert demos succeeded in 3 attempts"):
         collect_task("reach", 0, 1, 3, MetaWorldConfig(max_steps=5))

@@ -334,6 +334,12 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
     assert record["args"]["eval_only"] and record["chunk_mode"] == "first"
     assert record["checkpoint"] == trained["checkpoint"]
     assert "| n/a |" in (tmp_path / "first.md").read_text()  # no training time of its own
+    other_steps = [a if a != "2" or first[i - 1] != "--steps" else "3" for i, a in enumerate(first)]
+    refused = subprocess.run(
+        [*other_steps[:-1], str(tmp_path / "other.json")], capture_output=True, text=True,
+        timeout=600, cwd=tmp_path, env=env,
+    )  # fmt: skip
+    assert refused.returncode != 0 and "--steps: 2 there, 3 here" in refused.stderr
     Path(trained["checkpoint"]).write_bytes(b"retrained")  # the file no longer matches
     again = subprocess.run(
         [*first[:-1], str(tmp_path / "other.json")], capture_output=True, text=True,

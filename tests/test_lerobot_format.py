@@ -27,11 +27,13 @@ from disc_modules.keys import (  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def make_store(root: Path, images: bool = False) -> Path:
-    """Two tasks, 2 and 3 episodes of 4-6 steps, 39-dim states (and two 16 px cameras)."""
+def make_store(root: Path, images: bool = False, episodes: tuple[int, int] = (2, 3)) -> Path:
+    """Two tasks, 2 and 3 episodes (or ``episodes``) of 4-6 steps, 39-dim states (and two
+    16 px cameras)."""
     manifest = open_store(root, {"demos_per_task": 3})
     gen = torch.Generator().manual_seed(0)
-    for t, (task, episodes) in enumerate((("drawer-open", 2), ("button-press", 3))):
+    counts = zip(("drawer-open", "button-press"), episodes)
+    for t, (task, episodes) in enumerate(counts):
         lengths = [4 + (e % 3) for e in range(episodes)]
         n = sum(lengths)
         fields = {
@@ -52,27 +54,46 @@ def make_store(root: Path, images: bool = False) -> Path:
 
 
 def test_reading_some_tasks_decodes_only_their_frames(tmp_path, monkeypatch):
-    import disc_modules.data.lerobot_format as lerobot_format
+    import av
 
-    out = export_lerobot(make_store(tmp_path / "store", images=True), tmp_path / "ds", fps=80)
+    # 12 episodes of 4-6 frames in one video per camera, with a key frame every 5 frames
+    out = export_lerobot(make_store(tmp_path / "store", images=True, episodes=(6, 6)),
+                         tmp_path / "ds", fps=80)  # fmt: skip
     full = read_lerobot(out).data
-    kept = []
-    real = lerobot_format._decode_frames
+    decoded = []
+    real_open = av.open
 
-    def counting(path, ranges):
-        frames = real(path, ranges)
-        kept.append(sum(len(v) for v in frames.values()))
-        return frames
+    class Counting:  # the container, counting the frames it decodes
+        def __init__(self, *a, **kw):
+            self.container = real_open(*a, **kw)
 
-    monkeypatch.setattr(lerobot_format, "_decode_frames", counting)
+        def __enter__(self):
+            self.container.__enter__()
+            return self
+
+        def __exit__(self, *exc):
+            return self.container.__exit__(*exc)
+
+        def __getattr__(self, name):
+            return getattr(self.container, name)
+
+        def decode(self, *a, **kw):
+            for frame in self.container.decode(*a, **kw):
+                decoded.append(1)
+                yield frame
+
+    monkeypatch.setattr(av, "open", Counting)
     for task in (1, 0):
-        kept.clear()
+        decoded.clear()
         part = read_lerobot(out, task_indices=[task]).data
         expected = full[full[TASK_ID_KEY] == task]
         assert part.shape == expected.shape
         for key in expected.keys(True, True):
             assert torch.equal(part[key], expected[key]), (task, key)
-        assert kept == [expected.shape[0]] * 2  # one pass per camera, this task's frames only
+        # the task's frames, from the key frame before them (every 10 frames) and one frame
+        # past them, per camera: not both whole videos (2 x len(full) frames)
+        assert len(decoded) <= 2 * (expected.shape[0] + 10 + 1), len(decoded)
+        assert len(decoded) < 2 * full.shape[0] * 0.75
 
 
 @pytest.mark.parametrize("images", [False, True], ids=["state", "two_cameras"])

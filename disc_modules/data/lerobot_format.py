@@ -154,15 +154,20 @@ def _image_stats(frames: np.ndarray) -> dict:
     return out
 
 
+#: frames between key frames of exported videos: a reader seeking to an episode decodes
+#: at most this many frames before it (LeRobot's own encoder uses 2, at a larger file)
+_GOP = 10
+
+
 def _encode_video(frames: np.ndarray, path: Path, fps: int, lossless: bool) -> dict:
     """Write ``frames`` (T, H, W, 3) uint8 as one MP4; returns LeRobot's video info."""
     import av
 
     path.parent.mkdir(parents=True, exist_ok=True)
     codec, pix_fmt, options = (
-        ("libx264rgb", "rgb24", {"crf": "0", "preset": "veryfast"})
+        ("libx264rgb", "rgb24", {"crf": "0", "preset": "veryfast", "g": str(_GOP)})
         if lossless
-        else ("libx264", "yuv420p", {"crf": "18", "preset": "veryfast"})
+        else ("libx264", "yuv420p", {"crf": "18", "preset": "veryfast", "g": str(_GOP)})
     )
     with av.open(str(path), "w") as container:
         stream = container.add_stream(codec, rate=fps, options=options)
@@ -346,37 +351,61 @@ def _read_table(path: Path, pq):
         ) from err
 
 
-def _decode_frames(path: Path, ranges: list[tuple[int, int]]) -> dict[tuple[int, int], np.ndarray]:
-    """The frames ``[a, b)`` of each range in ``ranges`` from one video, decoding it once.
+#: a clip starting at most this many frames after the decoder's position is reached by
+#: decoding on rather than by a seek (which restarts at the key frame before it)
+_DECODE_ON = 64
 
-    Decoding stops after the last frame any range needs, and only the frames the
-    ranges cover are kept, so memory holds the wanted frames and nothing more.
-    A range the video is too short for comes back shorter (the caller says so).
+
+def _decode_clips(path: Path, clips: list[tuple[int, int]], fps: float):
+    """Yield ``((first, length), frames)`` for each clip of one video, ``frames`` ``(n, H, W, 3)``.
+
+    A clip is reached by decoding on from the previous one when it starts shortly
+    after it (clips of consecutive episodes), else by a seek to the key frame before
+    it: a video holding many episodes is decoded about once in all, not from its
+    start for every episode, and one clip's frames are in memory at a time. A clip
+    the video is too short for comes back shorter (``None`` when empty).
+
+    Args:
+        path: the MP4 file.
+        clips: ``(first frame, length)`` per clip, in the order they are wanted.
+        fps: the dataset's frame rate (frame index = round(timestamp x fps)).
+
+    Raises:
+        LeRobotFormatError: the video is missing, has no timestamps, or cannot be decoded.
     """
     import av
 
     if not path.exists():
         raise LeRobotFormatError(f"{path} is missing; the dataset's videos are incomplete.")
-    wanted = np.zeros(max(b for _, b in ranges), bool)
-    for a, b in ranges:
-        wanted[a:b] = True
-    kept: dict[int, np.ndarray] = {}
     try:
         with av.open(str(path)) as container:
-            for index, frame in enumerate(container.decode(video=0)):
-                if index >= len(wanted):
-                    break
-                if wanted[index]:
-                    kept[index] = frame.to_ndarray(format="rgb24")  # (H, W, 3) uint8
+            stream = container.streams.video[0]
+            frames_in, pending, position = None, None, None
+            for first, length in clips:
+                if frames_in is None or first < position or first - position > _DECODE_ON:
+                    target = int(first / fps / stream.time_base)
+                    container.seek(target, stream=stream, backward=True, any_frame=False)
+                    frames_in, pending = iter(container.decode(stream)), None
+                kept = []
+                while True:
+                    frame = pending if pending is not None else next(frames_in, None)
+                    pending = None
+                    if frame is None:  # end of the video
+                        position = float("inf")
+                        break
+                    if frame.time is None:
+                        raise LeRobotFormatError(f"{path} has frames without timestamps.")
+                    position = round(frame.time * fps)
+                    if position >= first + length:
+                        pending = frame  # the next clip may start here
+                        break
+                    if position >= first:
+                        kept.append(frame.to_ndarray(format="rgb24"))  # (H, W, 3) uint8
+                yield (first, length), (np.stack(kept) if kept else None)
     except (av.error.FFmpegError, ValueError) as err:
         raise LeRobotFormatError(
             f"{path} cannot be decoded ({err}); the video is damaged."
         ) from err
-    out = {}
-    for a, b in ranges:
-        frames = [kept[i] for i in range(a, b) if i in kept]
-        out[(a, b)] = np.stack(frames) if frames else np.zeros((0, 0, 0, 3), np.uint8)
-    return out
 
 
 def read_lerobot_tasks(root: str | Path) -> list[str]:
@@ -400,8 +429,9 @@ def read_lerobot(root: str | Path, task_indices: list[int] | None = None) -> LeR
 
     Frames of a camera are taken from its video by each episode's
     ``from_timestamp`` (rounded to frames at the dataset's fps). Only the frames
-    of the episodes read are decoded and kept: an import of a large dataset reads
-    it a few tasks at a time (``task_indices``) with memory for those tasks only.
+    of the episodes read are decoded (each from the key frame before it) and kept:
+    an import of a large dataset reads it a few tasks at a time (``task_indices``)
+    with memory for those tasks only. A task index with no frames gives no rows.
 
     Args:
         root: the dataset folder.
@@ -487,15 +517,14 @@ def read_lerobot(root: str | Path, task_indices: list[int] | None = None) -> LeR
             first = round(episodes[f"videos/{name}/from_timestamp"][e] * fps)
             by_file.setdefault(path, []).append((e, start, first, length))
         for path, clips in by_file.items():
-            decoded = _decode_frames(path, [(first, first + n) for _, _, first, n in clips])
-            for e, start, first, length in clips:
-                clip = decoded[(first, first + length)]
-                if len(clip) != length:
+            decoded = _decode_clips(path, [(first, n) for _, _, first, n in clips], fps)
+            for (e, start, first, length), (_, clip) in zip(clips, decoded):
+                if clip is None or len(clip) != length:
                     raise LeRobotFormatError(
                         f"{path} is too short for episode {e}, which needs frames {first} "
                         f"to {first + length}: the video is shorter than its metadata says."
                     )
                 row = start if task_indices is None else int(position[start])
-                frames[row : row + length] = clip
+                frames[row : row + length] = clip  # written at once: one clip in memory
         out[key] = torch.from_numpy(frames)
     return LeRobotData(TensorDict(out, batch_size=[table.num_rows]), tasks, info)

@@ -158,6 +158,8 @@ def _decoder_layer(
     Returns:
         ``(B, N_rows, d)``.
     """
+    if not layer.norm_first or not layer.self_attn.batch_first:
+        raise ValueError("_decoder_layer computes a norm_first, batch_first decoder layer only.")
     train = layer.training
     attn, cross = layer.self_attn, layer.multihead_attn
     d, heads = x.shape[-1], attn.num_heads
