@@ -506,7 +506,24 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
             "difference": float(cmp["estimate"]),
             "difference_ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
             "files": [str(folder / f"{run_name(name, s)}.json") for s in found],
+            "outcomes": {s: episode_outcomes(found[s])[1] for s in found},
         }
+    disc = out.get("disc")
+    for name, row in out.items():
+        shared = [s for s in row["seeds"] if disc and s in disc["seeds"]]
+        if name == "disc" or not shared:
+            continue
+        # held-out wording, this policy minus DISC on the same seeds' configurations
+        mine = torch.cat([row["outcomes"][s] for s in shared])
+        theirs = torch.cat([disc["outcomes"][s] for s in shared])
+        cmp = paired_comparison(mine, theirs, generator=torch.Generator().manual_seed(0))
+        row["vs_disc"] = {
+            "seeds": shared,
+            "difference": float(cmp["estimate"]),
+            "ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
+        }
+    for row in out.values():
+        del row["outcomes"]
     return out
 
 
@@ -518,19 +535,24 @@ def heldout_table(rows: dict[str, dict]) -> list[str]:
         "Held-out wording (3 paraphrases per task that no training string uses; checkpoints "
         "trained on the canonical instruction only; the same configurations):",
         "",
-        "| policy | seeds | held-out [95% CI] | canonical, same seeds | held-out minus canonical (paired) |",
-        "|---|---|---|---|---|",
+        "| policy | seeds | held-out [95% CI] | canonical, same seeds | held-out minus canonical (paired) | held-out minus DISC's held-out (paired, shared seeds) |",
+        "|---|---|---|---|---|---|",
     ]  # fmt: skip
+
+    def paired(value: float, ci: list[float]) -> str:
+        text = f"{100 * value:+.1f} {_interval(ci)}"
+        return f"**{text}**" if ci[0] > 0 or ci[1] < 0 else text
+
     for name, r in rows.items():
-        d = r["difference_ci95"]
-        text = f"{100 * r['difference']:+.1f} {_interval(d)}"
-        bold = d[0] > 0 or d[1] < 0
+        vs = r.get("vs_disc")
         lines.append(
             f"| {name} | {', '.join(map(str, r['seeds']))} | {100 * r['heldout']:.1f} "
             f"{_interval(r['ci95'])} | {100 * r['canonical']:.1f} | "
-            + (f"**{text}**" if bold else text)
+            f"{paired(r['difference'], r['difference_ci95'])} | "
+            + ("-" if vs is None else f"{paired(vs['difference'], vs['ci95'])} (seeds "
+               f"{', '.join(map(str, vs['seeds']))})")
             + " |"
-        )
+        )  # fmt: skip
     return [*lines, ""]
 
 

@@ -1,6 +1,7 @@
 """Recipe flags reach the model they build (no simulator, no training)."""
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -78,3 +79,31 @@ def test_runner_reads_the_flags_of_a_run_whose_runner_was_stopped():
     orphan = {"command": "python /work/jobs/recipes/bc_shared_scene.py --policy dp --seed 0"}
     assert compare._comparison_command(orphan) == ["--policy", "dp", "--seed", "0"]
     assert compare._comparison_command({"command": "python other.py --policy dp"}) is None
+
+
+def test_heldout_table_pairs_each_policy_with_its_canonical_runs_and_with_disc(tmp_path):
+    compare = _recipe("compare_metaworld")
+
+    def record(wins: list[int]) -> dict:  # one task, episode k succeeds iff wins[k]
+        return {"per_task": {"red-block-in-white-bowl": {"outcomes": wins}}, "seeds": {}}
+
+    folder = tmp_path / "cmp_heldout"
+    folder.mkdir()
+    (folder / "disc.json").write_text(json.dumps(record([1] * 8 + [0] * 2)))
+    (folder / "film.json").write_text(json.dumps(record([1] * 2 + [0] * 8)))
+    (folder / "film_seed1.json").write_text(json.dumps(record([0] * 10)))
+    runs = {
+        "disc": {0: record([1] * 10)},
+        "film": {0: record([1] * 5 + [0] * 5), 1: record([1] * 5 + [0] * 5)},
+        "octo": {0: record([0] * 10)},  # no held-out run: no row
+    }
+    args = compare.parse_dataclass(compare.Args, ["--results", str(tmp_path / "cmp.json")])
+    rows = compare.heldout_summary(args, runs)
+    assert set(rows) == {"disc", "film"}
+    assert rows["film"]["seeds"] == [0, 1] and rows["film"]["heldout"] == pytest.approx(0.1)
+    assert rows["film"]["difference"] == pytest.approx(0.1 - 0.5)
+    assert rows["film"]["vs_disc"]["seeds"] == [0]  # DISC has a held-out run for seed 0 only
+    assert rows["film"]["vs_disc"]["difference"] == pytest.approx(0.2 - 0.8)
+    assert "vs_disc" not in rows["disc"]
+    text = "\n".join(compare.heldout_table(rows))
+    assert "held-out minus DISC's held-out" in text and "(seeds 0)" in text
