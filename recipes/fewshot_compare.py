@@ -170,9 +170,10 @@ def main(argv=None) -> dict:
         record = {**provenance(), "seeds": {"bootstrap": 0}, **compare(args.first, args.second)}
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
+    text = markdown(record)
     atomic_write_text(path, json.dumps(record, indent=1))
-    atomic_write_text(path.with_suffix(".md"), markdown(record))
-    print(markdown(record))
+    atomic_write_text(path.with_suffix(".md"), text)
+    print(text)
     return record
 
 

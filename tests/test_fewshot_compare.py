@@ -1,22 +1,15 @@
 """recipes/fewshot_compare.py: two few-shot grids paired cell by cell."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.test_recipe_args import _recipe as load_recipe
 
 
 def _recipe():
-    spec = importlib.util.spec_from_file_location(
-        "_test_fewshot_compare", ROOT / "recipes" / "fewshot_compare.py"
-    )
-    module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_recipe("fewshot_compare")
 
 
 def grid_record(init: str, wins_at: dict[int, int], policy: str, demos=(7,)) -> dict:
