@@ -32,6 +32,7 @@ __all__ = [
     "EPISODE_KEY",
     "STEP_KEY",
     "EXPERT_STATE_KEY",
+    "DONE_KEYS",
     # disc namespace
     "DISC",
     "TASK_TOKENS_KEY",
@@ -58,6 +59,9 @@ STEP_KEY = "step"
 #: scripted expert only (never stored, never read by a policy): Meta-World's experts
 #: computed on the float32 observation give other actions on most steps.
 EXPERT_STATE_KEY = "expert_state"
+#: TorchRL's end-of-step flags ``(N, 1)`` bool each: done, terminated, truncated.
+#: Every stored task holds them (older stores and imports get them on read).
+DONE_KEYS = (("next", "done"), ("next", "terminated"), ("next", "truncated"))
 
 DISC = "disc"
 #: Frozen text-encoder token features, ``(B, L, task_dim)``.

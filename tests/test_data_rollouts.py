@@ -14,7 +14,6 @@ from tensordict import TensorDict
 
 from disc_modules.data.metaworld_demos import collect_task, load_demos
 from disc_modules.data.storage import (
-    DONE_KEYS,
     add_done_flags,
     open_store,
     read_store,
@@ -31,6 +30,7 @@ from disc_modules.envs.metaworld import (
 )
 from disc_modules.keys import (
     ACTION_KEY,
+    DONE_KEYS,
     EPISODE_KEY,
     EXPERT_STATE_KEY,
     IMAGE_KEY,

@@ -30,7 +30,6 @@ from disc_modules.data.libero_demos import (
 )
 from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos
 from disc_modules.data.storage import (
-    DONE_KEYS,
     StoreLockedError,
     open_store,
     read_store,
@@ -41,6 +40,7 @@ from disc_modules.data.storage import (
 )
 from disc_modules.keys import (
     ACTION_KEY,
+    DONE_KEYS,
     EPISODE_KEY,
     IMAGE_KEY,
     STATE_KEY,

@@ -42,7 +42,6 @@ import torch
 from tensordict import TensorDict
 
 from disc_modules.data.storage import (
-    DONE_KEYS,
     distributed_rank,
     finished_tasks,
     open_store,
@@ -62,7 +61,15 @@ from disc_modules.envs.metaworld import (
     task_instruction,
 )
 from disc_modules.envs.torchrl_metaworld import make_expert_env
-from disc_modules.keys import ACTION_KEY, EPISODE_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, TASK_ID_KEY
+from disc_modules.keys import (
+    ACTION_KEY,
+    DONE_KEYS,
+    EPISODE_KEY,
+    IMAGE_KEY,
+    STATE_KEY,
+    STEP_KEY,
+    TASK_ID_KEY,
+)
 
 __all__ = ["DemoConfig", "collect_demos", "collect_task", "load_demos", "DemoSet"]
 

@@ -41,7 +41,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from disc_modules.keys import EPISODE_KEY, TASK_ID_KEY
+from disc_modules.keys import DONE_KEYS, EPISODE_KEY, TASK_ID_KEY
 
 try:  # POSIX only; elsewhere the store is not locked (see store_lock)
     import fcntl
@@ -57,7 +57,6 @@ __all__ = [
     "tasks_to_read",
     "open_task",
     "add_done_flags",
-    "DONE_KEYS",
     "read_manifest",
     "check_task_name",
     "store_lock",
@@ -548,10 +547,6 @@ def _load_task(path: Path) -> TensorDict:
             "re-collect or re-import this task."
         )
     return add_done_flags(td)
-
-
-#: TorchRL's end-of-step flags, ``(N, 1)`` bool each, held by every task read.
-DONE_KEYS = (("next", "done"), ("next", "terminated"), ("next", "truncated"))
 
 
 def add_done_flags(td: TensorDictBase) -> TensorDictBase:
