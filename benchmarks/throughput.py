@@ -9,6 +9,7 @@ one optimiser step per measurement (forward, backward, AdamW):
 * ``disc/per_sample``  - one weight generation per sample (the authors' scheme);
 * ``disc/unique``      - uniform batch, one generation per distinct instruction;
 * ``disc/grouped_k8``  - K = 8 tasks x 32 samples (the recipe's default), one generation per task;
+* ``disc/grouped_k4``  - K = 4 tasks x 64 samples (half the generations per step);
 * ``disc/grouped_k16`` - K = 16 tasks x 16 samples;
 * ``film``, ``octo``, ``dp`` - entangled baselines sized to DISC's trainable count;
 * ``octo/padded``      - Octo-style over the text encoder's full padded length (before
@@ -53,6 +54,7 @@ from disc_modules.guards import atomic_write_text  # noqa: E402
 CONFIGS = (
     "disc/per_sample",
     "disc/unique",
+    "disc/grouped_k4",
     "disc/grouped_k8",
     "disc/grouped_k16",
     "film",
@@ -201,7 +203,7 @@ def measure_one(name: str, args) -> dict:
         policy.per_sample_generation = name == "disc/per_sample"
     if name == "octo/padded":
         policy.config.drop_unused_tokens = False
-    grouped_k = {"disc/grouped_k8": 8, "disc/grouped_k16": 16}.get(name)
+    grouped_k = {"disc/grouped_k4": 4, "disc/grouped_k8": 8, "disc/grouped_k16": 16}.get(name)
     if args.tiny and grouped_k:
         grouped_k = 4
     cfg = TrainConfig(steps=1, batch_size=n, device=str(device), logger="none", progress=False)
