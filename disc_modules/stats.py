@@ -16,7 +16,13 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["episode_outcomes", "success_interval", "paired_difference"]
+__all__ = [
+    "episode_outcomes",
+    "success_interval",
+    "paired_difference",
+    "run_interval",
+    "paired_run_difference",
+]
 
 
 def episode_outcomes(record: dict) -> tuple[list[str], torch.Tensor]:
@@ -66,6 +72,71 @@ def paired_difference(first: dict, second: dict, seed: int = 0) -> dict:
         "ci95": [float(out["ci_low"]), float(out["ci_high"])],
         "probability_of_improvement": float(out["probability_of_improvement"]),
     }
+
+
+def _two_stage_means(values: torch.Tensor, num_resamples: int, seed: int) -> torch.Tensor:
+    """``(num_resamples,)`` means of a two-stage bootstrap of ``values`` ``(S, R, E)``.
+
+    Strata (tasks) stay fixed; within each, runs are drawn with replacement, then
+    episodes within each drawn run. TorchRL's ``bootstrap_estimate`` resamples one
+    flat dimension, which treats episodes of one adapted policy as independent.
+    """
+    s, r, e = values.shape
+    gen = torch.Generator().manual_seed(seed)
+    runs = torch.randint(r, (num_resamples, s, r), generator=gen)  # (N, S, R)
+    drawn = values[torch.arange(s).view(1, s, 1), runs]  # (N, S, R, E)
+    episodes = torch.randint(e, (num_resamples, s, r, e), generator=gen)
+    return drawn.gather(-1, episodes).mean(dim=(1, 2, 3))
+
+
+def _as_runs(outcomes) -> torch.Tensor:
+    problem = "outcomes must be (tasks, runs, episodes), every task with the same runs and "
+    problem += "every run with the same number of episodes"
+    try:
+        values = torch.as_tensor(outcomes, dtype=torch.float32)
+    except (ValueError, TypeError) as err:  # ragged nested lists
+        raise ValueError(f"{problem} ({err}).") from None
+    if values.dim() != 3 or 0 in values.shape:
+        raise ValueError(f"{problem}; got shape {tuple(values.shape)}.")
+    return values
+
+
+def _percentile(means: torch.Tensor, confidence: float = 0.95) -> list[float]:
+    tail = (1 - confidence) / 2
+    return [float(means.quantile(tail)), float(means.quantile(1 - tail))]
+
+
+def run_interval(outcomes, seed: int = 0, num_resamples: int = 2000) -> dict:
+    """Mean success with a 95% interval for fixed tasks and random runs.
+
+    Episodes that share an adapted (or trained) policy are not independent draws:
+    resampling them one by one gives intervals that are too narrow when runs of one
+    task differ. This two-stage bootstrap resamples runs within each task, then
+    episodes within each run (tasks are the evaluated set, not a sample).
+
+    Args:
+        outcomes: ``(tasks, runs, episodes)`` 0/1 outcomes (nested lists or a tensor).
+
+    Returns:
+        ``{"mean", "ci95", "runs"}``: the pooled success, its interval, runs per task.
+    """
+    values = _as_runs(outcomes)
+    means = _two_stage_means(values, num_resamples, seed)
+    return {"mean": float(values.mean()), "ci95": _percentile(means), "runs": values.shape[1]}
+
+
+def paired_run_difference(first, second, seed: int = 0, num_resamples: int = 2000) -> dict:
+    """``first - second`` with :func:`run_interval`'s interval, paired episode by episode.
+
+    Args:
+        first, second: ``(tasks, runs, episodes)`` outcomes; entry ``[t, r, e]`` of both
+            is the same task, demos (run) and evaluation configuration.
+    """
+    a, b = _as_runs(first), _as_runs(second)
+    if a.shape != b.shape:
+        raise ValueError(f"outcomes of shape {tuple(a.shape)} against {tuple(b.shape)}: not paired.")
+    means = _two_stage_means(a - b, num_resamples, seed)
+    return {"difference": float((a - b).mean()), "ci95": _percentile(means), "runs": a.shape[1]}
 
 
 def main(argv=None) -> None:

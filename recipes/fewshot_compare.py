@@ -9,12 +9,14 @@ its starting points (``generated``, ``random``, ``unrelated``, ``lora``). The tw
 share tasks, K, seeds, adaptation steps and evaluation configurations, and each cell
 (task, K, seed) must have adapted on the same demonstrations (their configuration
 seeds are compared): episode ``k`` of a cell is then the same configuration in both,
-which makes the difference paired. For every (K, step): both success rates with 95%
-bootstrap intervals and the paired difference ``first - second`` (TorchRL's
-``bootstrap_estimate`` / ``paired_comparison``), in bold where its interval
-excludes 0. The bootstrap resamples episodes pooled over cells: episodes of one cell
-share an adapted policy, so with few adaptation seeds the intervals cover evaluation
-noise and not the spread between adaptation runs (the Markdown says so). Writes JSON
+which makes the difference paired. For every (K, step): both success rates and the
+paired difference ``first - second`` with 95% intervals of a two-stage bootstrap
+(:func:`disc_modules.stats.run_interval`): adaptation runs (seeds) are resampled
+within each task, then episodes within each run, the same draws for both sides.
+Episodes of one run share an adapted policy, so resampling them as if independent
+would leave out the spread between runs; with one seed that spread cannot be
+estimated and the intervals hold episode noise only (the Markdown says so). Bold
+where the difference's interval excludes 0. Writes JSON
 + Markdown; refuses to replace a file without ``--overwrite``.
 """
 
@@ -29,6 +31,7 @@ import torch
 from disc_modules.cli import arg, parse_dataclass
 from disc_modules.guards import UsageError, atomic_write_text, check_results_path
 from disc_modules.provenance import provenance, provenance_line
+from disc_modules.stats import paired_run_difference, run_interval
 
 
 @dataclass
@@ -77,8 +80,6 @@ def _outcomes(record: dict, init: str, task: str, shots: int, seed: int, step: i
 
 def compare(first: str, second: str) -> dict:
     """Both grids' success and their paired difference per (K, step)."""
-    from torchrl.collectors import bootstrap_estimate, paired_comparison
-
     label_a, a, init_a = _side(first)
     label_b, b, init_b = _side(second)
     _paired(a, b)
@@ -97,23 +98,19 @@ def compare(first: str, second: str) -> dict:
                         f"against {demos[1]}): not paired."
                     )
         for step in grid["steps_at"]:
-            cells = [(t, s) for t in grid["tasks"] for s in grid["seeds"]]
             wins = [
-                torch.tensor([float(x) for t, s in cells
-                              for x in _outcomes(r, i, t, shots, s, step)])
+                [[_outcomes(r, i, t, shots, s, step) for s in grid["seeds"]] for t in grid["tasks"]]
                 for r, i in ((a, init_a), (b, init_b))
-            ]  # fmt: skip
-            gen = torch.Generator().manual_seed(0)
-            est = [bootstrap_estimate(w, statistic="mean", generator=gen) for w in wins]
-            diff = paired_comparison(wins[0], wins[1], generator=torch.Generator().manual_seed(0))
+            ]  # (tasks, seeds, episodes) per side
+            est = [run_interval(w) for w in wins]
+            diff = paired_run_difference(wins[0], wins[1])
             rows.append({
-                "shots": shots, "step": step, "episodes": int(wins[0].numel()),
-                "first": {"mean": float(est[0]["estimate"]),
-                          "ci95": [float(est[0]["ci_low"]), float(est[0]["ci_high"])]},
-                "second": {"mean": float(est[1]["estimate"]),
-                           "ci95": [float(est[1]["ci_low"]), float(est[1]["ci_high"])]},
-                "difference": float(diff["estimate"]),
-                "difference_ci95": [float(diff["ci_low"]), float(diff["ci_high"])],
+                "shots": shots, "step": step,
+                "episodes": len(grid["tasks"]) * len(grid["seeds"]) * len(wins[0][0][0]),
+                "first": {"mean": est[0]["mean"], "ci95": est[0]["ci95"]},
+                "second": {"mean": est[1]["mean"], "ci95": est[1]["ci95"]},
+                "difference": diff["difference"],
+                "difference_ci95": diff["ci95"],
             })  # fmt: skip
     return {
         "first": {"label": label_a, "file": first.rpartition(":")[0], "init": init_a},
@@ -136,12 +133,17 @@ def markdown(record: dict) -> str:
         "",
         f"`{record['first']['file']}` ({a}) and `{record['second']['file']}` ({b}): "
         f"{len(grid['tasks'])} ML45 test tasks, seeds {grid['seeds']}, the same K-demo "
-        "subsets and evaluation configurations per cell. Success in % with 95% bootstrap "
-        "intervals over episodes; difference = first - second on the same episodes, bold "
-        "where its interval excludes 0. The episodes of one cell share one adapted policy, "
-        f"and there {'is one adaptation seed' if len(grid['seeds']) == 1 else 'are few seeds'}: "
-        "the intervals cover evaluation noise, not the spread between adaptation runs, "
-        "so they are narrower than an interval over runs would be.",
+        "subsets and evaluation configurations per cell. Success in % with 95% intervals of a "
+        "two-stage bootstrap (adaptation runs resampled within each task, then episodes; "
+        "tasks fixed); difference = first - second on the same episodes, bold where its "
+        "interval excludes 0. "
+        + (
+            "There is one adaptation seed per task, so the spread between adaptation runs "
+            "cannot be estimated: the intervals hold evaluation noise only and would widen "
+            "with more seeds."
+            if len(grid["seeds"]) == 1
+            else f"{len(grid['seeds'])} adaptation seeds per task."
+        ),
         "",
         f"| K | step | {a} | {b} | difference [95% CI] | episodes |",
         "|---|---|---|---|---|---|",

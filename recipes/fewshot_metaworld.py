@@ -86,7 +86,7 @@ from disc_modules.io import PolicyFileError, load_policy, read_build  # noqa: E4
 from disc_modules.keys import EPISODE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.stats import success_interval  # noqa: E402
+from disc_modules.stats import run_interval, success_interval  # noqa: E402
 
 #: policies whose checkpoint has a hypernetwork (the others are entangled baselines)
 HYPERNETWORK_POLICIES = ("disc", "hyperzero", "hypogen")
@@ -400,7 +400,12 @@ def run_cell(
 
 # ----------------------------------------------------------------- summary
 def summarize_cells(args: Args, cells: dict[tuple, dict]) -> dict:
-    """Mean success per init, K and step, 95% bootstrap interval over tasks x seeds x episodes."""
+    """Mean success per init, K and step with 95% intervals.
+
+    ``ci95`` resamples adaptation runs (seeds) within each task, then episodes within
+    each run (:func:`disc_modules.stats.run_interval`); ``ci95_episodes`` resamples the
+    pooled episodes as if they were independent (narrower when runs differ).
+    """
     summary: dict = {}
     per_task: dict = {}
     for init in args.inits:
@@ -415,14 +420,20 @@ def summarize_cells(args: Args, cells: dict[tuple, dict]) -> dict:
                         for s in args.seeds
                     }
                 }
-                interval = success_interval(record)
+                pooled = success_interval(record)
+                runs = run_interval([
+                    [cells[(t, k, s, init)]["steps"][str(step)]["outcomes"] for s in args.seeds]
+                    for t in args.tasks
+                ])  # fmt: skip  # (tasks, seeds, episodes)
                 loss = [
                     cells[(t, k, s, init)]["steps"][str(step)]["bc_loss"]
                     for t in args.tasks
                     for s in args.seeds
                 ]
                 summary.setdefault(init, {}).setdefault(str(k), {})[str(step)] = {
-                    **interval,
+                    "mean": runs["mean"],
+                    "ci95": runs["ci95"],  # adaptation runs within task, then episodes
+                    "ci95_episodes": pooled["ci95"],  # episodes pooled, as if independent
                     "episodes": len(record["per_task"]) * args.eval_episodes,
                     "mean_bc_loss": sum(loss) / len(loss),
                 }
@@ -481,8 +492,14 @@ def markdown(args: Args, record: dict, charts: list[Path]) -> str:
         f"{args.demos_pool} per task, seeds {args.seeds}; Adam lr {args.lr}, batches of at most "
         f"{args.batch_size}; {args.eval_episodes} held-out configurations per task and step, "
         f"chunks: {args.chunk_mode} (decay {args.ensemble_decay}).",
-        "Success in % with a 95% bootstrap interval over episodes, tasks and seeds "
-        f"({len(args.tasks) * len(args.seeds) * args.eval_episodes} episodes per entry).",
+        f"Success in % over {len(args.tasks) * len(args.seeds) * args.eval_episodes} episodes "
+        "per entry, with a 95% two-stage bootstrap interval: adaptation runs (seeds) "
+        "resampled within each task, then episodes within each run; the tasks are fixed. "
+        + (
+            "With one seed per task, runs cannot vary, so the interval holds episode noise only."
+            if len(args.seeds) == 1
+            else ""
+        ),
         "",
     ]
     for k, chart in zip(args.shots, charts):

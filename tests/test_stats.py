@@ -1,6 +1,11 @@
 import pytest
 
-from disc_modules.stats import paired_difference, success_interval
+from disc_modules.stats import (
+    paired_difference,
+    paired_run_difference,
+    run_interval,
+    success_interval,
+)
 
 
 def _record(outcomes: dict[str, list[int]], configs="k in [0, 4)") -> dict:
@@ -28,3 +33,32 @@ def test_unpaired_records_are_refused():
         paired_difference(a, _record({"push": [1, 0, 1, 0]}))
     with pytest.raises(ValueError, match="outcomes"):
         paired_difference({"per_task": {"reach": {"success": 1.0}}}, a)
+
+
+def test_run_interval_widens_when_runs_of_a_task_differ():
+    """One task, four adaptation runs: two always succeed, two never (40 episodes)."""
+    runs = [[[1] * 10, [1] * 10, [0] * 10, [0] * 10]]  # (tasks 1, runs 4, episodes 10)
+    pooled = success_interval({"per_task": {"t": {"outcomes": sum(runs[0], [])}}})
+    between = run_interval(runs)
+    assert between["mean"] == pytest.approx(0.5) == pooled["mean"] and between["runs"] == 4
+    width = between["ci95"][1] - between["ci95"][0]
+    assert width > 1.5 * (pooled["ci95"][1] - pooled["ci95"][0])
+    # runs that agree: only episode noise is left, about the pooled interval
+    same = run_interval([[[1, 0] * 5] * 4])
+    assert same["ci95"][1] - same["ci95"][0] < 1.2 * (pooled["ci95"][1] - pooled["ci95"][0])
+    # tasks are strata, not draws: two tasks that differ fully give no spread
+    fixed = run_interval([[[1] * 4] * 3, [[0] * 4] * 3])
+    assert fixed["ci95"] == pytest.approx([0.5, 0.5])
+
+
+def test_paired_run_difference_pairs_episode_by_episode():
+    first = [[[1, 1], [1, 0], [0, 0]]]
+    second = [[[1, 0], [0, 0], [0, 0]]]
+    d = paired_run_difference(first, second)
+    assert d["difference"] == pytest.approx(1 / 3) and d["runs"] == 3
+    assert d["ci95"][0] <= d["difference"] <= d["ci95"][1]
+    assert paired_run_difference(first, first)["ci95"] == pytest.approx([0.0, 0.0])
+    with pytest.raises(ValueError, match="not paired"):
+        paired_run_difference(first, [r[:2] for r in second])
+    with pytest.raises(ValueError, match="same"):
+        run_interval([[1, 0], [1]])
