@@ -5,9 +5,11 @@ paraphrase training.
     python recipes/paraphrases_metaworld.py --table-only \\
         --reuse t1/canonical/canonical=results/metaworld_ml45_state.json \\
                 t1/canonical/heldout=results/metaworld_ml45_state_heldout.json
+    python recipes/paraphrases_metaworld.py --variants film --threads 1 \
+        --reuse film/canonical/canonical=results/metaworld_ml45_state_compare_main/film.json
 
-For each variant (``t1``: the default DISC; ``win_only``: the WIN alone) four
-cells, each one ``recipes/bc_metaworld.py`` run (own subprocess, same demos, seed,
+For each variant (``t1``: the default DISC; ``win_only``: the WIN alone; ``film``,
+``hyperzero``, ``hypogen``: baselines at DISC's trainable count) four cells, each one ``recipes/bc_metaworld.py`` run (own subprocess, same demos, seed,
 steps and evaluation configurations):
 
 =========================  ======================  ==============================
@@ -19,7 +21,8 @@ cell                       trained on              evaluated on
 ``V/train/heldout``        50 paraphrases / task   the 10 held-out paraphrases
 =========================  ======================  ==============================
 
-A held-out cell evaluates its training cell's exported policy (``--eval-only``).
+A held-out cell evaluates its training cell's exported policy (``--eval-only``); for a
+``--reuse``d training cell, the policy file that run recorded.
 The table gives success with a 95% bootstrap interval over the 900 episodes and
 paired differences on the shared configurations: held-out minus canonical for each
 training (the paper's goal: within 3 points with paraphrase training), and
@@ -34,6 +37,7 @@ import os
 import subprocess
 import sys
 from dataclasses import asdict, dataclass
+from functools import cache
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -47,8 +51,12 @@ from disc_modules.stats import paired_difference, success_interval  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
 
-#: variant -> bc_metaworld.py flags that define it
-VARIANTS: dict[str, list[str]] = {"t1": [], "win_only": ["--num-steps", "0"]}
+#: DISC variant -> bc_metaworld.py flags that define it
+DISC_VARIANTS: dict[str, list[str]] = {"t1": [], "win_only": ["--num-steps", "0"]}
+#: baselines, each at the width that matches DISC's trainable count (Octo-style and
+#: Diffusion Policy are left out: a 10,000-step run of either takes hours here)
+BASELINE_VARIANTS = ("film", "hyperzero", "hypogen")
+VARIANTS = (*DISC_VARIANTS, *BASELINE_VARIANTS)
 TRAININGS = ("canonical", "train")
 EVALUATIONS = ("canonical", "heldout")
 
@@ -75,6 +83,38 @@ class Args:
     )
 
 
+@cache
+def variant_flags(variant: str) -> tuple[str, ...]:
+    """The ``bc_metaworld.py`` flags of a variant (a baseline: its matched width)."""
+    if variant in DISC_VARIANTS:
+        return tuple(DISC_VARIANTS[variant])
+    from disc_modules.policies import matched_sizes
+
+    width, _ = matched_sizes("cpu", "metaworld_state")[variant]
+    return ("--policy", variant, "--width", str(width))
+
+
+def _reused(args: Args) -> dict[str, str]:
+    return dict(item.split("=", 1) for item in args.reuse)
+
+
+def trained_policy(args: Args, variant: str, trained: str) -> Path:
+    """The policy file a held-out cell evaluates: its training cell's, or the policy file
+    that a ``--reuse``d training cell recorded."""
+    reused = _reused(args).get(f"{variant}/{trained}/canonical")
+    if reused:
+        record = json.loads(Path(reused).read_text())
+        if "checkpoint" not in record:
+            raise SystemExit(
+                f"--reuse {variant}/{trained}/canonical={reused} records no policy file "
+                f"('checkpoint'): the held-out cell has nothing to evaluate; reuse "
+                f"{variant}/{trained}/heldout as well, or drop the reuse to train here."
+            )
+        return Path(record["checkpoint"])
+    out_dir = Path(args.out_dir) / (variant if trained == "train" else f"{variant}_canonical")
+    return out_dir / "policy.safetensors"
+
+
 def cell_path(args: Args, variant: str, trained: str, evaluated: str) -> Path:
     """Where a cell's results file goes (the training cell: its canonical evaluation)."""
     name = f"{variant}_trained_{'paraphrases' if trained == 'train' else 'canonical'}"
@@ -93,11 +133,11 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
         "--results", str(cell_path(args, variant, trained, evaluated)),
     ]  # fmt: skip
     if evaluated == "heldout":  # the training cell's exported policy on held-out strings
-        cmd += ["--eval-only", "--checkpoint", str(out_dir / "policy.safetensors")]
+        cmd += ["--eval-only", "--checkpoint", str(trained_policy(args, variant, trained))]
         cmd += ["--instructions", "heldout", "--out-dir", str(out_dir / "heldout")]
     else:
         cmd += ["--steps", str(args.steps), "--warmup-steps", str(args.warmup_steps)]
-        cmd += ["--seed", str(args.seed), "--out-dir", str(out_dir), *VARIANTS[variant]]
+        cmd += ["--seed", str(args.seed), "--out-dir", str(out_dir), *variant_flags(variant)]
         if trained == "train":
             cmd += ["--paraphrases", "train"]
     if args.threads:
@@ -108,7 +148,7 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
 def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | None:
     """A cell's results record: reused, existing, or run now (``None``: not run, table only)."""
     name = f"{variant}/{trained}/{evaluated}"
-    reuse = dict(item.split("=", 1) for item in args.reuse)
+    reuse = _reused(args)
     if name in reuse:
         record = json.loads(Path(reuse[name]).read_text())
         run = record["args"]  # options a record lacks predate them: their defaults
@@ -193,7 +233,8 @@ def main(argv=None) -> dict:
     md = [
         "# Meta-World ML45 (state): paraphrased instructions",
         "",
-        f"DISC `cpu` preset, {args.steps} steps x 256, seed {args.seed}, 45 x 100 demos, "
+        f"DISC `cpu` preset and baselines at its trainable count, {args.steps} steps x 256, "
+        f"seed {args.seed}, 45 x 100 demos, "
         f"{args.eval_episodes} novel configurations per task, temporal ensembling. Success in % "
         "with a 95% bootstrap interval over the 900 episodes (one training seed: evaluation "
         "noise only); differences are paired on the same configurations. Held-out: 10 "

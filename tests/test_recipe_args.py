@@ -107,3 +107,34 @@ def test_heldout_table_pairs_each_policy_with_its_canonical_runs_and_with_disc(t
     assert "vs_disc" not in rows["disc"]
     text = "\n".join(compare.heldout_table(rows))
     assert "held-out minus DISC's held-out" in text and "(seeds 0)" in text
+
+
+def test_paraphrase_cells_of_a_baseline_train_at_the_matched_width(tmp_path):
+    from disc_modules.policies import matched_sizes
+
+    recipe = _recipe("paraphrases_metaworld")
+    args = parse_dataclass(recipe.Args, ["--out-dir", str(tmp_path)])
+    width, _ = matched_sizes("cpu", "metaworld_state")["film"]
+    train = recipe.cell_command(args, "film", "train", "canonical")
+    at = train.index("--policy")
+    assert train[at : at + 4] == ["--policy", "film", "--width", str(width)]
+    assert "--paraphrases" in train and "--eval-only" not in train
+    # a DISC variant keeps its own flags and no --policy
+    win = recipe.cell_command(args, "win_only", "canonical", "canonical")
+    assert "--policy" not in win and win[win.index("--num-steps") + 1] == "0"
+    heldout = recipe.cell_command(args, "film", "train", "heldout")
+    assert heldout[heldout.index("--checkpoint") + 1] == str(tmp_path / "film/policy.safetensors")
+
+
+def test_paraphrase_heldout_cell_evaluates_the_reused_runs_policy_file(tmp_path):
+    recipe = _recipe("paraphrases_metaworld")
+    done = tmp_path / "film.json"
+    done.write_text(json.dumps({"checkpoint": "runs/compare/film/policy.safetensors"}))
+    args = parse_dataclass(
+        recipe.Args, ["--out-dir", str(tmp_path), "--reuse", f"film/canonical/canonical={done}"]
+    )
+    cmd = recipe.cell_command(args, "film", "canonical", "heldout")
+    assert cmd[cmd.index("--checkpoint") + 1] == "runs/compare/film/policy.safetensors"
+    done.write_text(json.dumps({"overall": 0.9}))  # a record without its policy file
+    with pytest.raises(SystemExit, match="records no policy file"):
+        recipe.cell_command(args, "film", "canonical", "heldout")
