@@ -228,6 +228,35 @@ def make_task_env(env_fns: list[Callable[[], EnvBase]], num_workers: int = 1) ->
     )
 
 
+class _EpisodeTicker(TensorDictModuleBase):
+    """Passes through to ``actor``; advances ``bar`` by each episode as it finishes.
+
+    TorchRL's ``Evaluator`` reports a round's episodes only when the round ends.
+    The actor is called at every step with the envs' ``"done"`` flags, so it is
+    where an episode's end is first seen in this process (also when the envs run
+    in worker processes). Episodes still running when the round stops (the last
+    to finish, and those cut at the step limit) are counted by :meth:`end_round`.
+    """
+
+    def __init__(self, actor: TensorDictModuleBase, num_tasks: int, bar, done_key="done"):
+        super().__init__()
+        self.actor, self.bar, self.done_key = actor, bar, done_key
+        self.in_keys, self.out_keys = actor.in_keys, actor.out_keys
+        self.finished = torch.zeros(num_tasks, dtype=torch.bool)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        done = tensordict.get(self.done_key, None)
+        if done is not None:  # (*E, 1); padding sub-envs (index >= tasks) dropped
+            now = done.reshape(-1)[: self.finished.numel()].cpu()
+            self.bar.update(int((now & ~self.finished).sum()))
+            self.finished |= now
+        return self.actor(tensordict)
+
+    def end_round(self) -> None:
+        self.bar.update(int((~self.finished).sum()))
+        self.finished.zero_()
+
+
 def evaluate_tasks(
     policy: TensorDictModuleBase,
     env_fns: list[Callable[[], EnvBase]],
@@ -256,11 +285,14 @@ def evaluate_tasks(
     threads = torch.get_num_threads()  # ParallelEnv changes this process's count
     env = make_task_env(env_fns, config.num_workers)
     num_envs = env.batch_size.numel()  # the tasks, then any padding sub-envs
-    actor = (
-        TemporalEnsemble(policy, config.ensemble_decay)
-        if config.chunk_mode == "ensemble"
-        else policy
+    ensemble = (
+        TemporalEnsemble(policy, config.ensemble_decay) if config.chunk_mode == "ensemble" else None
     )
+    bar = tqdm(
+        total=config.episodes_per_task * len(env_fns), desc="eval", unit="episode",
+        disable=not progress,
+    )  # fmt: skip
+    actor = _EpisodeTicker(ensemble or policy, len(env_fns), bar)
     policy.eval()
     start = time.perf_counter()
     lengths: list[torch.Tensor] = []
@@ -279,12 +311,11 @@ def evaluate_tasks(
     )
     try:
         with torch.inference_mode():
-            for _ in tqdm(
-                range(config.episodes_per_task), desc="eval", unit="round", disable=not progress
-            ):
-                if isinstance(actor, TemporalEnsemble):
-                    actor.reset_history()
+            for _ in range(config.episodes_per_task):
+                if ensemble is not None:
+                    ensemble.reset_history()
                 episodes = evaluator.evaluate_episodes()
+                actor.end_round()
                 # flat sub-env index = task index; padding sub-envs (index >= T) dropped
                 order = torch.argsort(episodes["env_index"])[: len(env_fns)]
                 length = episodes["episode_length"][order]
@@ -293,6 +324,7 @@ def evaluate_tasks(
                 lengths.append(length)
                 lines.update(success=float(torch.stack(successes).float().mean()))
     finally:
+        bar.close()
         evaluator.shutdown()
         env.close()
         torch.set_num_threads(threads)
