@@ -148,3 +148,27 @@ def test_demo_fit_measures_the_chunk_error_on_valid_steps_only():
     pad[1, 1] = False  # now the 100 counts: one of 5 valid steps, 99**2 each of 4 dims
     wrong = demo_fit.chunk_errors(predicts(1.0), batch, ["a"] * 3)
     assert wrong["chunk_mse"] == pytest.approx(99.0**2 / 5)
+
+
+@pytest.mark.metaworld
+def test_near_misses_replays_episodes_and_summarises_the_failed_ones():
+    import importlib.util
+
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("_near", ROOT / "benchmarks" / "near_misses.py")
+    near = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(near)
+    from disc_modules.envs.metaworld import config_seed
+
+    seed = config_seed("reach", 0, "eval")
+    expert = near.replay("reach", seed, None, 200)
+    assert expert["success"] and expert["final_obj_to_target"] <= 0.05  # reach's threshold
+    still = near.replay("reach", seed, np.zeros((10, 4)), 200)  # the arm does not move
+    assert not still["success"] and still["steps"] == 10
+    assert still["min_hand_to_goal"] == pytest.approx(still["final_hand_to_goal"], abs=1e-3)
+    summary = near.summarise([expert, still, {**still, "min_obj_to_target": 1.0}])
+    assert summary["success"] == pytest.approx(1 / 3) and summary["failed"] == 2
+    assert summary["failed_median_min_obj_to_target"] == pytest.approx(
+        (still["min_obj_to_target"] + 1.0) / 2
+    )
