@@ -134,7 +134,9 @@ def paired_run_difference(first, second, seed: int = 0, num_resamples: int = 200
     """
     a, b = _as_runs(first), _as_runs(second)
     if a.shape != b.shape:
-        raise ValueError(f"outcomes of shape {tuple(a.shape)} against {tuple(b.shape)}: not paired.")
+        raise ValueError(
+            f"outcomes of shape {tuple(a.shape)} against {tuple(b.shape)}: not paired."
+        )
     means = _two_stage_means(a - b, num_resamples, seed)
     return {"difference": float((a - b).mean()), "ci95": _percentile(means), "runs": a.shape[1]}
 

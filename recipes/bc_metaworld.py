@@ -66,6 +66,11 @@ class Args:
         lambda: metaworld_tasks("ml45_train"), "Meta-World tasks (default: the 45 ML45 train tasks)"
     )
     demos: int = arg(100, "successful expert demos per task")
+    post_success_steps: int = arg(
+        0,
+        "expert steps kept after each demo's first success (0: demos end at it; n > 0: "
+        "default data dir <obs>_d<demos>_post<n>)",
+    )
     obs: str = arg("state", "observation mode", choices=["state", "pixels"])
     camera: str = arg("corner2", "camera for --obs pixels")
     image_size: int = arg(128, "image side in pixels for --obs pixels (small values: smoke runs)")
@@ -207,11 +212,16 @@ def train(
     args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, device: torch.device
 ) -> Path:
     data_dir = args.data_dir or f"data/{suite(args).name}/{args.obs}_d{args.demos}"
+    if args.post_success_steps and not args.data_dir:
+        data_dir += f"_post{args.post_success_steps}"
     collect_demos(
         data_dir,
-        DemoConfig(tasks=args.tasks, demos_per_task=args.demos, env=env_config),
+        DemoConfig(
+            tasks=args.tasks, demos_per_task=args.demos, env=env_config,
+            post_success_steps=args.post_success_steps,
+        ),
         progress=args.progress,
-    )
+    )  # fmt: skip
     if args.obs == "pixels":  # one memory-mapped copy with the chunks, sampled from disk
         memmap_dir = Path(args.out_dir) / "buffer"
         demos = load_demos(data_dir, args.tasks, args.instruction_style, memmap_dir, args.horizon)
@@ -383,6 +393,8 @@ def check_args(args: Args, argv=None) -> None:
     ):  # fmt: skip
         if getattr(args, flag) < 1:
             raise UsageError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}.")
+    if args.post_success_steps < 0:
+        raise UsageError(f"--post-success-steps must be >= 0, got {args.post_success_steps}.")
     if args.checkpoint_every < 1 or args.eval_workers < 1:
         raise UsageError("--checkpoint-every and --eval-workers must be >= 1.")
     bad_video = [t for t in args.video_tasks if t not in args.tasks]

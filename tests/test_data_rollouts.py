@@ -106,6 +106,26 @@ def test_rollout_demos_carry_torchrl_done_flags():
     assert (td[STEP_KEY][last_step] + 1).sum() == info["transitions"] == td.shape[0]
 
 
+def test_post_success_steps_extend_each_demo_past_its_first_success():
+    plain, plain_info = collect_task("reach", 0, 2, 20, MetaWorldConfig())
+    held, held_info = collect_task("reach", 0, 2, 20, MetaWorldConfig(), post_success_steps=5)
+    assert held_info["demo_seeds"] == plain_info["demo_seeds"]
+    assert held.shape[0] == plain.shape[0] + 2 * 5  # 5 more steps per demo
+    for episode in (0, 1):
+        a = plain[plain[EPISODE_KEY] == episode]
+        b = held[held[EPISODE_KEY] == episode]
+        assert torch.equal(b[STATE_KEY][: a.shape[0]], a[STATE_KEY])  # the same demo up to success
+        terminated = b[DONE_KEYS[1]].squeeze(-1)
+        assert terminated.tolist() == [False] * (b.shape[0] - 1) + [True]
+    # a success too close to the step limit ends the demo at the limit, still kept
+    limit = int(plain[STEP_KEY].max()) + 3
+    short, info = collect_task(
+        "reach", 0, 2, 20, MetaWorldConfig(max_steps=limit), post_success_steps=50
+    )
+    assert int(short[STEP_KEY].max()) == limit - 1 and not short[DONE_KEYS[2]].any()
+    assert len(info["demo_seeds"]) == 2
+
+
 def test_failed_attempts_are_dropped_and_their_seeds_recorded():
     # at a 45-step limit some reach attempts time out: they are dropped, the next seed tried
     config = MetaWorldConfig(max_steps=45)

@@ -85,6 +85,9 @@ class DemoConfig:
         max_attempts_per_task: give up on a task after this many episodes.
         env: observation settings (state or pixels, camera, size, step limit).
         workers: processes collecting tasks in parallel.
+        post_success_steps: expert steps kept after each demo's first success (0:
+            demos end at it, as Meta-World's success test ends an evaluation
+            episode). With n > 0 the demos also hold states at and past the goal.
     """
 
     tasks: list[str] = field(default_factory=lambda: metaworld_tasks("ml45_train"))
@@ -92,10 +95,16 @@ class DemoConfig:
     max_attempts_per_task: int = 1000
     env: MetaWorldConfig = field(default_factory=MetaWorldConfig)
     workers: int = 2
+    post_success_steps: int = 0
 
 
 def collect_task(
-    task: str, task_id: int, num_demos: int, max_attempts: int, env_config: MetaWorldConfig
+    task: str,
+    task_id: int,
+    num_demos: int,
+    max_attempts: int,
+    env_config: MetaWorldConfig,
+    post_success_steps: int = 0,
 ) -> tuple[TensorDict, dict]:
     """Roll out the scripted expert on seeded configurations until ``num_demos`` succeed.
 
@@ -112,7 +121,7 @@ def collect_task(
         number of attempts.
     """
     seeds = [config_seed(task, attempt, "demo") for attempt in range(max_attempts)]
-    env = make_expert_env(task, seeds, env_config)
+    env = make_expert_env(task, seeds, env_config, post_success_steps)
     actor = ScriptedExpertActor(task)
     keep = [STATE_KEY, ACTION_KEY, *DONE_KEYS]
     if env_config.obs_mode == "pixels":
@@ -124,7 +133,8 @@ def collect_task(
         while len(episodes) < num_demos and attempt < max_attempts:
             # the env's reset ``attempt`` draws seeds[attempt]
             rollout = env.rollout(env_config.max_steps, actor, break_when_any_done=True)
-            if bool(rollout["next", "terminated"][-1]):  # terminated = the first success
+            # terminated = the first success (or post_success_steps after it)
+            if bool(rollout["next", "terminated"][-1]):
                 episodes.append(rollout.select(*keep))
                 kept_seeds.append(seeds[attempt])
             else:
@@ -151,9 +161,9 @@ def collect_task(
 
 
 def _collect_to_disk(args: tuple) -> tuple[str, dict]:
-    root, task, task_id, num_demos, max_attempts, env_config = args
+    root, task, task_id, num_demos, max_attempts, env_config, post_success_steps = args
     torch.set_num_threads(1)
-    td, info = collect_task(task, task_id, num_demos, max_attempts, env_config)
+    td, info = collect_task(task, task_id, num_demos, max_attempts, env_config, post_success_steps)
     write_task(root, task, td)
     return task, info
 
@@ -201,7 +211,10 @@ def _make_pool(workers: int, mp_context=None) -> ProcessPoolExecutor:
 
 def _settings(config: DemoConfig) -> dict:
     """The store settings of ``config`` (a store holds demos of one setting only)."""
-    return {"demos_per_task": config.demos_per_task, "env": asdict(config.env)}
+    settings = {"demos_per_task": config.demos_per_task, "env": asdict(config.env)}
+    if config.post_success_steps:  # absent when 0, so stores written before it still match
+        settings["post_success_steps"] = config.post_success_steps
+    return settings
 
 
 def _pending(root: Path, manifest: dict, tasks: list[str]) -> list[str]:
@@ -281,6 +294,7 @@ def _collect_locked(root: Path, config: DemoConfig, settings: dict, progress: bo
             config.demos_per_task,
             config.max_attempts_per_task,
             config.env,
+            config.post_success_steps,
         )
         for t in todo
     ]

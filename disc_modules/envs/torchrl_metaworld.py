@@ -35,7 +35,9 @@ class SeededMetaWorld(gym.Env):
       (block, bowl) pair placed so far, ``3 * block + bowl``, or ``-1``) and
       ``info["lifted"]`` (the first block picked up, or ``-1``);
     * ``expert_state=True`` also returns the simulator's float64 state
-      (``"mw_expert_state"``) for the scripted expert of demo collection.
+      (``"mw_expert_state"``) for the scripted expert of demo collection;
+    * ``post_success_steps = n > 0`` ends the episode ``n`` steps after the first
+      success instead of at it (demo collection only: states at and past the goal).
     """
 
     metadata = {"render_modes": []}
@@ -47,9 +49,14 @@ class SeededMetaWorld(gym.Env):
         config: MetaWorldConfig,
         video: bool = False,
         expert_state: bool = False,
+        post_success_steps: int = 0,
     ):
         if not seeds:
             raise ValueError("SeededMetaWorld needs at least one configuration seed.")
+        if post_success_steps < 0:
+            raise ValueError(f"post_success_steps must be >= 0, got {post_success_steps}.")
+        self.post_success_steps = post_success_steps
+        self._succeeded_at: int | None = None
         self.env = make_gym_env(task, config, render=video)
         self.seeds = list(seeds)
         self.config = config
@@ -87,6 +94,7 @@ class SeededMetaWorld(gym.Env):
         self.env.seed(self.seeds[self._episode % len(self.seeds)])
         self._episode += 1
         self._steps = 0
+        self._succeeded_at = None
         state, _ = self.env.reset()
         return self._obs(state), self._info(False, {})
 
@@ -101,14 +109,16 @@ class SeededMetaWorld(gym.Env):
         state, reward, _, _, info = self.env.step(np.clip(action, -1.0, 1.0))
         self._steps += 1
         success = bool(info["success"])
-        truncated = self._steps >= self.config.max_steps
-        return (
-            self._obs(state),
-            float(reward),
-            success,
-            truncated and not success,
-            self._info(success, info),
+        if success and self._succeeded_at is None:
+            self._succeeded_at = self._steps
+        at_limit = self._steps >= self.config.max_steps
+        # terminated: the first success, or post_success_steps after it (or the step
+        # limit, whichever comes first); truncated: the step limit without a success
+        terminated = self._succeeded_at is not None and (
+            at_limit or self._steps - self._succeeded_at >= self.post_success_steps
         )
+        truncated = at_limit and not terminated
+        return self._obs(state), float(reward), terminated, truncated, self._info(success, info)
 
     def close(self):
         self.env.close()
@@ -121,9 +131,10 @@ def _wrapped(
     video: bool,
     expert_state: bool,
     device: str | torch.device = "cpu",
+    post_success_steps: int = 0,
 ) -> tuple[GymWrapper, RenameTransform]:
     """``GymWrapper(SeededMetaWorld)`` reading the info entries, and its key renaming."""
-    gym_env = SeededMetaWorld(task, seeds, config, video, expert_state)
+    gym_env = SeededMetaWorld(task, seeds, config, video, expert_state, post_success_steps)
     base = GymWrapper(gym_env, device=device)
     # reads info["success"] (and "achieved"); the spec is given so that no dummy
     # rollout (which would consume a configuration seed) is needed to discover it
@@ -169,14 +180,20 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
     )
 
 
-def make_expert_env(task: str, seeds: list[int], config: MetaWorldConfig) -> TransformedEnv:
+def make_expert_env(
+    task: str, seeds: list[int], config: MetaWorldConfig, post_success_steps: int = 0
+) -> TransformedEnv:
     """The demo-collection env of ``task``: the VLA observation keys plus ``"expert_state"``.
 
-    Reset ``k`` starts from configuration ``seeds[k % len(seeds)]``; episodes end at
-    the first success (``terminated``) or at ``config.max_steps`` (``truncated``).
-    No instruction or init flag is attached: the scripted expert reads neither.
+    Reset ``k`` starts from configuration ``seeds[k % len(seeds)]``; episodes end
+    ``post_success_steps`` after the first success (``terminated``; 0: at it) or at
+    ``config.max_steps`` (``truncated``). No instruction or init flag is attached:
+    the scripted expert reads neither.
     """
-    base, rename = _wrapped(task, seeds, config, video=False, expert_state=True)
+    base, rename = _wrapped(
+        task, seeds, config, video=False, expert_state=True,
+        post_success_steps=post_success_steps,
+    )  # fmt: skip
     return TransformedEnv(base, rename)
 
 
