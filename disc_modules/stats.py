@@ -5,8 +5,12 @@
 Both files must come from ``recipes/bc_metaworld.py`` (or share its ``per_task``
 layout with per-episode ``outcomes``) and cover the same tasks and evaluation
 configurations: episode ``i`` of a task is then the same configuration in both,
-which is what makes the comparison paired. Intervals are TorchRL's percentile
-bootstrap (``torchrl.collectors.bootstrap_estimate`` / ``paired_comparison``).
+which is what makes the comparison paired. Intervals over episodes are TorchRL's
+percentile bootstrap (``torchrl.collectors.bootstrap_estimate`` /
+``paired_comparison``). For grids of several runs per task (few-shot adaptation
+seeds), :func:`run_interval` / :func:`paired_run_difference` resample runs within
+each task, then episodes within each run, which TorchRL's one-level bootstrap
+cannot.
 """
 
 from __future__ import annotations

@@ -32,6 +32,7 @@ augmentation buys). A cell whose results file exists is reused, never rerun.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import subprocess
@@ -43,7 +44,7 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-from disc_modules.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.cli import arg, parse_dataclass, same_recipe_settings  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
@@ -66,6 +67,9 @@ class Args:
     """Train and evaluate with and without paraphrases on ML45 (state); tabulate."""
 
     variants: list[str] = arg(lambda: list(VARIANTS), f"variants, from {list(VARIANTS)}")
+    preset: str = arg(
+        "cpu", "DISC size preset (baselines are matched to it)", choices=["cpu", "paper"]
+    )
     steps: int = arg(10_000, "training steps (the main run's budget)")
     warmup_steps: int = arg(500, "linear warm-up steps")
     eval_episodes: int = arg(20, "evaluation configurations per task")
@@ -84,13 +88,13 @@ class Args:
 
 
 @cache
-def variant_flags(variant: str) -> tuple[str, ...]:
+def variant_flags(variant: str, preset: str = "cpu") -> tuple[str, ...]:
     """The ``bc_metaworld.py`` flags of a variant (a baseline: its matched width)."""
     if variant in DISC_VARIANTS:
         return tuple(DISC_VARIANTS[variant])
     from disc_modules.policies import matched_sizes
 
-    width, _ = matched_sizes("cpu", "metaworld_state")[variant]
+    width, _ = matched_sizes(preset, "metaworld_state")[variant]
     return ("--policy", variant, "--width", str(width))
 
 
@@ -110,7 +114,16 @@ def trained_policy(args: Args, variant: str, trained: str) -> Path:
                 f"('checkpoint'): the held-out cell has nothing to evaluate; reuse "
                 f"{variant}/{trained}/heldout as well, or drop the reuse to train here."
             )
-        return Path(record["checkpoint"])
+        path = Path(record["checkpoint"])
+        expected = record.get("checkpoint_sha256")
+        if expected and (
+            not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != expected
+        ):
+            raise SystemExit(
+                f"{path}, the policy file {reused} was evaluated with, is missing or changed "
+                "since (SHA-256 differs): the held-out cell would evaluate another policy."
+            )
+        return path
     out_dir = Path(args.out_dir) / (variant if trained == "train" else f"{variant}_canonical")
     return out_dir / "policy.safetensors"
 
@@ -128,6 +141,8 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
     """The ``bc_metaworld.py`` arguments of one cell."""
     out_dir = Path(args.out_dir) / (variant if trained == "train" else f"{variant}_canonical")
     cmd = [
+        # the cpu preset runs on the CPU, as in compare_metaworld.py
+        "--preset", args.preset, "--device", "cpu" if args.preset == "cpu" else "auto",
         "--eval-episodes", str(args.eval_episodes),
         "--no-progress",
         "--results", str(cell_path(args, variant, trained, evaluated)),
@@ -137,12 +152,27 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
         cmd += ["--instructions", "heldout", "--out-dir", str(out_dir / "heldout")]
     else:
         cmd += ["--steps", str(args.steps), "--warmup-steps", str(args.warmup_steps)]
-        cmd += ["--seed", str(args.seed), "--out-dir", str(out_dir), *variant_flags(variant)]
+        cmd += [
+            "--seed",
+            str(args.seed),
+            "--out-dir",
+            str(out_dir),
+            *variant_flags(variant, args.preset),
+        ]
         if trained == "train":
             cmd += ["--paraphrases", "train"]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     return cmd
+
+
+#: bc_metaworld.py settings a reused cell may differ in: paths, speed, the device (the
+#: preset it resolves to is compared), the policy file
+#: an evaluation read, and the two axes the cell names itself (checked above)
+REUSE_SKIP = (
+    "threads", "device", "progress", "out_dir", "results", "overwrite", "logger", "videos",
+    "video_tasks", "checkpoint_every", "checkpoint", "eval_only", "paraphrases", "instructions",
+)  # fmt: skip
 
 
 def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | None:
@@ -157,6 +187,16 @@ def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | N
             raise SystemExit(
                 f"--reuse {name}={reuse[name]} was trained with paraphrases={found[0]} and "
                 f"evaluated on {found[1]} instructions: not that cell."
+            )
+        cmd = cell_command(args, variant, trained, evaluated)
+        if run.get("preset", "auto") == "auto":  # as bc_metaworld resolves it
+            on_gpu = record.get("machine", {}).get("cuda") and run.get("device") != "cpu"
+            run = {**run, "preset": "paper" if on_gpu else "cpu"}
+        if not same_recipe_settings(RECIPE, run, cmd, REUSE_SKIP):
+            raise SystemExit(
+                f"--reuse {name}={reuse[name]} was run with other settings than this cell "
+                f"(policy, width, steps, seed, ...): compare its 'args' with "
+                f"python {RECIPE.name} {' '.join(cmd)}."
             )
         return {**record, "reused_from": reuse[name]}
     path = cell_path(args, variant, trained, evaluated)

@@ -164,7 +164,8 @@ def test_eval_workers_divide_the_tasks_among_processes(lengths, workers, batch):
         assert parallel[task]["mean_length"] == (n or 8)
 
 
-def test_eval_progress_advances_per_finished_episode(monkeypatch):
+@pytest.mark.parametrize("workers", [1, 2])  # 2: a ParallelEnv [2, 2] with one padding env
+def test_eval_progress_advances_per_finished_episode(monkeypatch, workers):
     """Three tasks ending at steps 2, 4 and never: the bar moves as each one ends."""
     updates = []
 
@@ -182,6 +183,7 @@ def test_eval_progress_advances_per_finished_episode(monkeypatch):
     monkeypatch.setattr("tqdm.auto.tqdm", Bar)
     fns = [functools.partial(CountdownEnv, n) for n in (2, 4, None)]
     cfg = EvalConfig(episodes_per_task=2, max_steps=6, chunk_mode="first")
+    cfg.num_workers = workers
     result = evaluate_tasks(PidRecorder(), fns, ["a", "b", "c"], cfg, progress=True)
     assert [t["outcomes"] for t in result["per_task"].values()] == [[1, 1], [1, 1], [0, 0]]
     # per round: the two successes one by one, then the truncated one at the round's end

@@ -138,3 +138,24 @@ def test_paraphrase_heldout_cell_evaluates_the_reused_runs_policy_file(tmp_path)
     done.write_text(json.dumps({"overall": 0.9}))  # a record without its policy file
     with pytest.raises(SystemExit, match="records no policy file"):
         recipe.cell_command(args, "film", "canonical", "heldout")
+    policy = tmp_path / "policy.safetensors"
+    policy.write_bytes(b"trained")
+    done.write_text(json.dumps({"checkpoint": str(policy), "checkpoint_sha256": "0" * 64}))
+    with pytest.raises(SystemExit, match="SHA-256 differs"):  # retrained since
+        recipe.cell_command(args, "film", "canonical", "heldout")
+
+
+def test_paraphrase_reuse_refuses_a_run_made_with_other_settings(tmp_path):
+    from disc_modules.policies import matched_sizes
+
+    recipe = _recipe("paraphrases_metaworld")
+    width, _ = matched_sizes("cpu", "metaworld_state")["film"]
+    done = tmp_path / "film.json"
+    run = {"policy": "film", "width": width, "preset": "auto", "device": "auto"}
+    done.write_text(json.dumps({"args": run, "overall": 0.9, "machine": {"cuda": None}}))
+    reuse = ["--results", str(tmp_path / "t.json"), "--reuse", f"film/canonical/canonical={done}"]
+    args = parse_dataclass(recipe.Args, reuse)
+    assert recipe.run_cell(args, "film", "canonical", "canonical")["overall"] == 0.9
+    done.write_text(json.dumps({"args": {**run, "steps": 3000}, "machine": {"cuda": None}}))
+    with pytest.raises(SystemExit, match="other settings"):
+        recipe.run_cell(args, "film", "canonical", "canonical")

@@ -45,7 +45,9 @@ def test_run_interval_widens_when_runs_of_a_task_differ():
     assert width > 1.5 * (pooled["ci95"][1] - pooled["ci95"][0])
     # runs that agree: only episode noise is left, about the pooled interval
     same = run_interval([[[1, 0] * 5] * 4])
-    assert same["ci95"][1] - same["ci95"][0] < 1.2 * (pooled["ci95"][1] - pooled["ci95"][0])
+    same_width = same["ci95"][1] - same["ci95"][0]
+    pooled_width = pooled["ci95"][1] - pooled["ci95"][0]
+    assert 0.7 * pooled_width < same_width < 1.2 * pooled_width  # episodes still resampled
     # tasks are strata, not draws: two tasks that differ fully give no spread
     fixed = run_interval([[[1] * 4] * 3, [[0] * 4] * 3])
     assert fixed["ci95"] == pytest.approx([0.5, 0.5])

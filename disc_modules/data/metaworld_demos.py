@@ -9,7 +9,8 @@ Each transition holds the TorchRL VLA keys ``("observation","state")`` (39
 float32; 59 in the shared scene), ``("observation","image")`` in pixel mode (S, S, 3 uint8),
 ``"action"`` (4, clipped to [-1, 1]), plus ``"task_id"``, ``"episode"`` (unique
 over the storage), ``"step"`` and TorchRL's ``("next", "done" | "terminated" |
-"truncated")`` (``(1,)`` bool). Episodes end at the expert's first success.
+"truncated")`` (``(1,)`` bool). Episodes end at the expert's first success, or
+``DemoConfig.post_success_steps`` expert steps after it.
 
 Each attempt is a TorchRL ``env.rollout`` of :class:`ScriptedExpertActor` on
 :func:`make_expert_env`. Tasks run in a process pool, one task per worker, not in a

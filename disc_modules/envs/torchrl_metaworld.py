@@ -113,7 +113,9 @@ class SeededMetaWorld(gym.Env):
             self._succeeded_at = self._steps
         at_limit = self._steps >= self.config.max_steps
         # terminated: the first success, or post_success_steps after it (or the step
-        # limit, whichever comes first); truncated: the step limit without a success
+        # limit, whichever comes first); truncated: the step limit without a success.
+        # Once set, terminated stays set if a finished env is stepped on (a ParallelEnv
+        # worker steps all its envs); no rollout reads those steps.
         terminated = self._succeeded_at is not None and (
             at_limit or self._steps - self._succeeded_at >= self.post_success_steps
         )
