@@ -75,6 +75,7 @@ def test_throughput_tiny(tmp_path):
     assert set(r["rows"]) == {
         "disc/per_sample",
         "disc/unique",
+        "disc/grouped_k4",
         "disc/grouped_k8",
         "disc/grouped_k16",
         "film",
