@@ -38,6 +38,7 @@ preset).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -282,7 +283,7 @@ class Evaluator:
         self.args, self.policy, self.style = args, policy, instruction_style
         self.cache = Path(args.out_dir) / "evals"
         self.config = EvalConfig(
-            episodes_per_task=args.eval_episodes,
+            episodes_per_task=1,  # each configuration is its own env (see __call__)
             chunk_mode=args.chunk_mode,
             ensemble_decay=args.ensemble_decay,
         )
@@ -294,19 +295,26 @@ class Evaluator:
         if path.exists():
             return {**json.loads(path.read_text()), "reused": True}
         seeds = [config_seed(task, k, "eval") for k in range(self.args.eval_episodes)]
-
-        def env_fn():
-            return make_torchrl_env(task, seeds, MetaWorldConfig(obs_mode="state"), self.style)
-
+        # one env per configuration, all stepped together: one round, one batched policy
+        # call per step for every episode (1.7x faster than episode after episode in a
+        # 10-episode check); episode k still starts from configuration k
+        env_fns = [
+            functools.partial(
+                make_torchrl_env, task, [seed], MetaWorldConfig(obs_mode="state"), self.style
+            )
+            for seed in seeds
+        ]
+        names = [f"{task}#{k}" for k in range(len(seeds))]
         actor = (
             params if isinstance(params, torch.nn.Module) else AdaptedPolicy(self.policy, params)
         )
-        out = evaluate_tasks(actor, [env_fn], [task], self.config, progress=False)
-        row = out["per_task"][task]
+        out = evaluate_tasks(actor, env_fns, names, self.config, progress=False)
+        rows = [out["per_task"][name] for name in names]
+        outcomes = [row["outcomes"][0] for row in rows]
         record = {
-            "success": row["success"],
-            "outcomes": row["outcomes"],
-            "mean_length": row["mean_length"],
+            "success": sum(outcomes) / len(outcomes),
+            "outcomes": outcomes,
+            "mean_length": sum(row["mean_length"] for row in rows) / len(rows),
             "seconds": out["seconds"],
         }
         atomic_write_text(path, json.dumps(record))

@@ -360,3 +360,31 @@ def test_recipe_runs_resumes_and_refuses_to_overwrite(text_encoder, tmp_path):
 
     changed = run("--overwrite", "--lr", "0.01")  # another setting in the same --out-dir
     assert changed.returncode != 0 and "other settings" in changed.stderr
+
+
+def test_recipe_evaluates_all_configurations_of_a_cell_in_one_batched_round(tmp_path, monkeypatch):
+    """Episode k of a cell is configuration k, run beside the others, in order."""
+    from tests.test_eval import CountdownEnv, PidRecorder
+
+    recipe = _recipe()
+    started = []
+
+    def fake_env(task, seeds, config, style):
+        (seed,) = seeds  # one configuration per env
+        started.append(seed)
+        return CountdownEnv(3 if seed % 2 == 0 else None)  # even seeds succeed
+
+    monkeypatch.setattr(recipe, "make_torchrl_env", fake_env)
+    from disc_modules.cli import parse_dataclass
+
+    args = parse_dataclass(
+        recipe.Args, ["--eval-episodes", "4", "--chunk-mode", "first", "--out-dir", str(tmp_path)]
+    )
+    evaluator = recipe.Evaluator(args, policy=None, instruction_style="natural")
+    actor = PidRecorder()
+    row = evaluator("door-lock", actor)
+    seeds = [recipe.config_seed("door-lock", k, "eval") for k in range(4)]
+    # every env holds one configuration (the runner may build an env more than once)
+    assert list(dict.fromkeys(started)) == seeds and actor.batches == {(4,)}  # one round
+    assert row["outcomes"] == [int(s % 2 == 0) for s in seeds] and not row["reused"]
+    assert evaluator("door-lock", actor)["reused"]  # cached by the adapted weights' digest
