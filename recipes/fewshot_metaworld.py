@@ -295,9 +295,9 @@ class Evaluator:
         if path.exists():
             return {**json.loads(path.read_text()), "reused": True}
         seeds = [config_seed(task, k, "eval") for k in range(self.args.eval_episodes)]
-        # one env per configuration, all stepped together: one round, one batched policy
-        # call per step for every episode (1.7x faster than episode after episode in a
-        # 10-episode check); episode k still starts from configuration k
+        # one env per configuration, all stepped together: one round and one batched
+        # policy call per step for every episode, instead of one episode after another;
+        # episode k still starts from configuration k
         env_fns = [
             functools.partial(
                 make_torchrl_env, task, [seed], MetaWorldConfig(obs_mode="state"), self.style
