@@ -77,7 +77,7 @@ def markers_of(td: TensorDict) -> set[float]:
 def fake_collect(calls: list, delay: float = 0.0):
     """A ``collect_task`` stand-in: the marker is the name of the calling thread."""
 
-    def collect(task, task_id, num_demos, max_attempts, env_config):
+    def collect(task, task_id, num_demos, max_attempts, env_config, post_success_steps=0):
         name = threading.current_thread().name
         marker = float(name.removeprefix("writer-")) if name.startswith("writer-") else 0.0
         calls.append((task, marker))
