@@ -71,6 +71,9 @@ class Args:
     policies: list[str] = arg(lambda: list(POLICIES), "policies to compare (DISC first)")
     tasks: list[str] = arg(list, "tasks (default: the benchmark's: 45 ML45 / 9 shared-scene)")
     demos: int = arg(100, "expert demos per task")
+    post_success_steps: int = arg(
+        0, "expert steps kept after each demo's first success (bc_metaworld.py's flag)"
+    )
     steps: int = arg(1500, "training steps, the same for every policy")
     warmup_steps: int = arg(150, "linear warm-up steps")
     batch_size: int = arg(256, "transitions per step")
@@ -165,7 +168,7 @@ def result_path(args: Args, name: str, seed: int) -> Path:
 
 #: what a trained policy file depends on: ``--checkpoints-from`` must repeat these
 TRAINING_SETTINGS = ("steps", "warmup_steps", "batch_size", "tasks_per_batch", "lr", "demos",
-                     "preset", "benchmark")  # fmt: skip
+                     "post_success_steps", "preset", "benchmark")  # fmt: skip
 
 
 def training_checkpoint(args: Args, name: str, seed: int) -> Path:
@@ -245,6 +248,8 @@ def policy_command(
         "--out-dir", str(Path(args.out_dir) / run_name(name, seed)),
         "--results", str(result),
         "--demos", str(args.demos),
+        *(["--post-success-steps", str(args.post_success_steps)]
+          if args.post_success_steps else []),
         "--no-progress",
     ]  # fmt: skip
     if args.tasks and sorted(args.tasks) != sorted(metaworld_tasks(BENCHMARKS[args.benchmark][0])):
@@ -297,6 +302,7 @@ SHARED_SETTINGS = (
     "eval_episodes",
     "chunk_mode",
     "demos",
+    "post_success_steps",
 )
 
 
@@ -328,6 +334,7 @@ def reused_record(args: Args, name: str, seed: int, path: Path) -> dict:
         **run,
         "policy": run.get("policy", record.get("policy")),
         "tasks": sorted(run.get("tasks", [])),
+        "post_success_steps": run.get("post_success_steps", 0),  # older runs: none kept
     }
     wrong = {k: (found.get(k), v) for k, v in expected.items() if found.get(k) != v}
     if wrong:

@@ -159,3 +159,20 @@ def test_paraphrase_reuse_refuses_a_run_made_with_other_settings(tmp_path):
     done.write_text(json.dumps({"args": {**run, "steps": 3000}, "machine": {"cuda": None}}))
     with pytest.raises(SystemExit, match="other settings"):
         recipe.run_cell(args, "film", "canonical", "canonical")
+
+
+def test_runner_passes_post_success_steps_to_every_run_and_reads_older_runs_as_none(tmp_path):
+    runner = _recipe("compare_metaworld")
+    args = runner.fill_defaults(parse_dataclass(runner.Args, ["--post-success-steps", "10"]))
+    cmd = runner.policy_command(args, "film", 272, tmp_path / "film.json", 0)
+    assert cmd[cmd.index("--post-success-steps") + 1] == "10"
+    plain = runner.fill_defaults(parse_dataclass(runner.Args, []))
+    assert "--post-success-steps" not in runner.policy_command(plain, "film", 272, tmp_path / "f")
+    old = tmp_path / "old.json"  # a results file written before the option existed
+    old.write_text(json.dumps({"policy": "film", "args": {
+        **{k: getattr(plain, k) for k in runner.SHARED_SETTINGS if k != "post_success_steps"},
+        "policy": "film", "seed": 0, "tasks": plain.tasks, "obs": "state", "eval_seed_offset": 0,
+    }}))  # fmt: skip
+    assert runner.reused_record(plain, "film", 0, old)["reused_from"] == str(old)
+    with pytest.raises(SystemExit, match="post_success_steps"):
+        runner.reused_record(args, "film", 0, old)
