@@ -37,8 +37,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from disc_modules.console import StageLines  # noqa: E402
-from disc_modules.guards import atomic_write_text, check_results_path  # noqa: E402
+from disc_modules.guards import check_results_path  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 PROPRIO, ACTION_DIM = 8, 7
 
@@ -268,9 +269,7 @@ def main(argv=None) -> dict | None:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
     record = {"provenance": started, "args": vars(args) | {"child": None}, "rows": rows}
-    results.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(results, json.dumps(record, indent=1))
-    atomic_write_text(results.with_suffix(".md"), markdown(record))
+    write_json_and_markdown(results, record, markdown(record))
     print(markdown(record))
     return record
 

@@ -31,8 +31,9 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from disc_modules.guards import atomic_write_text, check_results_path  # noqa: E402
+from disc_modules.guards import check_results_path  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 
 def chunk_errors(policy, batch, instructions: list[str]) -> dict:
@@ -120,8 +121,7 @@ def main(argv=None) -> dict:
         "demo_action_variance": float(first.var(0).mean()),
         "policies": rows,
     }
-    atomic_write_text(results, json.dumps(record, indent=1))
-    atomic_write_text(results.with_suffix(".md"), markdown(record))
+    write_json_and_markdown(results, record, markdown(record))
     print(markdown(record))
     return record
 

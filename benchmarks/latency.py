@@ -44,6 +44,7 @@ from disc_modules.language import FrozenTextEncoder  # noqa: E402
 from disc_modules.policies import build_policy, count_trainable, match_width  # noqa: E402
 from disc_modules.presets import libero_obs_config  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 INSTRUCTIONS = [task_instruction(t) for t in metaworld_tasks("all")]
 
@@ -231,9 +232,7 @@ def main(argv=None) -> dict:
         **results,
     }
     out = Path(args.output or f"results/latency_{device.type}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(record, indent=1))
-    atomic_write_text(out.with_suffix(".md"), markdown(record))
+    write_json_and_markdown(out, record, markdown(record))
     print(markdown(record))
     return record
 

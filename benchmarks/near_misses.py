@@ -14,14 +14,13 @@ success test thresholds (for reach: gripper centre to target; for push: puck to
 goal). The scripted expert runs on the same configurations. Per task and policy
 it reports success, and over the failed episodes the median closest and final
 ``obj_to_target`` and hand-to-goal distance (observation ``0:3`` against the goal
-``36:39``). Replays are checked against the rollouts' success flags (the
+``36:39``), and how far the gripper centre sits from that hand. Replays are checked against the rollouts' success flags (the
 simulator is deterministic). Writes JSON + Markdown.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -35,8 +34,9 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from disc_modules.guards import atomic_write_text, check_results_path  # noqa: E402
+from disc_modules.guards import check_results_path  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 #: observation slices of Meta-World v3's 39-value state (docs/metaworld.md)
 HAND, GOAL = slice(0, 3), slice(36, 39)
@@ -51,12 +51,14 @@ def replay(task: str, seed: int, actions, max_steps: int) -> dict:
     expert = expert_policy(task) if actions is None else None
     env.seed(seed)
     obs, _ = env.reset()
-    target, hand, success = [], [], False
+    target, hand, offset, success = [], [], [], False
     for t in range(max_steps if actions is None else len(actions)):
         action = expert.get_action(obs) if expert else actions[t]
         obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float64))
         target.append(float(info["obj_to_target"]))
         hand.append(float(np.linalg.norm(obs[HAND] - obs[GOAL])))
+        # the gripper centre (reach's test point) is not the hand the observation reports
+        offset.append(float(np.linalg.norm(env.unwrapped.tcp_center - obs[HAND])))
         if info["success"]:
             success = True
             break
@@ -68,6 +70,7 @@ def replay(task: str, seed: int, actions, max_steps: int) -> dict:
         "final_obj_to_target": target[-1],
         "min_hand_to_goal": min(hand),
         "final_hand_to_goal": hand[-1],
+        "gripper_to_hand": statistics.median(offset),
     }
 
 
@@ -99,6 +102,7 @@ def summarise(episodes: list[dict]) -> dict:
     return {
         "success": sum(e["success"] for e in episodes) / len(episodes),
         "failed": len(failed),
+        "median_gripper_to_hand": _median(episodes, "gripper_to_hand"),
         **{
             f"failed_median_{k}": _median(failed, k)
             for k in (
@@ -138,6 +142,19 @@ def markdown(record: dict) -> str:
                 f"{cm(r['failed_median_min_hand_to_goal'])} | "
                 f"{cm(r['failed_median_final_hand_to_goal'])} |"
             )
+    offsets = [
+        r["median_gripper_to_hand"]
+        for rows in record["tasks"].values()
+        for r in rows.values()
+        if r.get("median_gripper_to_hand") is not None
+    ]
+    if offsets:
+        lines += [
+            "",
+            "The gripper centre (Meta-World's `tcp_center`, the point reach's test measures) "
+            f"sits {cm(min(offsets))}-{cm(max(offsets))} cm from the hand position the "
+            "observation reports (median per task and policy, over every step).",
+        ]
     if record["replay_mismatches"]:
         lines += ["", f"Replays that disagreed with their rollout: {record['replay_mismatches']}."]
     lines += ["", provenance_line(record), ""]
@@ -205,9 +222,8 @@ def main(argv=None) -> dict:
         "replay_mismatches": mismatches,
         "tasks": tasks,
     }
-    atomic_write_text(out, json.dumps(record, indent=1))
     text = markdown(record)
-    atomic_write_text(out.with_suffix(".md"), text)
+    write_json_and_markdown(out, record, text)
     print(text)
     return record
 

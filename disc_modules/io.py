@@ -10,6 +10,7 @@ caller; the encoder is checked against the one the policy was trained with).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import warnings
@@ -22,7 +23,14 @@ from safetensors.torch import load_model, save_model
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
 from disc_modules.vision import ObsEncoderConfig
 
-__all__ = ["save_policy", "load_policy", "read_build", "PolicyFileError"]
+__all__ = [
+    "save_policy",
+    "load_policy",
+    "read_build",
+    "file_sha256",
+    "recorded_policy_file",
+    "PolicyFileError",
+]
 
 _BUILD_KEY = "disc_build"
 #: keys a build record may hold (anything else is refused)
@@ -64,6 +72,56 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     save_model(policy, str(tmp), metadata={_BUILD_KEY: json.dumps(meta)})
     os.replace(tmp, path)
+    return path
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file, read in ``chunk``-byte blocks (a results file records its policy's)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def recorded_policy_file(record: dict, results_file: str | Path) -> Path:
+    """The policy file a results record was evaluated with, checked to be that same file.
+
+    A recipe's results file records ``checkpoint`` (the policy file's path) and
+    ``checkpoint_sha256``; a later run that evaluates or adapts "the policy of that
+    result" must get the same bytes, not a file retrained or replaced since.
+
+    Args:
+        record: the parsed results file.
+        results_file: where ``record`` was read from (named in the errors).
+
+    Returns:
+        The policy file's path. A record without a hash (older runs) is returned unchecked,
+        with a warning.
+
+    Raises:
+        PolicyFileError: no ``checkpoint`` recorded, the file is missing, or its SHA-256
+            differs from the recorded one.
+    """
+    if "checkpoint" not in record:
+        raise PolicyFileError(f"{results_file} records no policy file ('checkpoint').")
+    path = Path(record["checkpoint"])
+    if not path.is_file():
+        raise PolicyFileError(
+            f"the policy file {path} recorded in {results_file} is missing (paths are relative "
+            "to the repository root)."
+        )
+    expected = record.get("checkpoint_sha256")
+    if not expected:
+        warnings.warn(
+            f"{results_file} records no SHA-256 of {path}; its identity is not checked.",
+            stacklevel=2,
+        )
+    elif file_sha256(path) != expected:
+        raise PolicyFileError(
+            f"{path} is not the file {results_file} was evaluated with (SHA-256 differs); "
+            "it was retrained or replaced since."
+        )
     return path
 
 

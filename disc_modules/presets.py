@@ -11,7 +11,14 @@ from disc_modules.language import FrozenTextEncoder
 from disc_modules.policy import DISCPolicy, TargetMLPConfig
 from disc_modules.vision import ObsEncoderConfig
 
-__all__ = ["Preset", "PRESETS", "build_disc_policy", "libero_obs_config", "metaworld_obs_config"]
+__all__ = [
+    "Preset",
+    "PRESETS",
+    "resolve_preset",
+    "build_disc_policy",
+    "libero_obs_config",
+    "metaworld_obs_config",
+]
 
 
 @dataclass(frozen=True)
@@ -40,6 +47,21 @@ PRESETS: dict[str, Preset] = {
         TargetMLPConfig(256, 4),
     ),
 }
+
+
+def resolve_preset(preset: str, on_cuda: bool) -> str:
+    """The preset a recipe's ``--preset`` names: ``auto`` is ``paper`` on CUDA, else ``cpu``.
+
+    Recipes record this resolved name, so a comparison can tell which sizes a run had.
+
+    Raises:
+        ValueError: ``preset`` is neither ``auto`` nor a key of :data:`PRESETS`.
+    """
+    if preset == "auto":
+        return "paper" if on_cuda else "cpu"
+    if preset not in PRESETS:
+        raise ValueError(f"Unknown preset {preset!r}; choose auto or one of {list(PRESETS)}.")
+    return preset
 
 
 def libero_obs_config(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from disc_modules.guards import atomic_write_text, check_results_path
 
-__all__ = ["write_report", "markdown_table"]
+__all__ = ["write_report", "write_json_and_markdown", "markdown_table"]
 
 
 def markdown_table(record: dict, category_order: tuple[str, ...], category_of) -> str:
@@ -56,6 +56,20 @@ def write_report(
             error (recipes check this at start-up too, so it fails before the work).
     """
     path = check_results_path(path, overwrite)
+    return write_json_and_markdown(
+        path, record, markdown_table(record, category_order, category_of)
+    )
+
+
+def write_json_and_markdown(path: str | Path, record: dict, markdown: str) -> Path:
+    """Write ``record`` as JSON at ``path`` and ``markdown`` beside it (``path.md``), each
+    atomically, creating the folder; the caller has checked whether ``path`` may be replaced.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(record, indent=1))
-    atomic_write_text(path.with_suffix(".md"), markdown_table(record, category_order, category_of))
+    atomic_write_text(path.with_suffix(".md"), markdown)
     return path

@@ -12,7 +12,6 @@ Meta-World recipe (import is idempotent, training restarts from its checkpoint).
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import sys
@@ -50,10 +49,10 @@ from disc_modules.guards import (  # noqa: E402
     check_run_settings,
     check_writable_dir,
 )
-from disc_modules.io import PolicyFileError, load_policy, read_build  # noqa: E402
+from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy  # noqa: E402
-from disc_modules.presets import libero_obs_config  # noqa: E402
+from disc_modules.presets import libero_obs_config, resolve_preset  # noqa: E402
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.report import write_report  # noqa: E402
 from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
@@ -279,7 +278,7 @@ def run(args: Args, started: dict) -> dict | None:
         device = resolve_device(args.device)
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
-    preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
+    preset = resolve_preset(args.preset, on_cuda=device.type == "cuda")
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
     if args.dataset:
         default_store = (
@@ -399,7 +398,7 @@ def run(args: Args, started: dict) -> dict | None:
         "benchmark": f"LIBERO {args.suite}",
         "policy": args.policy,
         "checkpoint": str(checkpoint),
-        "checkpoint_sha256": hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
+        "checkpoint_sha256": file_sha256(Path(checkpoint)),
         "observation": f"agentview + wrist {args.image_size}px + proprio",
         "episodes_per_task": args.eval_episodes,
         "chunk_mode": args.chunk_mode,

@@ -14,7 +14,6 @@ never replace an existing file unless ``--overwrite`` is given.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import sys
@@ -49,10 +48,14 @@ from disc_modules.guards import (  # noqa: E402
     check_run_settings,
     check_writable_dir,
 )
-from disc_modules.io import PolicyFileError, load_policy, read_build  # noqa: E402
+from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy  # noqa: E402
-from disc_modules.presets import build_disc_policy, metaworld_obs_config  # noqa: E402
+from disc_modules.presets import (  # noqa: E402
+    build_disc_policy,
+    metaworld_obs_config,
+    resolve_preset,
+)
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.report import write_report  # noqa: E402
 from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
@@ -173,7 +176,7 @@ class Args:
 
 def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     torch.manual_seed(args.seed)  # the initial weights are part of what --seed fixes
-    preset = args.preset if args.preset != "auto" else ("paper" if device.type == "cuda" else "cpu")
+    preset = resolve_preset(args.preset, on_cuda=device.type == "cuda")
     overrides = {
         name: getattr(args, name)
         for name in ("num_steps", "share_steps", "step_gate")
@@ -270,7 +273,7 @@ def write_results(
         "benchmark": benchmark,
         "policy": args.policy,
         "checkpoint": str(checkpoint),
-        "checkpoint_sha256": hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
+        "checkpoint_sha256": file_sha256(Path(checkpoint)),
         "observation": args.obs,
         "episodes_per_task": args.eval_episodes,
         "seeds": {

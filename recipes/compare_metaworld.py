@@ -24,7 +24,6 @@ bootstrapped.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shlex
@@ -43,6 +42,7 @@ from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
 from disc_modules.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
+from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
 from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes, policy_size  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
@@ -204,25 +204,12 @@ def training_checkpoint(args: Args, name: str, seed: int) -> Path:
             f"{name} seed {seed}: its results file {str(results_file)!r} (recorded in {source}, "
             "relative to the repository root) is missing; run from the repository root."
         )
-    record = json.loads(results_file.read_text())
-    if "checkpoint" not in record:
-        raise SystemExit(f"{results_file} records no policy file ('checkpoint'); rerun that run.")
-    path = Path(record["checkpoint"])
-    if not path.exists():
+    try:
+        return recorded_policy_file(json.loads(results_file.read_text()), results_file)
+    except PolicyFileError as err:
         raise SystemExit(
-            f"{name} seed {seed}: its policy file {path} (recorded in {run['results_file']}) "
-            "is missing; rerun the training comparison, which resumes and writes it."
-        )
-    expected = record.get("checkpoint_sha256")
-    if not expected:
-        print(f"[compare] {name} seed {seed}: {results_file} records no SHA-256 of {path}; "
-              "its identity is not checked", flush=True)  # fmt: skip
-    elif hashlib.sha256(path.read_bytes()).hexdigest() != expected:
-        raise SystemExit(
-            f"{name} seed {seed}: {path} is not the file {run['results_file']} was evaluated "
-            "with (SHA-256 differs); it was retrained or replaced since."
-        )
-    return path
+            f"{name} seed {seed}: {err} Rerun the training comparison (it resumes) to write it."
+        ) from None
 
 
 def policy_command(
@@ -349,8 +336,14 @@ def _finished(args: Args, name: str, seed: int, width: int | None) -> bool:
     if (name, seed) in _reuse_entries(args):
         return True
     result = result_path(args, name, seed)
-    cmd = policy_command(args, name, width, result, seed)
-    return result.exists() and _same_run(args, json.loads(result.read_text()), cmd)
+    if not result.exists():
+        return False
+    try:
+        cmd = policy_command(args, name, width, result, seed)
+    except SystemExit as why:  # --checkpoints-from: its training run is absent or changed
+        print(f"[compare] {name} seed {seed}: not tabulated: {why}", flush=True)
+        return False
+    return _same_run(args, json.loads(result.read_text()), cmd)
 
 
 def run_policy(args: Args, name: str, seed: int, width: int | None) -> dict:

@@ -29,8 +29,9 @@ from pathlib import Path
 import torch
 
 from disc_modules.cli import arg, parse_dataclass
-from disc_modules.guards import UsageError, atomic_write_text, check_results_path
+from disc_modules.guards import UsageError, check_results_path
 from disc_modules.provenance import provenance, provenance_line
+from disc_modules.report import write_json_and_markdown
 from disc_modules.stats import paired_run_difference, run_interval
 
 
@@ -173,8 +174,7 @@ def main(argv=None) -> dict:
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
     text = markdown(record)
-    atomic_write_text(path, json.dumps(record, indent=1))
-    atomic_write_text(path.with_suffix(".md"), text)
+    write_json_and_markdown(path, record, text)
     print(text)
     return record
 

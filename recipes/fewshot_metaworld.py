@@ -83,10 +83,11 @@ from disc_modules.guards import (  # noqa: E402
     check_run_settings,
     check_writable_dir,
 )
-from disc_modules.io import PolicyFileError, load_policy, read_build  # noqa: E402
+from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
 from disc_modules.keys import EPISODE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 from disc_modules.stats import run_interval, success_interval  # noqa: E402
 
 #: policies whose checkpoint has a hypernetwork (the others are entangled baselines)
@@ -545,8 +546,7 @@ def write_results(args: Args, record: dict) -> Path:
     path = check_results_path(results_path(args), args.overwrite)
     charts = plot(args, record["summary"], path)
     record["charts"] = [c.name for c in charts]
-    atomic_write_text(path, json.dumps(record, indent=1))
-    atomic_write_text(path.with_suffix(".md"), markdown(args, record, charts))
+    write_json_and_markdown(path, record, markdown(args, record, charts))
     return path
 
 
@@ -584,7 +584,7 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.threads)
     try:
         build = check_args(args)
-        sha = hashlib.sha256(Path(args.checkpoint).read_bytes()).hexdigest()
+        sha = file_sha256(Path(args.checkpoint))
         settings = run_settings(args, sha)
         check_run_settings(args.out_dir, settings, {"lora_budget": None})  # newer than some runs
     except UsageError as err:

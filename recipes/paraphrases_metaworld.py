@@ -32,7 +32,6 @@ augmentation buys). A cell whose results file exists is reused, never rerun.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import subprocess
@@ -47,6 +46,7 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 from disc_modules.cli import arg, parse_dataclass, same_recipe_settings  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
+from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.stats import paired_difference, success_interval  # noqa: E402
 
@@ -108,22 +108,14 @@ def trained_policy(args: Args, variant: str, trained: str) -> Path:
     reused = _reused(args).get(f"{variant}/{trained}/canonical")
     if reused:
         record = json.loads(Path(reused).read_text())
-        if "checkpoint" not in record:
+        try:
+            return recorded_policy_file(record, reused)
+        except PolicyFileError as err:
             raise SystemExit(
-                f"--reuse {variant}/{trained}/canonical={reused} records no policy file "
-                f"('checkpoint'): the held-out cell has nothing to evaluate; reuse "
-                f"{variant}/{trained}/heldout as well, or drop the reuse to train here."
-            )
-        path = Path(record["checkpoint"])
-        expected = record.get("checkpoint_sha256")
-        if expected and (
-            not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != expected
-        ):
-            raise SystemExit(
-                f"{path}, the policy file {reused} was evaluated with, is missing or changed "
-                "since (SHA-256 differs): the held-out cell would evaluate another policy."
-            )
-        return path
+                f"--reuse {variant}/{trained}/canonical={reused}: {err} The held-out cell would "
+                f"evaluate another policy or none; reuse {variant}/{trained}/heldout as well, "
+                "or drop the reuse to train here."
+            ) from None
     out_dir = Path(args.out_dir) / (variant if trained == "train" else f"{variant}_canonical")
     return out_dir / "policy.safetensors"
 
@@ -189,9 +181,10 @@ def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | N
                 f"evaluated on {found[1]} instructions: not that cell."
             )
         cmd = cell_command(args, variant, trained, evaluated)
-        if run.get("preset", "auto") == "auto":  # as bc_metaworld resolves it
-            on_gpu = record.get("machine", {}).get("cuda") and run.get("device") != "cpu"
-            run = {**run, "preset": "paper" if on_gpu else "cpu"}
+        from disc_modules.presets import resolve_preset
+
+        on_gpu = bool(record.get("machine", {}).get("cuda")) and run.get("device") != "cpu"
+        run = {**run, "preset": resolve_preset(run.get("preset", "auto"), on_gpu)}
         if not same_recipe_settings(RECIPE, run, cmd, REUSE_SKIP):
             raise SystemExit(
                 f"--reuse {name}={reuse[name]} was run with other settings than this cell "

@@ -168,6 +168,8 @@ def test_near_misses_replays_episodes_and_summarises_the_failed_ones():
     still = near.replay("reach", seed, np.zeros((10, 4)), 200)  # the arm does not move
     assert not still["success"] and still["steps"] == 10
     assert still["min_hand_to_goal"] == pytest.approx(still["final_hand_to_goal"], abs=1e-3)
+    # the gripper centre hangs below the hand the observation reports (reach's test point)
+    assert 0.03 < expert["gripper_to_hand"] < 0.06
     summary = near.summarise([expert, still, {**still, "min_obj_to_target": 1.0}])
     assert summary["success"] == pytest.approx(1 / 3) and summary["failed"] == 2
     assert summary["failed_median_min_obj_to_target"] == pytest.approx(

@@ -360,6 +360,13 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
     assert record["args"]["eval_only"] and record["chunk_mode"] == "first"
     assert record["checkpoint"] == trained["checkpoint"]
     assert "| n/a |" in (tmp_path / "first.md").read_text()  # no training time of its own
+    # a table over policies the trained comparison lacks lists them as not run
+    hyperzero = [*first[:4], "hyperzero", *first[4:], "--table-only"]
+    proc = subprocess.run(
+        hyperzero, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((tmp_path / "first.json").read_text())["not_run"] == ["hyperzero seed 0"]
     other_steps = [a if a != "2" or first[i - 1] != "--steps" else "3" for i, a in enumerate(first)]
     refused = subprocess.run(
         [*other_steps[:-1], str(tmp_path / "other.json")], capture_output=True, text=True,

@@ -233,3 +233,13 @@ def test_chunked_generation_matches_one_batch(cpu_policy):
     assert chunked.batch_size == torch.Size([11])
     for key, value in whole.items(True, True):
         torch.testing.assert_close(chunked.get(key), value, atol=1e-5, rtol=1e-4)
+
+
+def test_auto_preset_is_paper_on_cuda_and_cpu_otherwise():
+    from disc_modules.presets import resolve_preset
+
+    assert resolve_preset("auto", on_cuda=True) == "paper"
+    assert resolve_preset("auto", on_cuda=False) == "cpu"
+    assert resolve_preset("cpu", on_cuda=True) == "cpu"  # a named preset is kept
+    with pytest.raises(ValueError, match="Unknown preset 'gpu'"):
+        resolve_preset("gpu", on_cuda=True)

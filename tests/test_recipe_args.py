@@ -128,18 +128,26 @@ def test_paraphrase_cells_of_a_baseline_train_at_the_matched_width(tmp_path):
 
 def test_paraphrase_heldout_cell_evaluates_the_reused_runs_policy_file(tmp_path):
     recipe = _recipe("paraphrases_metaworld")
+    from disc_modules.io import file_sha256
+
     done = tmp_path / "film.json"
-    done.write_text(json.dumps({"checkpoint": "runs/compare/film/policy.safetensors"}))
+    policy = tmp_path / "compare/film/policy.safetensors"
+    policy.parent.mkdir(parents=True)
+    policy.write_bytes(b"trained")
+    done.write_text(
+        json.dumps({"checkpoint": str(policy), "checkpoint_sha256": file_sha256(policy)})
+    )
     args = parse_dataclass(
         recipe.Args, ["--out-dir", str(tmp_path), "--reuse", f"film/canonical/canonical={done}"]
     )
     cmd = recipe.cell_command(args, "film", "canonical", "heldout")
-    assert cmd[cmd.index("--checkpoint") + 1] == "runs/compare/film/policy.safetensors"
+    assert cmd[cmd.index("--checkpoint") + 1] == str(policy)
     done.write_text(json.dumps({"overall": 0.9}))  # a record without its policy file
     with pytest.raises(SystemExit, match="records no policy file"):
         recipe.cell_command(args, "film", "canonical", "heldout")
-    policy = tmp_path / "policy.safetensors"
-    policy.write_bytes(b"trained")
+    done.write_text(json.dumps({"checkpoint": str(tmp_path / "gone.safetensors")}))
+    with pytest.raises(SystemExit, match="is missing"):
+        recipe.cell_command(args, "film", "canonical", "heldout")
     done.write_text(json.dumps({"checkpoint": str(policy), "checkpoint_sha256": "0" * 64}))
     with pytest.raises(SystemExit, match="SHA-256 differs"):  # retrained since
         recipe.cell_command(args, "film", "canonical", "heldout")
