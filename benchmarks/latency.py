@@ -21,7 +21,6 @@ Text encoding is cached per instruction in every policy and excluded from (a)
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -38,7 +37,6 @@ from tensordict import TensorDict  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from disc_modules.envs.metaworld import metaworld_tasks, task_instruction  # noqa: E402
-from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.keys import INSTRUCTION_KEY, STATE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder  # noqa: E402
 from disc_modules.policies import build_policy, count_trainable, match_width  # noqa: E402
@@ -298,8 +296,6 @@ def generation_only(args, disc, device: torch.device) -> dict:
         "one_batch_over_alone": results["per_instruction_one_batch"]["median_ms"] / alone,
     }
     out = Path(args.output or f"results/latency_{device.type}_generation.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(record, indent=1))
     rows = [("one at a time", "per_instruction_one_at_a_time"),
             (f"in chunks of {chunk} (default)", "per_instruction_chunked"),
             ("in one batch", "per_instruction_one_batch")]  # fmt: skip
@@ -316,7 +312,7 @@ def generation_only(args, disc, device: torch.device) -> dict:
         provenance_line(record),
         "",
     ]  # fmt: skip
-    atomic_write_text(out.with_suffix(".md"), "\n".join(lines))
+    write_json_and_markdown(out, record, "\n".join(lines))
     print("\n".join(lines))
     return record
 

@@ -14,7 +14,6 @@ this CPU, from ``benchmarks/latency.py``). Writes JSON + Markdown.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -27,8 +26,8 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -127,8 +126,6 @@ def main(argv=None) -> dict:
         "seed": None,
     }
     out = Path(args.output)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(record, indent=1))
     e = record["estimate"]
     md = "\n".join(
         [
@@ -152,7 +149,7 @@ def main(argv=None) -> dict:
             "",
         ]
     )
-    atomic_write_text(out.with_suffix(".md"), md)
+    write_json_and_markdown(out, record, md)
     print(md)
     return record
 

@@ -14,8 +14,9 @@ success test thresholds (for reach: gripper centre to target; for push: puck to
 goal). The scripted expert runs on the same configurations. Per task and policy
 it reports success, and over the failed episodes the median closest and final
 ``obj_to_target`` and hand-to-goal distance (observation ``0:3`` against the goal
-``36:39``), and how far the gripper centre sits from that hand. Replays are checked against the rollouts' success flags (the
-simulator is deterministic). Writes JSON + Markdown.
+``36:39``), and how far the gripper centre sits from that hand. Replays are checked
+against the rollouts' success flags (the simulator is deterministic). Writes JSON +
+Markdown.
 """
 
 from __future__ import annotations

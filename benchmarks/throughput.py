@@ -49,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from disc_modules.guards import atomic_write_text  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 CONFIGS = (
     "disc/per_sample",
@@ -419,8 +419,6 @@ def main(argv=None) -> dict:
     out = Path(
         args.output or f"results/throughput_{torch.device(args.device).type}_{args.obs}.json"
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(record, indent=1))
     lines = [
         f"# Training throughput ({args.device}, preset {args.preset}, obs {args.obs}, batch {args.batch_size})",
         "",
@@ -457,7 +455,7 @@ def main(argv=None) -> dict:
                       "| op | self ms | calls |", "|---|---|---|"]  # fmt: skip
             notes += [f"| `{o['op']}` | {o['self_ms']:.1f} | {o['calls']} |" for o in r["top_ops"]]
     lines += ["", *notes, "", provenance_line(record), ""]
-    atomic_write_text(out.with_suffix(".md"), "\n".join(lines))
+    write_json_and_markdown(out, record, "\n".join(lines))
     print("\n".join(lines))
     return record
 

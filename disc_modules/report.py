@@ -62,8 +62,13 @@ def write_report(
 
 
 def write_json_and_markdown(path: str | Path, record: dict, markdown: str) -> Path:
-    """Write ``record`` as JSON at ``path`` and ``markdown`` beside it (``path.md``), each
-    atomically, creating the folder; the caller has checked whether ``path`` may be replaced.
+    """Write a results record as JSON and its Markdown beside it, each atomically.
+
+    Args:
+        path: the JSON file; the Markdown goes to ``path`` with suffix ``.md``, and the
+            folder is created. The caller has checked whether ``path`` may be replaced.
+        record: the results record (with its provenance).
+        markdown: the rendered report.
 
     Returns:
         ``path`` as a :class:`~pathlib.Path`.

@@ -41,6 +41,7 @@ from disc_modules.cli import arg, parse_dataclass, recipe_args, same_recipe_sett
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 from disc_modules.stats import paired_difference, success_interval  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
@@ -233,7 +234,6 @@ def training_curves(args: Args, started: dict) -> dict:
         rows.append(row)
     record = {**started, "settings": asdict(args), "last_logged_step": last, "rows": rows}
     out = Path(args.results).with_name(Path(args.results).stem + "_curves.json")
-    atomic_write_text(out, json.dumps(record, indent=1))
     names = list(loss)
     md = [
         "# Refinement ablation: training curves at equal steps",
@@ -258,7 +258,7 @@ def training_curves(args: Args, started: dict) -> dict:
         ]
         md.append(f"| {row['step']} | " + " | ".join(cells) + " |")
     md += ["", provenance_line(started), ""]
-    atomic_write_text(out.with_suffix(".md"), "\n".join(md))
+    write_json_and_markdown(out, record, "\n".join(md))
     print("\n".join(md))
     return record
 

@@ -207,9 +207,7 @@ def training_checkpoint(args: Args, name: str, seed: int) -> Path:
     try:
         return recorded_policy_file(json.loads(results_file.read_text()), results_file)
     except PolicyFileError as err:
-        raise SystemExit(
-            f"{name} seed {seed}: {err} Rerun the training comparison (it resumes) to write it."
-        ) from None
+        raise SystemExit(f"{name} seed {seed}: {err}") from None
 
 
 def policy_command(
@@ -336,13 +334,9 @@ def _finished(args: Args, name: str, seed: int, width: int | None) -> bool:
     if (name, seed) in _reuse_entries(args):
         return True
     result = result_path(args, name, seed)
-    if not result.exists():
+    if not result.exists():  # before the command: --checkpoints-from may lack its training run
         return False
-    try:
-        cmd = policy_command(args, name, width, result, seed)
-    except SystemExit as why:  # --checkpoints-from: its training run is absent or changed
-        print(f"[compare] {name} seed {seed}: not tabulated: {why}", flush=True)
-        return False
+    cmd = policy_command(args, name, width, result, seed)  # checks its policy file, if any
     return _same_run(args, json.loads(result.read_text()), cmd)
 
 

@@ -16,10 +16,8 @@ of every pair; "instruction-following" would make it near 0.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -32,10 +30,11 @@ from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.envs.metaworld import config_seed, task_instruction  # noqa: E402
 from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
 from disc_modules.evaluate import EvalConfig, evaluate_tasks  # noqa: E402
-from disc_modules.guards import UsageError, atomic_write_text, check_results_path  # noqa: E402
-from disc_modules.io import PolicyFileError, load_policy  # noqa: E402
+from disc_modules.guards import UsageError, check_results_path  # noqa: E402
+from disc_modules.io import PolicyFileError, file_sha256, load_policy  # noqa: E402
 from disc_modules.manifold import SAME_SCENE_PAIRS  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
 from disc_modules.stats import success_interval  # noqa: E402
 
 
@@ -104,6 +103,7 @@ def main(argv=None) -> dict:
     record = {
         **started,
         "checkpoint": str(args.checkpoint),
+        "checkpoint_sha256": file_sha256(args.checkpoint),
         "args": asdict(args),
         "seeds": {"eval_configurations": f"config_seed(task, k, 'eval'), k < {args.eval_episodes}"},
         "pairs": [list(p) for p in SAME_SCENE_PAIRS],
@@ -111,7 +111,6 @@ def main(argv=None) -> dict:
         "per_run": per,
         "eval_seconds": result["seconds"],
     }
-    atomic_write_text(out, json.dumps(record, indent=1))
 
     def fmt(r):
         return f"{100 * r['mean']:.1f}% [{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]"
@@ -134,7 +133,7 @@ def main(argv=None) -> dict:
         provenance_line(started),
         "",
     ]
-    atomic_write_text(Path(out).with_suffix(".md"), "\n".join(md))
+    write_json_and_markdown(out, record, "\n".join(md))
     print("\n".join(md))
     return record
 

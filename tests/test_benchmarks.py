@@ -168,10 +168,18 @@ def test_near_misses_replays_episodes_and_summarises_the_failed_ones():
     still = near.replay("reach", seed, np.zeros((10, 4)), 200)  # the arm does not move
     assert not still["success"] and still["steps"] == 10
     assert still["min_hand_to_goal"] == pytest.approx(still["final_hand_to_goal"], abs=1e-3)
-    # the gripper centre hangs below the hand the observation reports (reach's test point)
+    # the gripper centre (reach's test point) is a few cm from the hand the observation reports
     assert 0.03 < expert["gripper_to_hand"] < 0.06
     summary = near.summarise([expert, still, {**still, "min_obj_to_target": 1.0}])
     assert summary["success"] == pytest.approx(1 / 3) and summary["failed"] == 2
     assert summary["failed_median_min_obj_to_target"] == pytest.approx(
         (still["min_obj_to_target"] + 1.0) / 2
     )
+    # the offset is summarised over every episode, failed or not
+    offsets = [expert["gripper_to_hand"], still["gripper_to_hand"], still["gripper_to_hand"]]
+    assert summary["median_gripper_to_hand"] == pytest.approx(sorted(offsets)[1])
+    from disc_modules.provenance import provenance
+
+    record = {**provenance(), "episodes": 3, "ensemble_decay": -0.5, "replay_mismatches": 0,
+              "tasks": {"reach": {"disc": summary}}}  # fmt: skip
+    assert f"sits {100 * summary['median_gripper_to_hand']:.1f}-" in near.markdown(record)

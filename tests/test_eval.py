@@ -379,3 +379,8 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
         timeout=600, cwd=tmp_path, env=env,
     )  # fmt: skip
     assert again.returncode != 0 and "SHA-256 differs" in again.stderr
+    # a table over a changed policy file is an error too, not a quiet "not run"
+    table = subprocess.run(
+        [*first, "--table-only"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
+    )
+    assert table.returncode != 0 and "SHA-256 differs" in table.stderr
