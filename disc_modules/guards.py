@@ -15,10 +15,13 @@ was wrong and how to go on.
   payload (``pickle.pkl``, ``other.pickle``, ``*.pt``) that would run code on load.
 * :func:`check_run_settings` -- an ``--out-dir`` is resumed only by a run with the
   same settings.
+* :func:`file_sha256` -- the hash a results file or demo manifest records for the
+  file it was made from, so a later run can tell the file was replaced.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -33,6 +36,7 @@ __all__ = [
     "check_pickle_free",
     "check_run_settings",
     "RUN_SETTINGS_FILE",
+    "file_sha256",
 ]
 
 #: written in a run's ``--out-dir`` beside ``checkpoints/``
@@ -174,3 +178,20 @@ def check_run_settings(out_dir: str | Path, settings: dict, defaults: dict | Non
             f"{out_dir}/checkpoints to start afresh."
         )
     atomic_write_text(path, json.dumps(settings, indent=1, sort_keys=True))
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file, read in ``chunk``-byte blocks.
+
+    Args:
+        path: the file to hash.
+        chunk: bytes read at a time (the file is never held whole in memory).
+
+    Returns:
+        The hex digest (64 characters).
+    """
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()

@@ -10,7 +10,6 @@ caller; the encoder is checked against the one the policy was trained with).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import warnings
@@ -20,6 +19,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_model, save_model
 
+from disc_modules.guards import file_sha256
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
 from disc_modules.vision import ObsEncoderConfig
 
@@ -73,15 +73,6 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
     save_model(policy, str(tmp), metadata={_BUILD_KEY: json.dumps(meta)})
     os.replace(tmp, path)
     return path
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    """SHA-256 of a file, read in ``chunk``-byte blocks (a results file records its policy's)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def recorded_policy_file(record: dict, results_file: str | Path) -> Path:

@@ -329,25 +329,32 @@ def reused_record(args: Args, name: str, seed: int, path: Path) -> dict:
     return record
 
 
-def _finished(args: Args, name: str, seed: int, width: int | None) -> bool:
-    """Whether (``name``, ``seed``) has a results file for these settings (or a ``--reuse`` entry)."""
+def _finished_command(args: Args, name: str, seed: int, width: int | None) -> list[str] | None:
+    """The command of (``name``, ``seed``)'s run when a results file for these settings holds it
+    (``[]`` for a ``--reuse`` entry, which needs none); ``None`` when it has not run."""
     if (name, seed) in _reuse_entries(args):
-        return True
+        return []
     result = result_path(args, name, seed)
     if not result.exists():  # before the command: --checkpoints-from may lack its training run
-        return False
+        return None
     cmd = policy_command(args, name, width, result, seed)  # checks its policy file, if any
-    return _same_run(args, json.loads(result.read_text()), cmd)
+    return cmd if _same_run(args, json.loads(result.read_text()), cmd) else None
 
 
-def run_policy(args: Args, name: str, seed: int, width: int | None) -> dict:
-    """Train + evaluate one policy at one seed (skipped when its results file matches)."""
+def run_policy(
+    args: Args, name: str, seed: int, width: int | None, cmd: list[str] | None = None
+) -> dict:
+    """Train + evaluate one policy at one seed (skipped when its results file matches).
+
+    ``cmd`` is the run's :func:`policy_command`, when the caller has built it already
+    (building it hashes a ``--checkpoints-from`` policy file).
+    """
     reuse = _reuse_entries(args)
     if (name, seed) in reuse:
         print(f"[compare] {name} seed {seed}: reusing {reuse[name, seed]} (settings checked)")
         return reused_record(args, name, seed, Path(reuse[name, seed]))
     result = result_path(args, name, seed)
-    cmd = policy_command(args, name, width, result, seed)
+    cmd = cmd or policy_command(args, name, width, result, seed)
     if result.exists():
         record = json.loads(result.read_text())
         if _same_run(args, record, cmd):
@@ -690,10 +697,14 @@ def main(argv=None) -> dict:
     try:
         for name, seed in plan:
             bar.set_postfix_str(f"{name} seed {seed}")
-            if args.table_only and not _finished(args, name, seed, sizes[name][0]):
-                missing.append(f"{name} seed {seed}")
-            else:
-                runs[name][seed] = run_policy(args, name, seed, sizes[name][0])
+            cmd = None
+            if args.table_only:
+                cmd = _finished_command(args, name, seed, sizes[name][0])
+                if cmd is None:
+                    missing.append(f"{name} seed {seed}")
+                    bar.update()
+                    continue
+            runs[name][seed] = run_policy(args, name, seed, sizes[name][0], cmd)
             bar.update()
     finally:
         bar.close()

@@ -39,7 +39,6 @@ is re-imported once). The import holds the store's write lock; under
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from dataclasses import asdict, dataclass, field
@@ -60,6 +59,7 @@ from disc_modules.data.storage import (
     wait_for_tasks,
     write_task,
 )
+from disc_modules.guards import file_sha256
 from disc_modules.keys import (
     ACTION_KEY,
     EPISODE_KEY,
@@ -284,15 +284,6 @@ def _images(raw: np.ndarray, config: LiberoImportConfig, path: Path, where: str)
     return img.contiguous()
 
 
-def _sha256(path: Path, chunk: int = 1 << 20) -> str:
-    """SHA-256 of the file at ``path``, read in chunks."""
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def read_libero_file(
     path: str | Path,
     task_id: int,
@@ -319,7 +310,7 @@ def read_libero_file(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"LIBERO file not found: {path}. {_OBTAIN}")
-    sha256 = sha256 or _sha256(path)
+    sha256 = sha256 or file_sha256(path)
     try:
         f = h5py.File(path, "r")
     except OSError as err:
@@ -435,7 +426,7 @@ def import_libero(
     settings["proprio"] = list(settings["proprio"])
     rank, world = distributed_rank()
     if world > 1 and rank != 0:
-        hashes = {task: _sha256(path) for task, path in zip(tasks, files)}
+        hashes = {task: file_sha256(path) for task, path in zip(tasks, files)}
         return wait_for_tasks(
             root,
             settings,
@@ -450,7 +441,7 @@ def import_libero(
         for i, (task, path) in enumerate(
             zip(tqdm(tasks, desc=f"import {suite}", unit="file", disable=not progress), files)
         ):
-            sha = _sha256(path)
+            sha = file_sha256(path)
             if not _pending(root, manifest, {task: sha}):
                 continue
             td, info = read_libero_file(path, i, config, action_bound=action_bound, sha256=sha)
