@@ -8,15 +8,14 @@ A success rate says how often a policy failed, not how: a policy that stops a
 centimetre short of the goal and one that goes elsewhere both score 0. This runs
 each policy on the evaluation configurations of the given Meta-World tasks, as the
 evaluation does (TorchRL env, temporal ensembling, the episode ends at the first
-success), then replays its actions in a plain Meta-World env to read what the
-TorchRL env does not carry: ``info["obj_to_target"]``, the distance the task's
-success test thresholds (for reach: gripper centre to target; for push: puck to
-goal). The scripted expert runs on the same configurations. Per task and policy
-it reports success, and over the failed episodes the median closest and final
-``obj_to_target`` and hand-to-goal distance (observation ``0:3`` against the goal
-``36:39``), and how far the gripper centre sits from that hand. Replays are checked
-against the rollouts' success flags (the simulator is deterministic). Writes JSON +
-Markdown.
+success), on envs that also carry Meta-World's ``info["obj_to_target"]``, the
+distance the task's success test thresholds (for reach: gripper centre to target;
+for push: puck to goal; ``make_torchrl_env(..., diagnostics=True)``). The scripted
+expert runs on the same configurations, rolled out as demo collection does. Per
+task and policy it reports success, and over the failed episodes the median
+closest and final ``obj_to_target`` and hand-to-goal distance (observation ``0:3``
+against the goal ``36:39``), and how far the gripper centre sits from that hand.
+Writes JSON + Markdown.
 """
 
 from __future__ import annotations
@@ -30,12 +29,12 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from disc_modules.guards import check_results_path  # noqa: E402
+from disc_modules.keys import STATE_KEY  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import write_json_and_markdown  # noqa: E402
 
@@ -43,54 +42,61 @@ from disc_modules.report import write_json_and_markdown  # noqa: E402
 HAND, GOAL = slice(0, 3), slice(36, 39)
 
 
-def replay(task: str, seed: int, actions, max_steps: int) -> dict:
-    """Step a plain Meta-World env of configuration ``seed`` with ``actions`` (or, when
-    ``actions`` is ``None``, the scripted expert) until success; distances per episode."""
-    from disc_modules.envs.metaworld import MetaWorldConfig, expert_policy, make_gym_env
+def episode_distances(rollout) -> dict:
+    """Success and distances of one finished rollout of a diagnostics env.
 
-    env = make_gym_env(task, MetaWorldConfig(max_steps=max_steps))
-    expert = expert_policy(task) if actions is None else None
-    env.seed(seed)
-    obs, _ = env.reset()
-    target, hand, offset, success = [], [], [], False
-    for t in range(max_steps if actions is None else len(actions)):
-        action = expert.get_action(obs) if expert else actions[t]
-        obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float64))
-        target.append(float(info["obj_to_target"]))
-        hand.append(float(np.linalg.norm(obs[HAND] - obs[GOAL])))
-        # the gripper centre (reach's test point) is not the hand the observation reports
-        offset.append(float(np.linalg.norm(env.unwrapped.tcp_center - obs[HAND])))
-        if info["success"]:
-            success = True
-            break
-    env.close()
+    Args:
+        rollout: the TensorDict ``env.rollout`` returns, ``(T,)``, from an env made with
+            ``diagnostics=True`` (``("next", "obj_to_target")``, ``("next", "tcp_to_hand")``).
+    """
+    nxt = rollout["next"]
+    target = nxt["obj_to_target"].double()  # (T,)
+    state = nxt[STATE_KEY].double()  # (T, 39)
+    hand = (state[:, HAND] - state[:, GOAL]).norm(dim=-1)  # (T,)
     return {
-        "success": success,
-        "steps": len(target),
-        "min_obj_to_target": min(target),
-        "final_obj_to_target": target[-1],
-        "min_hand_to_goal": min(hand),
-        "final_hand_to_goal": hand[-1],
-        "gripper_to_hand": statistics.median(offset),
+        "success": bool(nxt["success"].any()),
+        "steps": int(target.shape[0]),
+        "min_obj_to_target": float(target.min()),
+        "final_obj_to_target": float(target[-1]),
+        "min_hand_to_goal": float(hand.min()),
+        "final_hand_to_goal": float(hand[-1]),
+        # the gripper centre (reach's test point) is not the hand the observation reports
+        "gripper_to_hand": float(nxt["tcp_to_hand"].double().median()),
     }
 
 
+def rollouts(env, actor, episodes: int, max_steps: int, reset_actor=None) -> list[dict]:
+    """``episodes`` rollouts of ``actor`` (each reset moves to the next configuration)."""
+    out = []
+    with torch.inference_mode():
+        for _ in range(episodes):
+            if reset_actor is not None:
+                reset_actor()
+            rollout = env.rollout(max_steps, actor, break_when_any_done=True)
+            out.append(episode_distances(rollout))
+    env.close()
+    return out
+
+
 def policy_episodes(policy, task: str, seeds: list[int], max_steps: int, decay: float) -> list:
-    """Roll ``policy`` out as the evaluation does; each episode's actions and success."""
+    """Roll ``policy`` out as the evaluation does (temporal ensembling, stop at success)."""
     from disc_modules.envs.metaworld import MetaWorldConfig
     from disc_modules.envs.torchrl_metaworld import make_torchrl_env
     from disc_modules.evaluate import TemporalEnsemble
 
-    env = make_torchrl_env(task, seeds, MetaWorldConfig(max_steps=max_steps))
+    env = make_torchrl_env(task, seeds, MetaWorldConfig(max_steps=max_steps), diagnostics=True)
     actor = TemporalEnsemble(policy, decay)
-    out = []
-    with torch.inference_mode():
-        for _ in seeds:  # each reset moves to the next seed
-            actor.reset_history()
-            rollout = env.rollout(max_steps, actor, break_when_any_done=True)
-            out.append((rollout["action"].numpy(), bool(rollout["next", "success"].any())))
-    env.close()
-    return out
+    return rollouts(env, actor, len(seeds), max_steps, actor.reset_history)
+
+
+def expert_episodes(task: str, seeds: list[int], max_steps: int) -> list:
+    """The scripted expert on the same configurations, as demo collection rolls it out."""
+    from disc_modules.envs.expert_actor import ScriptedExpertActor
+    from disc_modules.envs.metaworld import MetaWorldConfig
+    from disc_modules.envs.torchrl_metaworld import make_expert_env
+
+    env = make_expert_env(task, seeds, MetaWorldConfig(max_steps=max_steps), diagnostics=True)
+    return rollouts(env, ScriptedExpertActor(task), len(seeds), max_steps)
 
 
 def _median(episodes: list[dict], key: str) -> float | None:
@@ -156,8 +162,6 @@ def markdown(record: dict) -> str:
             f"sits {cm(min(offsets))}-{cm(max(offsets))} cm from the hand position the "
             "observation reports (median per task and policy, over every step).",
         ]
-    if record["replay_mismatches"]:
-        lines += ["", f"Replays that disagreed with their rollout: {record['replay_mismatches']}."]
     lines += ["", provenance_line(record), ""]
     return "\n".join(lines)
 
@@ -196,19 +200,16 @@ def main(argv=None) -> dict:
         name, path = item.split("=", 1)
         policies[name] = load_policy(path)
         policies[name].eval()
-    tasks, mismatches = {}, 0
+    tasks = {}
     for task in args.tasks:
         seeds = [config_seed(task, k, "eval") for k in range(args.episodes)]
-        rows = {}
-        for name, policy in policies.items():
-            rolled = policy_episodes(policy, task, seeds, args.max_steps, args.ensemble_decay)
-            episodes = []
-            for seed, (actions, success) in zip(seeds, rolled):
-                episode = replay(task, seed, actions, args.max_steps)
-                mismatches += episode["success"] != success
-                episodes.append({**episode, "success": success})
-            rows[name] = summarise(episodes)
-        rows["expert"] = summarise([replay(task, s, None, args.max_steps) for s in seeds])
+        rows = {
+            name: summarise(
+                policy_episodes(policy, task, seeds, args.max_steps, args.ensemble_decay)
+            )
+            for name, policy in policies.items()
+        }
+        rows["expert"] = summarise(expert_episodes(task, seeds, args.max_steps))
         tasks[task] = rows
         print(f"[near_misses] {task}: " + ", ".join(
             f"{n} {100 * r['success']:.0f}%" for n, r in rows.items()), flush=True)  # fmt: skip
@@ -220,7 +221,6 @@ def main(argv=None) -> dict:
         "seeds": {
             "eval_configurations": f"config_seed(task, k, 'eval'), k in [0, {args.episodes})"
         },
-        "replay_mismatches": mismatches,
         "tasks": tasks,
     }
     text = markdown(record)

@@ -152,34 +152,49 @@ def test_demo_fit_measures_the_chunk_error_on_valid_steps_only():
 
 
 @pytest.mark.metaworld
-def test_near_misses_replays_episodes_and_summarises_the_failed_ones():
+def test_near_misses_reads_distances_from_rollouts_and_summarises_the_failed_ones():
     import importlib.util
 
     import numpy as np
+    import torch
 
     spec = importlib.util.spec_from_file_location("_near", ROOT / "benchmarks" / "near_misses.py")
     near = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(near)
-    from disc_modules.envs.metaworld import config_seed
+    from disc_modules.envs.metaworld import MetaWorldConfig, config_seed, make_gym_env
+    from disc_modules.envs.torchrl_metaworld import make_torchrl_env
 
     seed = config_seed("reach", 0, "eval")
-    expert = near.replay("reach", seed, None, 200)
+    (expert,) = near.expert_episodes("reach", [seed], 200)
     assert expert["success"] and expert["final_obj_to_target"] <= 0.05  # reach's threshold
-    still = near.replay("reach", seed, np.zeros((10, 4)), 200)  # the arm does not move
-    assert not still["success"] and still["steps"] == 10
-    assert still["min_hand_to_goal"] == pytest.approx(still["final_hand_to_goal"], abs=1e-3)
+
+    def still(td):  # the arm does not move
+        return td.set("action", torch.zeros(4))
+
+    env = make_torchrl_env("reach", [seed], MetaWorldConfig(max_steps=10), diagnostics=True)
+    (stopped,) = near.rollouts(env, still, 1, 10)
+    assert not stopped["success"] and stopped["steps"] == 10
+    assert stopped["min_hand_to_goal"] == pytest.approx(stopped["final_hand_to_goal"], abs=1e-3)
+    # the env's distance is Meta-World's own: the plain gym env's info on the same steps
+    gym_env = make_gym_env("reach", MetaWorldConfig(max_steps=10))
+    gym_env.seed(seed)
+    gym_env.reset()
+    for _ in range(10):
+        *_, info = gym_env.step(np.zeros(4))
+    gym_env.close()
+    assert stopped["final_obj_to_target"] == pytest.approx(info["obj_to_target"], rel=1e-5)
     # the gripper centre (reach's test point) is a few cm from the hand the observation reports
     assert 0.03 < expert["gripper_to_hand"] < 0.06
-    summary = near.summarise([expert, still, {**still, "min_obj_to_target": 1.0}])
+    summary = near.summarise([expert, stopped, {**stopped, "min_obj_to_target": 1.0}])
     assert summary["success"] == pytest.approx(1 / 3) and summary["failed"] == 2
     assert summary["failed_median_min_obj_to_target"] == pytest.approx(
-        (still["min_obj_to_target"] + 1.0) / 2
+        (stopped["min_obj_to_target"] + 1.0) / 2
     )
     # the offset is summarised over every episode, failed or not
-    offsets = [expert["gripper_to_hand"], still["gripper_to_hand"], still["gripper_to_hand"]]
+    offsets = [expert["gripper_to_hand"], stopped["gripper_to_hand"], stopped["gripper_to_hand"]]
     assert summary["median_gripper_to_hand"] == pytest.approx(sorted(offsets)[1])
     from disc_modules.provenance import provenance
 
-    record = {**provenance(), "episodes": 3, "ensemble_decay": -0.5, "replay_mismatches": 0,
+    record = {**provenance(), "episodes": 3, "ensemble_decay": -0.5,
               "tasks": {"reach": {"disc": summary}}}  # fmt: skip
     assert f"sits {100 * summary['median_gripper_to_hand']:.1f}-" in near.markdown(record)

@@ -37,7 +37,11 @@ class SeededMetaWorld(gym.Env):
     * ``expert_state=True`` also returns the simulator's float64 state
       (``"mw_expert_state"``) for the scripted expert of demo collection;
     * ``post_success_steps = n > 0`` ends the episode ``n`` steps after the first
-      success instead of at it (demo collection only: states at and past the goal).
+      success instead of at it (demo collection only: states at and past the goal);
+    * ``diagnostics=True`` also reports ``info["obj_to_target"]`` (float32: the
+      distance the task's success test thresholds, from Meta-World's own info) and
+      ``info["tcp_to_hand"]`` (float32: how far the gripper centre, the point reach's
+      test measures, sits from the hand position the observation reports at 0:3).
     """
 
     metadata = {"render_modes": []}
@@ -50,6 +54,7 @@ class SeededMetaWorld(gym.Env):
         video: bool = False,
         expert_state: bool = False,
         post_success_steps: int = 0,
+        diagnostics: bool = False,
     ):
         if not seeds:
             raise ValueError("SeededMetaWorld needs at least one configuration seed.")
@@ -62,6 +67,12 @@ class SeededMetaWorld(gym.Env):
         self.config = config
         self.video = video
         self.expert_state = expert_state
+        self.diagnostics = diagnostics
+        if diagnostics and not hasattr(self.env.unwrapped, "tcp_center"):
+            raise ValueError(
+                f"diagnostics=True needs a Sawyer env with a gripper centre (tcp_center); "
+                f"{task!r} has none."
+            )
         self._episode = 0
         self._steps = 0
         self.reports_achieved = suite_of(task).reports_achieved
@@ -96,13 +107,18 @@ class SeededMetaWorld(gym.Env):
         self._steps = 0
         self._succeeded_at = None
         state, _ = self.env.reset()
-        return self._obs(state), self._info(False, {})
+        return self._obs(state), self._info(False, {}, state)
 
-    def _info(self, success: bool, env_info: dict) -> dict:
+    def _info(self, success: bool, env_info: dict, state: np.ndarray) -> dict:
         info = {"success": np.asarray(success, np.float32)}
         if self.reports_achieved:
             for key in ("achieved", "lifted"):
                 info[key] = np.asarray(env_info.get(key, -1), np.int64)
+        if self.diagnostics:
+            # reset reports no distance (Meta-World's info starts with the first step)
+            info["obj_to_target"] = np.asarray(env_info.get("obj_to_target", np.nan), np.float32)
+            tcp = self.env.unwrapped.tcp_center
+            info["tcp_to_hand"] = np.asarray(np.linalg.norm(tcp - state[0:3]), np.float32)
         return info
 
     def step(self, action):
@@ -120,7 +136,10 @@ class SeededMetaWorld(gym.Env):
             at_limit or self._steps - self._succeeded_at >= self.post_success_steps
         )
         truncated = at_limit and not terminated
-        return self._obs(state), float(reward), terminated, truncated, self._info(success, info)
+        return (
+            self._obs(state), float(reward), terminated, truncated,
+            self._info(success, info, state),
+        )  # fmt: skip
 
     def close(self):
         self.env.close()
@@ -134,9 +153,12 @@ def _wrapped(
     expert_state: bool,
     device: str | torch.device = "cpu",
     post_success_steps: int = 0,
+    diagnostics: bool = False,
 ) -> tuple[GymWrapper, RenameTransform]:
     """``GymWrapper(SeededMetaWorld)`` reading the info entries, and its key renaming."""
-    gym_env = SeededMetaWorld(task, seeds, config, video, expert_state, post_success_steps)
+    gym_env = SeededMetaWorld(
+        task, seeds, config, video, expert_state, post_success_steps, diagnostics
+    )
     base = GymWrapper(gym_env, device=device)
     # reads info["success"] (and "achieved"); the spec is given so that no dummy
     # rollout (which would consume a configuration seed) is needed to discover it
@@ -144,6 +166,9 @@ def _wrapped(
     if gym_env.reports_achieved:
         info_spec["achieved"] = Unbounded((), dtype=torch.int64)
         info_spec["lifted"] = Unbounded((), dtype=torch.int64)
+    if diagnostics:
+        info_spec["obj_to_target"] = Unbounded((), dtype=torch.float32)
+        info_spec["tcp_to_hand"] = Unbounded((), dtype=torch.float32)
     base.set_info_dict_reader(default_info_dict_reader(list(info_spec), spec=Composite(info_spec)))
     in_keys, out_keys = ["mw_state"], [STATE_KEY]
     if config.obs_mode == "pixels":
@@ -165,13 +190,17 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
     instruction: str | list[str],
     device: str | torch.device = "cpu",
     video: bool = False,
+    diagnostics: bool = False,
 ) -> TransformedEnv:
     """``GymWrapper(SeededMetaWorld)`` with VLA keys, the success flag and the instruction.
 
     ``video=True`` adds the camera frame as ``"pixels"`` (HWC uint8) for
-    :func:`disc_modules.video.record_episode`.
+    :func:`disc_modules.video.record_episode`; ``diagnostics=True`` adds
+    ``"obj_to_target"`` and ``"tcp_to_hand"`` (see :class:`SeededMetaWorld`).
     """
-    base, rename = _wrapped(task, seeds, config, video, expert_state=False, device=device)
+    base, rename = _wrapped(
+        task, seeds, config, video, expert_state=False, device=device, diagnostics=diagnostics
+    )
     return TransformedEnv(
         base,
         Compose(
@@ -183,18 +212,22 @@ def MetaWorldTorchRLEnv(  # noqa: N802 - a factory that reads like a class
 
 
 def make_expert_env(
-    task: str, seeds: list[int], config: MetaWorldConfig, post_success_steps: int = 0
+    task: str,
+    seeds: list[int],
+    config: MetaWorldConfig,
+    post_success_steps: int = 0,
+    diagnostics: bool = False,
 ) -> TransformedEnv:
     """The demo-collection env of ``task``: the VLA observation keys plus ``"expert_state"``.
 
     Reset ``k`` starts from configuration ``seeds[k % len(seeds)]``; episodes end
     ``post_success_steps`` after the first success (``terminated``; 0: at it) or at
     ``config.max_steps`` (``truncated``). No instruction or init flag is attached:
-    the scripted expert reads neither.
+    the scripted expert reads neither. ``diagnostics=True``: as in :class:`SeededMetaWorld`.
     """
     base, rename = _wrapped(
         task, seeds, config, video=False, expert_state=True,
-        post_success_steps=post_success_steps,
+        post_success_steps=post_success_steps, diagnostics=diagnostics,
     )  # fmt: skip
     return TransformedEnv(base, rename)
 
@@ -207,6 +240,7 @@ def make_torchrl_env(
     device: str | torch.device = "cpu",
     video: bool = False,
     instructions: list[str] | None = None,
+    diagnostics: bool = False,
 ):
     """A TorchRL env of ``task`` that cycles through the given configuration seeds.
 
@@ -224,6 +258,8 @@ def make_torchrl_env(
         video: also render the camera as ``"pixels"`` (for episode videos).
         instructions: instead of the task's one instruction, these, cycled over
             episodes as the seeds are (e.g. held-out paraphrases).
+        diagnostics: also report ``"obj_to_target"`` and ``"tcp_to_hand"`` per step
+            (see :class:`SeededMetaWorld`).
     """
     return MetaWorldTorchRLEnv(
         task,
@@ -232,4 +268,5 @@ def make_torchrl_env(
         instructions or task_instruction(task, instruction_style),
         device=device,
         video=video,
+        diagnostics=diagnostics,
     )
