@@ -123,6 +123,10 @@ def summarise(episodes: list[dict]) -> dict:
     }
 
 
+def _span(low: str, high: str) -> str:
+    return low if low == high else f"{low}-{high}"
+
+
 def markdown(record: dict) -> str:
     def cm(v):
         return "-" if v is None else f"{100 * v:.1f}"
@@ -159,7 +163,7 @@ def markdown(record: dict) -> str:
         lines += [
             "",
             "The gripper centre (Meta-World's `tcp_center`, the point reach's test measures) "
-            f"sits {cm(min(offsets))}-{cm(max(offsets))} cm from the hand position the "
+            f"sits {_span(cm(min(offsets)), cm(max(offsets)))} cm from the hand position the "
             "observation reports (median per task and policy, over every step).",
         ]
     lines += ["", provenance_line(record), ""]

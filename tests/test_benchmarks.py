@@ -80,6 +80,7 @@ def test_throughput_tiny(tmp_path):
         "disc/grouped_k16",
         "film",
         "octo",
+        "octo/full",
         "dp",
         "target/functional_call",
         "target/baddbmm",
@@ -197,4 +198,4 @@ def test_near_misses_reads_distances_from_rollouts_and_summarises_the_failed_one
 
     record = {**provenance(), "episodes": 3, "ensemble_decay": -0.5,
               "tasks": {"reach": {"disc": summary}}}  # fmt: skip
-    assert f"sits {100 * summary['median_gripper_to_hand']:.1f}-" in near.markdown(record)
+    assert f"sits {100 * summary['median_gripper_to_hand']:.1f} cm" in near.markdown(record)
