@@ -11,9 +11,14 @@ one optimiser step per measurement (forward, backward, AdamW):
 * ``disc/grouped_k8``  - K = 8 tasks x 32 samples (the recipe's default), one generation per task;
 * ``disc/grouped_k4``  - K = 4 tasks x 64 samples (half the generations per step);
 * ``disc/grouped_k16`` - K = 16 tasks x 16 samples;
-* ``film``, ``octo``, ``dp`` - entangled baselines sized to DISC's trainable count;
-* ``octo/padded``      - Octo-style over the text encoder's full padded length (before
-  unused padding columns were dropped: the same output, the previous cost);
+* ``film``, ``octo``, ``dp`` - entangled baselines sized to DISC's trainable count, on
+  the recipe's batches (K = 8 tasks x 32: Octo-style runs its language stream once
+  per task);
+* ``octo/full``        - Octo-style with ``attention="full"`` (every token attends to
+  every token, so each sample runs the language tokens too: the variant before Octo's
+  block rules);
+* ``octo/padded``      - ``octo/full`` over the text encoder's full padded length (before
+  unused padding columns were dropped: the same output, the cost before that);
 * ``target/functional_call`` and ``target/baddbmm`` - the generated target alone
   (K = 8 x 32, fwd + bwd, and forward without gradients), the two executors of
   :mod:`disc_modules.target.apply`.
@@ -59,6 +64,7 @@ CONFIGS = (
     "disc/grouped_k16",
     "film",
     "octo",
+    "octo/full",
     "octo/padded",
     "dp",
     "target/functional_call",
@@ -201,9 +207,13 @@ def measure_one(name: str, args) -> dict:
         return {**row, **_measure_target(name, policy, args, device, rate)}
     if family == "disc":
         policy.per_sample_generation = name == "disc/per_sample"
+    if name in ("octo/full", "octo/padded"):
+        policy.config.attention = "full"
     if name == "octo/padded":
         policy.config.drop_unused_tokens = False
     grouped_k = {"disc/grouped_k4": 4, "disc/grouped_k8": 8, "disc/grouped_k16": 16}.get(name)
+    if family in ("film", "octo", "dp"):
+        grouped_k = 8  # the recipe's default batches (bc_metaworld --tasks-per-batch 8)
     if args.tiny and grouped_k:
         grouped_k = 4
     cfg = TrainConfig(steps=1, batch_size=n, device=str(device), logger="none", progress=False)

@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_model, save_model
 
+from disc_modules.baselines.octo import OCTO_ATTENTION
 from disc_modules.guards import file_sha256
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
 from disc_modules.vision import ObsEncoderConfig
@@ -36,7 +37,7 @@ _BUILD_KEY = "disc_build"
 #: keys a build record may hold (anything else is refused)
 _BUILD_FIELDS = {
     "policy", "preset", "width", "hyper_overrides", "action_dim", "horizon", "text_model",
-    "obs_config", "instruction_style", "paraphrases", "text_encoder",
+    "obs_config", "instruction_style", "paraphrases", "text_encoder", "octo_attention",
 }  # fmt: skip
 #: no integer setting of a policy of this library comes near this; a larger one is crafted
 _MAX_INT = 1 << 16
@@ -66,6 +67,8 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
         )
     path = Path(path)
     meta = dict(build, obs_config=asdict(policy.obs_encoder.config))
+    if build.get("policy") == "octo":  # which attention rules the weights were trained under
+        meta["octo_attention"] = policy.config.attention
     if getattr(policy, "text_encoder", None) is not None:
         meta["text_encoder"] = policy.text_encoder.fingerprint
     tmp = path.with_name(f".{path.name}.tmp")
@@ -171,6 +174,11 @@ def read_build(path: str | Path) -> dict:
     bad = set(obs) - {f.name for f in fields(ObsEncoderConfig)}
     if bad:
         raise PolicyFileError(f"{path}: obs_config names no ObsEncoderConfig field: {sorted(bad)}.")
+    if build.get("octo_attention", "full") not in OCTO_ATTENTION:
+        raise PolicyFileError(
+            f"{path}: octo_attention must be one of {OCTO_ATTENTION}, not "
+            f"{build['octo_attention']!r}."
+        )
     for key in ("width", "hyper_overrides", "action_dim", "horizon", "obs_config"):
         _check_ints(build.get(key), key, path)
     for key in ("action_dim", "horizon"):
@@ -201,7 +209,11 @@ def _build(build: dict, text_encoder: FrozenTextEncoder):
         warnings.simplefilter("ignore")  # random-init backbones are overwritten by the file
         if name == "disc":
             return build_disc_policy(build["preset"], *args, **build.get("hyper_overrides", {}))
-        return build_policy(name, *args, build["preset"], build.get("width"))
+        policy = build_policy(name, *args, build["preset"], build.get("width"))
+    if name == "octo":
+        # a file from before Octo's block rules records none: it was trained with full attention
+        policy.config.attention = build.get("octo_attention", "full")
+    return policy
 
 
 def _check_text_encoder(build: dict, text_encoder: FrozenTextEncoder, path) -> None:

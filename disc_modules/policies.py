@@ -33,6 +33,8 @@ from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
 
 __all__ = [
     "POLICIES",
+    "POLICY_REVISIONS",
+    "policy_revision",
     "SIZE_KNOBS",
     "build_policy",
     "policy_size",
@@ -43,6 +45,27 @@ __all__ = [
 ]
 
 POLICIES = ("disc", "hyperzero", "hypogen", "film", "octo", "dp")
+
+#: Bumped when a policy's definition changes what a run computes at the same
+#: settings; a results file records its policy's revision, and a runner reuses a
+#: result only at the current one (a file without one is revision 1).
+#: octo 2: Octo's block attention rules (``OctoConfig.attention="block_causal"``).
+POLICY_REVISIONS = {"octo": 2}
+
+
+def policy_revision(name: str, build: dict | None = None) -> int:
+    """The :data:`POLICY_REVISIONS` entry of policy ``name`` (1 when never bumped).
+
+    Args:
+        name: a :data:`POLICIES` name.
+        build: the build record of the policy file that ran
+            (:func:`disc_modules.io.read_build`): an Octo-style file trained with full
+            attention (or from before the option) is revision 1.
+    """
+    if name == "octo" and build is not None and build.get("octo_attention", "full") == "full":
+        return 1
+    return POLICY_REVISIONS.get(name, 1)
+
 
 #: The config field each family scales (``None``: keep the family's default).
 SIZE_KNOBS = {

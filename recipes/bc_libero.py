@@ -51,7 +51,7 @@ from disc_modules.guards import (  # noqa: E402
 )
 from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
-from disc_modules.policies import build_policy  # noqa: E402
+from disc_modules.policies import build_policy, policy_revision  # noqa: E402
 from disc_modules.presets import libero_obs_config, resolve_preset  # noqa: E402
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.report import write_report  # noqa: E402
@@ -399,6 +399,7 @@ def run(args: Args, started: dict) -> dict | None:
         "policy": args.policy,
         "checkpoint": str(checkpoint),
         "checkpoint_sha256": file_sha256(Path(checkpoint)),
+        "policy_revision": policy_revision(args.policy, read_build(checkpoint)),
         "observation": f"agentview + wrist {args.image_size}px + proprio",
         "episodes_per_task": args.eval_episodes,
         "chunk_mode": args.chunk_mode,

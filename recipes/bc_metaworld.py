@@ -50,7 +50,7 @@ from disc_modules.guards import (  # noqa: E402
 )
 from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
-from disc_modules.policies import build_policy  # noqa: E402
+from disc_modules.policies import build_policy, policy_revision  # noqa: E402
 from disc_modules.presets import (  # noqa: E402
     build_disc_policy,
     metaworld_obs_config,
@@ -274,6 +274,7 @@ def write_results(
         "policy": args.policy,
         "checkpoint": str(checkpoint),
         "checkpoint_sha256": file_sha256(Path(checkpoint)),
+        "policy_revision": policy_revision(args.policy, read_build(checkpoint)),
         "observation": args.obs,
         "episodes_per_task": args.eval_episodes,
         "seeds": {

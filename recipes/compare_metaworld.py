@@ -43,7 +43,13 @@ from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa
 from disc_modules.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
-from disc_modules.policies import POLICIES, SIZE_KNOBS, matched_sizes, policy_size  # noqa: E402
+from disc_modules.policies import (  # noqa: E402
+    POLICIES,
+    SIZE_KNOBS,
+    matched_sizes,
+    policy_revision,
+    policy_size,
+)
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
 RECIPES = {
@@ -274,6 +280,9 @@ def _same_run(args: Args, record: dict, cmd: list[str]) -> bool:
     """Whether ``record`` (a results file) came from ``cmd``'s settings; thread count aside."""
     done = record.get("args")
     if not done or _comparison_command(record) is None:
+        return False
+    # a policy whose definition changed since (policies.POLICY_REVISIONS) is another run
+    if record.get("policy_revision", 1) != policy_revision(done.get("policy", "disc")):
         return False
     return same_recipe_settings(RECIPES[args.benchmark], done, cmd[2:], _SPEED_ONLY)
 

@@ -99,8 +99,10 @@ def test_save_and_load_policy_round_trip(name, text_encoder, tmp_path):
         )
 
 
-def test_octo_drops_unused_padding_columns_without_changing_its_output(text_encoder):
+@pytest.mark.parametrize("attention", ["full", "block_causal"])
+def test_octo_drops_unused_padding_columns_without_changing_its_output(text_encoder, attention):
     policy = tiny("octo", text_encoder).eval()
+    policy.config.attention = attention
     tokens, mask = text_encoder.encode(["open the drawer", "press the red button on the wall"])
     assert not bool(mask.all())  # the encoder pads: there are columns to drop
     features = torch.randn(2, policy.obs_encoder.feature_dim)
@@ -119,10 +121,12 @@ def test_octo_drops_unused_padding_columns_without_changing_its_output(text_enco
         wide_mask = torch.cat([mask, torch.zeros(2, 12, dtype=torch.bool)], 1)
         again = policy.predict(wide, wide_mask, features)
         single = policy.predict(tokens[:1], mask[:1], features[:1])
-    used = int(mask.any(0).sum())
-    assert seen["len"] == used + policy.config.obs_tokens + 1 < tokens.shape[1]
     torch.testing.assert_close(again, out, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(single, out[:1], rtol=1e-5, atol=1e-6)  # fewer columns still
+    if attention == "block_causal":  # its layers are applied by hand, not called as modules
+        return
+    used = int(mask.any(0).sum())
+    assert seen["len"] == used + policy.config.obs_tokens + 1 < tokens.shape[1]
     policy.config.drop_unused_tokens = False  # the earlier behaviour: every padded column
     handle = layer.register_forward_pre_hook(record_length)
     with torch.no_grad():
@@ -130,3 +134,79 @@ def test_octo_drops_unused_padding_columns_without_changing_its_output(text_enco
     handle.remove()
     assert seen["len"] == tokens.shape[1] + policy.config.obs_tokens + 1
     torch.testing.assert_close(padded, out, rtol=1e-5, atol=1e-6)
+
+
+def test_octo_block_causal_follows_octos_attention_rules_once_per_instruction(text_encoder):
+    """The hand-applied layers equal nn.TransformerEncoder under an explicit block mask,
+    and sharing the language stream across a batch's rows changes nothing."""
+    from tensordict import TensorDict
+
+    from disc_modules.keys import INSTRUCTION_KEY, STATE_KEY
+
+    policy = tiny("octo", text_encoder).eval()
+    assert policy.config.attention == "block_causal"  # the default
+    texts = ["open the drawer", "press the red button on the wall", "open the drawer"]
+    tokens, mask = text_encoder.encode(texts)
+    tokens = tokens.masked_fill(~mask.unsqueeze(-1), 0.0)
+    features = torch.randn(3, policy.obs_encoder.feature_dim)
+    with torch.no_grad():
+        out = policy.predict(tokens, mask, features)
+        # reference: the whole sequence through the module, Octo's rules as a mask
+        used = mask.any(0)
+        t, m = tokens[:, used], mask[:, used]
+        lang = policy.lang_proj(t) + policy.type_embed[0]
+        x = torch.cat([lang, policy._rest_tokens(features)], 1)
+        n_lang, n_all = t.shape[1], x.shape[1]
+        blocked = torch.zeros(n_all, n_all, dtype=torch.bool)  # True: may not attend
+        blocked[:n_lang, n_lang:] = True  # language sees language only
+        blocked[:, -1] = True  # nobody sees the readout ...
+        blocked[-1, -1] = False  # ... but the readout itself
+        keep = torch.cat([m, m.new_ones(3, n_all - n_lang)], 1)
+        ref = policy.transformer(x, mask=blocked, src_key_padding_mask=~keep)
+        ref = policy.head(policy.norm(ref[:, -1])).unflatten(-1, (2, 4))
+        torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+        td = TensorDict({INSTRUCTION_KEY: texts, STATE_KEY: torch.randn(3, 39)}, [3])
+        batched = policy(td.clone())[ACTION_CHUNK_KEY]  # two distinct instructions, one pass
+        per_row = torch.cat([policy(td[i : i + 1].clone())[ACTION_CHUNK_KEY] for i in range(3)])
+        torch.testing.assert_close(batched, per_row, rtol=1e-4, atol=1e-5)
+        policy.config.attention = "full"  # the earlier variant is another function
+        assert not torch.allclose(policy.predict(tokens, mask, features), out, atol=1e-4)
+    policy.config.attention = "block_causal"
+    policy.train()
+    policy(td.clone())[ACTION_CHUNK_KEY].square().sum().backward()
+    assert policy.lang_proj.weight.grad.abs().sum() > 0  # the shared stream is trained
+
+
+def test_octo_config_rejects_an_unknown_attention():
+    from disc_modules.baselines.octo import OctoConfig
+
+    with pytest.raises(ValueError, match="block_causal"):
+        OctoConfig(attention="causal")
+
+
+def test_octo_files_record_their_attention_and_older_files_load_as_full(text_encoder, tmp_path):
+    import json
+
+    from safetensors.torch import save_model
+
+    from disc_modules.io import PolicyFileError, load_policy, read_build, save_policy
+    from disc_modules.policies import policy_revision
+
+    policy = tiny("octo", text_encoder, horizon=8).eval()
+    build = {"policy": "octo", "preset": "cpu", "width": TINY_WIDTH["octo"],
+             "hyper_overrides": {}, "action_dim": 4, "horizon": 8, "text_model": None}  # fmt: skip
+    path = save_policy(policy, tmp_path / "new.safetensors", build)
+    assert read_build(path)["octo_attention"] == "block_causal"
+    assert load_policy(path, text_encoder).config.attention == "block_causal"
+    assert policy_revision("octo", read_build(path)) == 2
+    # a file written before the option: no octo_attention, trained with full attention
+    meta = dict(build, obs_config=read_build(path)["obs_config"])
+    old = tmp_path / "old.safetensors"
+    save_model(policy, str(old), metadata={"disc_build": json.dumps(meta)})
+    assert load_policy(old, text_encoder).config.attention == "full"
+    assert policy_revision("octo", read_build(old)) == 1 and policy_revision("film") == 1
+    save_model(
+        policy, str(old), metadata={"disc_build": json.dumps(dict(meta, octo_attention="x"))}
+    )
+    with pytest.raises(PolicyFileError, match="octo_attention"):
+        load_policy(old, text_encoder)

@@ -384,3 +384,11 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
         [*first, "--table-only"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
     )
     assert table.returncode != 0 and "SHA-256 differs" in table.stderr
+    # a result of an earlier definition of its policy (policies.POLICY_REVISIONS) is not reused
+    film_file = tmp_path / "cmp" / "film.json"
+    film_file.write_text(json.dumps(dict(json.loads(film_file.read_text()), policy_revision=0)))
+    table = subprocess.run(
+        [*cmd, "--table-only"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
+    )
+    assert table.returncode == 0, table.stderr[-3000:]
+    assert json.loads((tmp_path / "cmp.json").read_text())["not_run"] == ["film seed 0"]

@@ -64,23 +64,39 @@ class EntangledPolicy(TensorDictModuleBase):
         """``(N, L, D)`` text tokens, ``(N, L)`` mask, ``(N, F)`` features -> ``(N, H, A)``."""
         raise NotImplementedError
 
-    def inputs(self, flat: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Per-row text tokens ``(N, L, D)``, mask ``(N, L)`` and features ``(N, F)`` of a flat batch.
+    def distinct_inputs(
+        self, flat: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Text tokens ``(K, L, D)`` and mask ``(K, L)`` of the batch's K distinct
+        instructions, each row's index into them ``(N,)``, and features ``(N, F)``.
 
-        The text encoder runs once per distinct instruction; rows index into it.
+        The text encoder runs once per distinct instruction; padded token vectors are
+        zeroed (padding cannot leak).
         """
         n = flat.batch_size[0]
         distinct, inverse = unique_instructions(read_instructions(flat, self.instruction_key, n))
         tokens, mask = self.text_encoder.encode(distinct)
-        inverse = inverse.to(self.device)
         features = self.obs_encoder(flat.select(*self.obs_encoder.in_keys))
-        tokens = tokens.masked_fill(~mask.unsqueeze(-1), 0.0)  # padding cannot leak
-        return tokens.to(self.device)[inverse], mask.to(self.device)[inverse], features
+        tokens = tokens.masked_fill(~mask.unsqueeze(-1), 0.0)
+        return tokens.to(self.device), mask.to(self.device), inverse.to(self.device), features
+
+    def inputs(self, flat: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-row text tokens ``(N, L, D)``, mask ``(N, L)`` and features ``(N, F)`` of a flat batch."""
+        tokens, mask, inverse, features = self.distinct_inputs(flat)
+        return tokens[inverse], mask[inverse], features
+
+    def predict_batch(self, flat: TensorDictBase) -> torch.Tensor:
+        """The ``(N, H, A)`` chunks of a flat batch: :meth:`predict` on :meth:`inputs`.
+
+        A policy whose language path depends on the instruction alone overrides this
+        to run that path once per distinct instruction.
+        """
+        return self.predict(*self.inputs(flat))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
-        chunk = self.predict(*self.inputs(flat)).reshape(*batch, self.horizon, self.action_dim)
+        chunk = self.predict_batch(flat).reshape(*batch, self.horizon, self.action_dim)
         tensordict.set(self.out_keys[0], chunk)
         tensordict.set(self.out_keys[1], chunk[..., 0, :])
         return tensordict
