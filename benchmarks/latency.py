@@ -162,6 +162,7 @@ def main(argv=None) -> dict:
     results: dict = {
         "sizes": {"disc": budget, "octo": count_trainable(octo), "dp": count_trainable(dp)},
         "widths": widths,
+        "octo_attention": octo.config.attention,  # the rules Octo-style runs under
     }
 
     print(f"[latency] sizes {results['sizes']}", flush=True)
@@ -337,7 +338,11 @@ def markdown(r: dict) -> str:
         row("DISC weight generation, 90 instructions", "generation_90"),
         row("DISC target policy step, batch 1", "target_step_b1"),
         row("control step DISC (2 cameras + proprio -> action)", "control_step_disc"),
-        row(f"control step Octo-style ({r['sizes']['octo']:,} params)", "control_step_octo"),
+        row(
+            f"control step Octo-style ({r['sizes']['octo']:,} params, "
+            f"{r.get('octo_attention', 'full')} attention)",
+            "control_step_octo",
+        ),
         row(
             f"control step Diffusion Policy ({r['dp_inference_steps']} DDIM steps, {r['sizes']['dp']:,} params)",
             "control_step_dp",

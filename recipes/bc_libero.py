@@ -225,7 +225,10 @@ def check_args(args: Args) -> None:
     check_writable_dir(args.out_dir, "--out-dir")
     if not args.eval_only:
         settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
-        check_run_settings(args.out_dir, settings, asdict(Args()))  # newer flags at defaults
+        # a run directory of an earlier definition of the policy is not resumed
+        settings["policy_revision"] = policy_revision(args.policy)
+        defaults = {**asdict(Args()), "policy_revision": 1}  # newer flags at defaults
+        check_run_settings(args.out_dir, settings, defaults)
 
 
 def main(argv=None) -> dict | None:

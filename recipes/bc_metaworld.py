@@ -479,7 +479,10 @@ def main(argv=None, args_class: type = Args) -> dict:
         device = resolve_device(args.device)
         if not args.eval_only:
             settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
+            # a run directory of an earlier definition of the policy is not resumed
+            settings["policy_revision"] = policy_revision(args.policy)
             defaults = asdict(args_class())  # values of settings newer than a run's record
+            defaults["policy_revision"] = 1
             check_run_settings(args.out_dir, settings, defaults)
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None

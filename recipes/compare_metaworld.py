@@ -42,7 +42,7 @@ from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
 from disc_modules.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
-from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
+from disc_modules.io import PolicyFileError, read_build, recorded_policy_file  # noqa: E402
 from disc_modules.policies import (  # noqa: E402
     POLICIES,
     SIZE_KNOBS,
@@ -276,13 +276,21 @@ def _comparison_command(record: dict) -> list[str] | None:
     return None
 
 
+def _expected_revision(name: str, cmd: list[str]) -> int:
+    """The policy revision ``cmd``'s run records: the current one, or for an
+    ``--eval-only --checkpoint FILE`` run, that of the policy file it evaluates."""
+    if "--checkpoint" in cmd:
+        return policy_revision(name, read_build(cmd[cmd.index("--checkpoint") + 1]))
+    return policy_revision(name)
+
+
 def _same_run(args: Args, record: dict, cmd: list[str]) -> bool:
     """Whether ``record`` (a results file) came from ``cmd``'s settings; thread count aside."""
     done = record.get("args")
     if not done or _comparison_command(record) is None:
         return False
     # a policy whose definition changed since (policies.POLICY_REVISIONS) is another run
-    if record.get("policy_revision", 1) != policy_revision(done.get("policy", "disc")):
+    if record.get("policy_revision", 1) != _expected_revision(done.get("policy", "disc"), cmd):
         return False
     return same_recipe_settings(RECIPES[args.benchmark], done, cmd[2:], _SPEED_ONLY)
 
@@ -322,13 +330,15 @@ def reused_record(args: Args, name: str, seed: int, path: Path) -> dict:
     run = record.get("args", {})
     expected = {k: getattr(args, k) for k in SHARED_SETTINGS}
     expected.update(
-        policy=name, seed=seed, tasks=sorted(args.tasks), obs="state", eval_seed_offset=0
-    )
+        policy=name, seed=seed, tasks=sorted(args.tasks), obs="state", eval_seed_offset=0,
+        policy_revision=policy_revision(name),
+    )  # fmt: skip
     found = {
         **run,
         "policy": run.get("policy", record.get("policy")),
         "tasks": sorted(run.get("tasks", [])),
         "post_success_steps": run.get("post_success_steps", 0),  # older runs: none kept
+        "policy_revision": record.get("policy_revision", 1),  # policies.POLICY_REVISIONS
     }
     wrong = {k: (found.get(k), v) for k, v in expected.items() if found.get(k) != v}
     if wrong:

@@ -44,9 +44,12 @@ def test_lora_matches_disc_target_and_starts_as_the_base(name, text_encoder, dis
     torch.testing.assert_close(chunk(policy, td), base)  # B = 0: the base policy exactly
 
 
-def test_lora_update_reaches_attention_and_the_inference_fast_path(text_encoder):
+@pytest.mark.parametrize("attention", ["full", "block_causal"])
+def test_lora_update_reaches_attention_and_the_inference_fast_path(text_encoder, attention):
     torch.manual_seed(0)
     policy = build_policy("octo", text_encoder, metaworld_obs_config(), 4, 8, "cpu", 32).eval()
+    # full: nn.TransformerEncoderLayer's fast path; block_causal: the layers applied by hand
+    policy.config.attention = attention
     td = batch()
     base = chunk(policy, td)
     report = add_lora(policy, LoRAConfig(rank=2))

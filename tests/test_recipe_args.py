@@ -184,3 +184,31 @@ def test_runner_passes_post_success_steps_to_every_run_and_reads_older_runs_as_n
     assert runner.reused_record(plain, "film", 0, old)["reused_from"] == str(old)
     with pytest.raises(SystemExit, match="post_success_steps"):
         runner.reused_record(args, "film", 0, old)
+
+
+def test_a_run_or_result_of_an_earlier_policy_definition_is_not_resumed_or_reused(tmp_path):
+    """policies.POLICY_REVISIONS: Octo-style's block attention (revision 2) does not resume
+    a run directory, or reuse a results file, of the full-attention variant (revision 1)."""
+    from dataclasses import asdict
+
+    recipe = _recipe("bc_metaworld")
+    out = tmp_path / "octo_run"
+    argv = ["--policy", "octo", "--tasks", "reach", "--out-dir", str(out),
+            "--results", str(tmp_path / "octo.json")]  # fmt: skip
+    args = parse_dataclass(recipe.Args, argv)
+    old = {k: v for k, v in asdict(args).items() if k not in recipe.RUN_INDEPENDENT}
+    out.mkdir()
+    (out / "run_settings.json").write_text(json.dumps(old))  # started before the revision
+    with pytest.raises(SystemExit, match="policy_revision: 1 -> 2"):
+        recipe.main(argv)
+    compare = _recipe("compare_metaworld")
+    cargs = parse_dataclass(compare.Args, ["--tasks", "reach"])
+    shared = {k: getattr(cargs, k) for k in compare.SHARED_SETTINGS}
+    old = dict(old, **shared, seed=0, tasks=["reach"], eval_seed_offset=0, obs="state")
+    record = {"args": old, "policy": "octo"}
+    (tmp_path / "old.json").write_text(json.dumps(record))
+    with pytest.raises(SystemExit, match=r"settings \(policy_revision: 1 there, 2 here\)"):
+        compare.reused_record(cargs, "octo", 0, tmp_path / "old.json")
+    film = {"args": dict(old, policy="film"), "policy": "film"}
+    (tmp_path / "film.json").write_text(json.dumps(film))
+    assert compare.reused_record(cargs, "film", 0, tmp_path / "film.json")["policy"] == "film"
