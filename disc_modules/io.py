@@ -78,7 +78,7 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
     return path
 
 
-def recorded_policy_file(record: dict, results_file: str | Path) -> Path:
+def recorded_policy_file(record: dict, results_file: str | Path, missing_ok: bool = False) -> Path:
     """The policy file a results record was evaluated with, checked to be that same file.
 
     A recipe's results file records ``checkpoint`` (the policy file's path) and
@@ -88,6 +88,8 @@ def recorded_policy_file(record: dict, results_file: str | Path) -> Path:
     Args:
         record: the parsed results file.
         results_file: where ``record`` was read from (named in the errors).
+        missing_ok: return the recorded path of a file that no longer exists instead of
+            raising (a changed file is still an error).
 
     Returns:
         The policy file's path. A record without a hash (older runs) is returned unchecked,
@@ -100,6 +102,8 @@ def recorded_policy_file(record: dict, results_file: str | Path) -> Path:
     if "checkpoint" not in record:
         raise PolicyFileError(f"{results_file} records no policy file ('checkpoint').")
     path = Path(record["checkpoint"])
+    if not path.is_file() and missing_ok:
+        return path  # nothing to check; the caller only names it (e.g. rebuilding a table)
     if not path.is_file():
         raise PolicyFileError(
             f"the policy file {path} recorded in {results_file} is missing (paths are relative "

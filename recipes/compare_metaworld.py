@@ -177,8 +177,12 @@ TRAINING_SETTINGS = ("steps", "warmup_steps", "batch_size", "tasks_per_batch", "
                      "post_success_steps", "preset", "benchmark")  # fmt: skip
 
 
-def training_checkpoint(args: Args, name: str, seed: int) -> Path:
+def training_checkpoint(args: Args, name: str, seed: int, missing_ok: bool = False) -> Path:
     """The policy file that ``--checkpoints-from``'s comparison trained for (``name``, ``seed``).
+
+    ``missing_ok``: a policy file that no longer exists (run directories do not
+    outlive a machine) is named, not refused; a table can still be built from the
+    results evaluated with it. A file that exists but differs is refused either way.
 
     Raises:
         SystemExit: the comparison has no such run, or its policy file is missing or changed.
@@ -211,16 +215,23 @@ def training_checkpoint(args: Args, name: str, seed: int) -> Path:
             "relative to the repository root) is missing; run from the repository root."
         )
     try:
-        return recorded_policy_file(json.loads(results_file.read_text()), results_file)
+        record = json.loads(results_file.read_text())
+        return recorded_policy_file(record, results_file, missing_ok)
     except PolicyFileError as err:
         raise SystemExit(f"{name} seed {seed}: {err}") from None
 
 
 def policy_command(
-    args: Args, name: str, width: int | None, result: Path, seed: int | None = None
+    args: Args,
+    name: str,
+    width: int | None,
+    result: Path,
+    seed: int | None = None,
+    missing_ok: bool = False,
 ) -> list[str]:
     """The recipe command line that trains and evaluates one policy at one seed (with
-    ``--checkpoints-from``: that evaluates the comparison's trained policy file)."""
+    ``--checkpoints-from``: that evaluates the comparison's trained policy file;
+    ``missing_ok`` as in :func:`training_checkpoint`)."""
     seed = args.seeds[0] if seed is None else seed
     cmd = [
         sys.executable,
@@ -254,7 +265,8 @@ def policy_command(
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     if args.checkpoints_from:
-        cmd += ["--eval-only", "--checkpoint", str(training_checkpoint(args, name, seed))]
+        checkpoint = training_checkpoint(args, name, seed, missing_ok)
+        cmd += ["--eval-only", "--checkpoint", str(checkpoint)]
     return cmd
 
 
@@ -276,11 +288,13 @@ def _comparison_command(record: dict) -> list[str] | None:
     return None
 
 
-def _expected_revision(name: str, cmd: list[str]) -> int:
+def _expected_revision(name: str, cmd: list[str]) -> int | None:
     """The policy revision ``cmd``'s run records: the current one, or for an
-    ``--eval-only --checkpoint FILE`` run, that of the policy file it evaluates."""
+    ``--eval-only --checkpoint FILE`` run, that of the policy file it evaluates
+    (``None`` when that file no longer exists: the run's record is all there is)."""
     if "--checkpoint" in cmd:
-        return policy_revision(name, read_build(cmd[cmd.index("--checkpoint") + 1]))
+        checkpoint = Path(cmd[cmd.index("--checkpoint") + 1])
+        return policy_revision(name, read_build(checkpoint)) if checkpoint.is_file() else None
     return policy_revision(name)
 
 
@@ -290,7 +304,8 @@ def _same_run(args: Args, record: dict, cmd: list[str]) -> bool:
     if not done or _comparison_command(record) is None:
         return False
     # a policy whose definition changed since (policies.POLICY_REVISIONS) is another run
-    if record.get("policy_revision", 1) != _expected_revision(done.get("policy", "disc"), cmd):
+    expected = _expected_revision(done.get("policy", "disc"), cmd)
+    if expected is not None and record.get("policy_revision", 1) != expected:
         return False
     return same_recipe_settings(RECIPES[args.benchmark], done, cmd[2:], _SPEED_ONLY)
 
@@ -356,7 +371,8 @@ def _finished_command(args: Args, name: str, seed: int, width: int | None) -> li
     result = result_path(args, name, seed)
     if not result.exists():  # before the command: --checkpoints-from may lack its training run
         return None
-    cmd = policy_command(args, name, width, result, seed)  # checks its policy file, if any
+    # checks its policy file, if any and if it still exists (the table needs only results)
+    cmd = policy_command(args, name, width, result, seed, missing_ok=True)
     return cmd if _same_run(args, json.loads(result.read_text()), cmd) else None
 
 

@@ -384,6 +384,13 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
         [*first, "--table-only"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
     )
     assert table.returncode != 0 and "SHA-256 differs" in table.stderr
+    # a policy file that is gone (run directories do not outlive a machine) still tabulates
+    Path(trained["checkpoint"]).unlink()
+    table = subprocess.run(
+        [*first, "--table-only"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
+    )
+    assert table.returncode == 0, table.stderr[-3000:]
+    assert json.loads((tmp_path / "first.json").read_text())["not_run"] == []
     # a result of an earlier definition of its policy (policies.POLICY_REVISIONS) is not reused
     film_file = tmp_path / "cmp" / "film.json"
     film_file.write_text(json.dumps(dict(json.loads(film_file.read_text()), policy_revision=0)))
