@@ -66,7 +66,10 @@ def episode_distances(rollout) -> dict:
 
 
 def rollouts(env, actor, episodes: int, max_steps: int, reset_actor=None) -> list[dict]:
-    """``episodes`` rollouts of ``actor`` (each reset moves to the next configuration)."""
+    """``episodes`` rollouts of ``actor`` (each reset moves to the next configuration).
+
+    The caller owns ``env`` and closes it.
+    """
     out = []
     with torch.inference_mode():
         for _ in range(episodes):
@@ -74,7 +77,6 @@ def rollouts(env, actor, episodes: int, max_steps: int, reset_actor=None) -> lis
                 reset_actor()
             rollout = env.rollout(max_steps, actor, break_when_any_done=True)
             out.append(episode_distances(rollout))
-    env.close()
     return out
 
 
@@ -86,7 +88,10 @@ def policy_episodes(policy, task: str, seeds: list[int], max_steps: int, decay: 
 
     env = make_torchrl_env(task, seeds, MetaWorldConfig(max_steps=max_steps), diagnostics=True)
     actor = TemporalEnsemble(policy, decay)
-    return rollouts(env, actor, len(seeds), max_steps, actor.reset_history)
+    try:
+        return rollouts(env, actor, len(seeds), max_steps, actor.reset_history)
+    finally:
+        env.close()
 
 
 def expert_episodes(task: str, seeds: list[int], max_steps: int) -> list:
@@ -96,7 +101,10 @@ def expert_episodes(task: str, seeds: list[int], max_steps: int) -> list:
     from disc_modules.envs.torchrl_metaworld import make_expert_env
 
     env = make_expert_env(task, seeds, MetaWorldConfig(max_steps=max_steps), diagnostics=True)
-    return rollouts(env, ScriptedExpertActor(task), len(seeds), max_steps)
+    try:
+        return rollouts(env, ScriptedExpertActor(task), len(seeds), max_steps)
+    finally:
+        env.close()
 
 
 def _median(episodes: list[dict], key: str) -> float | None:

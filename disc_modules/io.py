@@ -38,6 +38,7 @@ _BUILD_KEY = "disc_build"
 _BUILD_FIELDS = {
     "policy", "preset", "width", "hyper_overrides", "action_dim", "horizon", "text_model",
     "obs_config", "instruction_style", "paraphrases", "text_encoder", "octo_attention",
+    "policy_revision",
 }  # fmt: skip
 #: no integer setting of a policy of this library comes near this; a larger one is crafted
 _MAX_INT = 1 << 16
@@ -59,6 +60,8 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
     """
     from torch.nn.utils import parametrize
 
+    from disc_modules.policies import policy_revision
+
     if any(parametrize.is_parametrized(m) for m in policy.modules()):
         raise ValueError(
             "The policy has parametrized weights (LoRA adapters?); fold them in with "
@@ -69,6 +72,8 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
     meta = dict(build, obs_config=asdict(policy.obs_encoder.config))
     if build.get("policy") == "octo":  # which attention rules the weights were trained under
         meta["octo_attention"] = policy.config.attention
+    # the definition the weights were trained under (policies.POLICY_REVISIONS)
+    meta["policy_revision"] = policy_revision(build.get("policy", "disc"), meta)
     if getattr(policy, "text_encoder", None) is not None:
         meta["text_encoder"] = policy.text_encoder.fingerprint
     tmp = path.with_name(f".{path.name}.tmp")
@@ -182,6 +187,11 @@ def read_build(path: str | Path) -> dict:
         raise PolicyFileError(
             f"{path}: octo_attention must be one of {OCTO_ATTENTION}, not "
             f"{build['octo_attention']!r}."
+        )
+    revision = build.get("policy_revision", 1)
+    if not isinstance(revision, int) or isinstance(revision, bool) or revision < 1:
+        raise PolicyFileError(
+            f"{path}: policy_revision must be a positive integer, not {revision!r}."
         )
     for key in ("width", "hyper_overrides", "action_dim", "horizon", "obs_config"):
         _check_ints(build.get(key), key, path)

@@ -59,9 +59,13 @@ def policy_revision(name: str, build: dict | None = None) -> int:
     Args:
         name: a :data:`POLICIES` name.
         build: the build record of the policy file that ran
-            (:func:`disc_modules.io.read_build`): an Octo-style file trained with full
-            attention (or from before the option) is revision 1.
+            (:func:`disc_modules.io.read_build`): its ``policy_revision`` when recorded;
+            a file written before that field was recorded is inferred from its settings
+            (an Octo-style file trained with full attention, or from before the option,
+            is revision 1).
     """
+    if build is not None and "policy_revision" in build:
+        return build["policy_revision"]
     if name == "octo" and build is not None and build.get("octo_attention", "full") == "full":
         return 1
     return POLICY_REVISIONS.get(name, 1)

@@ -199,6 +199,11 @@ def test_octo_files_record_their_attention_and_older_files_load_as_full(text_enc
     assert read_build(path)["octo_attention"] == "block_causal"
     assert load_policy(path, text_encoder).config.attention == "block_causal"
     assert policy_revision("octo", read_build(path)) == 2
+    assert read_build(path)["policy_revision"] == 2  # recorded, not inferred
+    policy.config.attention = "full"  # a file saved under the old rules is revision 1
+    full = save_policy(policy, tmp_path / "full.safetensors", build)
+    assert read_build(full)["policy_revision"] == 1
+    policy.config.attention = "block_causal"
     # a file written before the option: no octo_attention, trained with full attention
     meta = dict(build, obs_config=read_build(path)["obs_config"])
     old = tmp_path / "old.safetensors"
@@ -210,3 +215,9 @@ def test_octo_files_record_their_attention_and_older_files_load_as_full(text_enc
     )
     with pytest.raises(PolicyFileError, match="octo_attention"):
         load_policy(old, text_encoder)
+    for bad in (0, "2", True):
+        save_model(
+            policy, str(old), metadata={"disc_build": json.dumps(dict(meta, policy_revision=bad))}
+        )
+        with pytest.raises(PolicyFileError, match="policy_revision must be a positive integer"):
+            read_build(old)

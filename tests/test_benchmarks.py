@@ -174,6 +174,8 @@ def test_near_misses_reads_distances_from_rollouts_and_summarises_the_failed_one
 
     env = make_torchrl_env("reach", [seed], MetaWorldConfig(max_steps=10), diagnostics=True)
     (stopped,) = near.rollouts(env, still, 1, 10)
+    assert not env.is_closed  # the caller owns the env
+    env.close()
     assert not stopped["success"] and stopped["steps"] == 10
     assert stopped["min_hand_to_goal"] == pytest.approx(stopped["final_hand_to_goal"], abs=1e-3)
     # the env's distance is Meta-World's own: the plain gym env's info on the same steps
