@@ -188,19 +188,18 @@ def read_build(path: str | Path) -> dict:
             f"{path}: octo_attention must be one of {OCTO_ATTENTION}, not "
             f"{build['octo_attention']!r}."
         )
-    revision = build.get("policy_revision", 1)
-    if not isinstance(revision, int) or isinstance(revision, bool) or revision < 1:
-        raise PolicyFileError(
-            f"{path}: policy_revision must be a positive integer, not {revision!r}."
-        )
     for key in ("width", "hyper_overrides", "action_dim", "horizon", "obs_config"):
         _check_ints(build.get(key), key, path)
+    _check_positive_int(build.get("policy_revision", 1), "policy_revision", path)
     for key in ("action_dim", "horizon"):
-        if not isinstance(build.get(key), int) or build[key] < 1:
-            raise PolicyFileError(
-                f"{path}: {key} must be a positive integer, not {build.get(key)!r}."
-            )
+        _check_positive_int(build.get(key), key, path)
     return build
+
+
+def _check_positive_int(value, key: str, path: Path) -> None:
+    # bool is an int subclass: a JSON ``true`` is not a count
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise PolicyFileError(f"{path}: {key} must be a positive integer, not {value!r}.")
 
 
 def _obs_config(build: dict) -> ObsEncoderConfig:

@@ -221,3 +221,7 @@ def test_octo_files_record_their_attention_and_older_files_load_as_full(text_enc
         )
         with pytest.raises(PolicyFileError, match="policy_revision must be a positive integer"):
             read_build(old)
+    for key in ("action_dim", "horizon"):  # a JSON true is not a count
+        save_model(policy, str(old), metadata={"disc_build": json.dumps(dict(meta, **{key: True}))})
+        with pytest.raises(PolicyFileError, match=f"{key} must be a positive integer"):
+            read_build(old)
