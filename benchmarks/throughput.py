@@ -54,7 +54,9 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from disc_modules.report import write_json_and_markdown  # noqa: E402
+# Only what every revision that --baseline-rev may name has: the child of an older
+# checkout imports this file against that checkout's package.
+from disc_modules.presets import PRESETS  # noqa: E402
 
 CONFIGS = (
     "disc/per_sample",
@@ -327,9 +329,7 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda"
     )
-    parser.add_argument(
-        "--preset", default="cpu", choices=["paper", "cpu"], help="DISC size preset"
-    )
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="DISC size preset")
     parser.add_argument(
         "--obs", default="state", choices=["state", "libero"], help="observation layout"
     )
@@ -348,6 +348,15 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--baseline-rev", default=None,
         help="also measure disc/grouped_k8 on this git revision's code (e.g. the previous release)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--baseline-preset", default=None,
+        help="preset of the --baseline-rev row (default: --preset; e.g. cpu when --preset names "
+        "a preset the older code does not have)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--compare-presets", nargs="*", default=[], choices=sorted(PRESETS), metavar="PRESET",
+        help="also measure disc/grouped_k8 at these presets, as rows disc/grouped_k8[PRESET]",
     )  # fmt: skip
     parser.add_argument(
         "--profile", action="store_true", help="record each training row's top ops by self time"
@@ -384,6 +393,7 @@ def main(argv=None) -> dict:
     if unknown:
         raise SystemExit(f"Unknown configurations {unknown}; choose from {list(CONFIGS)}.")
     from disc_modules.provenance import provenance, provenance_line
+    from disc_modules.report import write_json_and_markdown
 
     args.widths = matched_widths(args)
     child_argv = [
@@ -401,13 +411,26 @@ def main(argv=None) -> dict:
     for name in args.configs:
         print(f"[throughput] {name}", flush=True)
         rows[name] = run_child(name, args, child_argv)
+
+    def with_preset(preset: str) -> list[str]:
+        at = child_argv.index("--preset") + 1
+        return [*child_argv[:at], preset, *child_argv[at + 1 :]]
+
+    for preset in args.compare_presets:
+        print(f"[throughput] disc/grouped_k8 at preset {preset}", flush=True)
+        rows[f"disc/grouped_k8[{preset}]"] = {
+            **run_child("disc/grouped_k8", args, with_preset(preset)),
+            "preset": preset,
+        }
     if args.baseline_rev:
         tree = baseline_checkout(args.baseline_rev)
+        base_preset = args.baseline_preset or args.preset
         try:
             print(f"[throughput] disc/grouped_k8 at {args.baseline_rev}", flush=True)
-            rows[f"disc/grouped_k8@{args.baseline_rev}"] = run_child(
-                "disc/grouped_k8", args, child_argv, tree
-            )
+            rows[f"disc/grouped_k8@{args.baseline_rev}"] = {
+                **run_child("disc/grouped_k8", args, with_preset(base_preset), tree),
+                "preset": base_preset,
+            }
         finally:
             subprocess.run(
                 ["git", "worktree", "remove", "--force", str(tree)], cwd=ROOT, capture_output=True
@@ -453,6 +476,14 @@ def main(argv=None) -> dict:
             f"{fc['step_ms'] / bm['step_ms']:.2f}x for a training step, "
             f"{fc['inference_ms'] / bm['inference_ms']:.2f}x for a forward pass without gradients."
         )
+    for preset in args.compare_presets:
+        if "disc/grouped_k8" in rows:
+            other, here = rows[f"disc/grouped_k8[{preset}]"], rows["disc/grouped_k8"]
+            notes.append(
+                f"disc/grouped_k8 at preset {args.preset} against {preset}: "
+                f"{other['step_ms'] / here['step_ms']:.2f}x faster "
+                f"({other['step_ms']:.0f} -> {here['step_ms']:.0f} ms)."
+            )
     if args.baseline_rev and "disc/grouped_k8" in rows:
         old = rows[f"disc/grouped_k8@{args.baseline_rev}"]
         notes.append(

@@ -46,6 +46,20 @@ PRESETS: dict[str, Preset] = {
         HyperConfig(d_model=64, num_heads=4, win_layers=2, num_steps=1, win_self_attention=False),
         TargetMLPConfig(256, 4),
     ),
+    # `cpu` with four parameter rows per token: the simulators attend over a
+    # quarter of the tokens (1/16 of the attention), and d = 60 keeps the
+    # trainable count within 3% of `cpu`'s (docs/architecture.md).
+    "cpu_g4": Preset(
+        HyperConfig(
+            d_model=60,
+            num_heads=4,
+            win_layers=2,
+            num_steps=1,
+            win_self_attention=False,
+            rows_per_token=4,
+        ),
+        TargetMLPConfig(256, 4),
+    ),
 }
 
 

@@ -52,6 +52,7 @@ from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_buil
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy, policy_revision  # noqa: E402
 from disc_modules.presets import (  # noqa: E402
+    PRESETS,
     build_disc_policy,
     metaworld_obs_config,
     resolve_preset,
@@ -86,8 +87,8 @@ class Args:
     width: int | None = arg(None, "the baseline's size knob (see python -m disc_modules.policies)")
     preset: str = arg(
         "auto",
-        "model size: cpu, paper, or auto (paper on CUDA, cpu otherwise)",
-        choices=["auto", "cpu", "paper"],
+        "model size: a preset of disc_modules.presets, or auto (paper on CUDA, cpu otherwise)",
+        choices=["auto", *PRESETS],
     )
     num_steps: int | None = arg(None, "refinement steps T (default: the preset's)")
     share_steps: bool = arg(False, "share one set of refinement blocks over the T steps")

@@ -180,6 +180,52 @@ def test_long_row_chunks_are_decoded_independently():
     assert grad[0].abs().sum() == 0 and grad[1].abs().sum() == 0
 
 
+def test_grouped_rows_give_fewer_tokens_and_every_row_its_own_slot():
+    """rows_per_token = g: ceil(out / g) tokens per layer; each row of a token decodes apart."""
+    from disc_modules.hyper import ParamTokenizer, RowDecoder
+    from disc_modules.keys import PARAM_TOKENS_KEY
+
+    spec = TargetSpec.from_module(nn.Sequential(nn.Linear(6, 10), nn.ReLU(), nn.Linear(10, 2)))
+    tok = ParamTokenizer(spec, 32, rows_per_token=4)
+    params = spec.init_params(3)
+    tokens = tok(TensorDict({PARAMS_KEY: params}, [3])).get(PARAM_TOKENS_KEY)
+    assert tokens["0"].shape == (3, 3, 32)  # 10 rows -> 3 tokens (the last holds 2 rows)
+    assert tokens["1"].shape == (3, 1, 32)
+    # every row reaches its token: changing row 9 (the last, short group) moves token 2 only
+    moved = params.clone()
+    moved["0", "weight"][:, 9] += 1.0
+    again = tok(TensorDict({PARAMS_KEY: moved}, [3])).get(PARAM_TOKENS_KEY)["0"]
+    change = (again - tokens["0"]).abs().amax((0, 2))
+    assert change[2] > 1e-3 and change[:2].abs().max() == 0
+
+    lay = spec.layers[0]
+    dec = RowDecoder(lay, 32, rows_per_token=4)
+    rows = dec(torch.randn(5, 3, 32))
+    assert rows.shape == (5, 10, 1, lay.chunk_size)
+    # the rows of one token come from separate slot projections, not near-copies
+    cos = nn.functional.cosine_similarity(rows[:, 0], rows[:, 1], dim=-1)
+    assert cos.abs().mean() < 0.6, cos.abs().mean()
+    rows[:, 1].sum().backward()  # row 1 is slot 1 of token 0: only slot 1's weights learn
+    grad = dec.ungroup.weight.grad.view(4, 32, 32)
+    assert grad[1].abs().sum() > 0
+    assert grad[0].abs().sum() == 0 and grad[2].abs().sum() == 0 and grad[3].abs().sum() == 0
+
+
+def test_grouped_hyper_policy_trains_and_rejects_a_bad_group_size():
+    hyper = build(rows_per_token=3)
+    params = hyper(task_batch(2, 16))[PARAMS_KEY]
+    assert params["0", "weight"].shape == (2, 8, 6)
+    loss = sum(v.pow(2).sum() for v in params.values(True, True))
+    loss.backward()
+    grads = [p.grad for p in hyper.parameters()]
+    assert all(g is not None for g in grads)
+    for bad in (0, -1):
+        with pytest.raises(ValueError, match="rows_per_token"):
+            build(rows_per_token=bad)
+    with pytest.raises(TypeError, match="rows_per_token"):
+        build(rows_per_token=2.0)
+
+
 def test_row_tokens_see_the_row_scale():
     from disc_modules.hyper import ParamTokenizer
     from disc_modules.keys import PARAM_TOKENS_KEY

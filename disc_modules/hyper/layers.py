@@ -10,7 +10,7 @@ from torch import nn
 
 from disc_modules.target import LinearLayout
 
-__all__ = ["CrossAttention", "RowEncoder", "RowDecoder", "check_task_inputs"]
+__all__ = ["CrossAttention", "RowEncoder", "RowDecoder", "check_task_inputs", "num_row_tokens"]
 
 
 class CrossAttention(nn.Module):
@@ -106,8 +106,15 @@ class CrossAttention(nn.Module):
         return x + self.ffn(self.norm_ff(x))
 
 
+def num_row_tokens(out_features: int, rows_per_token: int = 1) -> int:
+    """Tokens for a layer of ``out_features`` rows at ``rows_per_token`` rows each (rounded up)."""
+    if rows_per_token < 1:
+        raise ValueError(f"rows_per_token must be >= 1, got {rows_per_token}.")
+    return -(-out_features // rows_per_token)
+
+
 class RowEncoder(nn.Module):
-    """Encodes a layer's parameter rows into one token per row (output neuron).
+    """Encodes a layer's parameter rows into tokens: one per ``rows_per_token`` rows.
 
     Rows are scaled by ``sqrt(in_features)`` so that default-initialised weights
     reach the encoder at unit scale, embedded chunk by chunk, merged and
@@ -115,24 +122,34 @@ class RowEncoder(nn.Module):
     scale, so the log of the row's RMS is added back as a feature: the
     refinement can tell a row that grew from one that shrank.
 
+    With ``rows_per_token = g > 1`` the ``g`` row embeddings of consecutive
+    rows are concatenated and projected to one token (``g d -> d``, its own
+    weights per slot), so the simulators attend over ``g`` times fewer tokens
+    (attention cost falls ``g^2``-fold). A last group short of ``g`` rows is
+    padded with zero embeddings.
+
     Args:
         layout: the layer's token layout.
         d_model: token width.
+        rows_per_token: rows per token ``g`` (1: one token per output neuron, the paper's).
     """
 
-    def __init__(self, layout: LinearLayout, d_model: int):
+    def __init__(self, layout: LinearLayout, d_model: int, rows_per_token: int = 1):
         super().__init__()
         self.scale = math.sqrt(layout.in_features)
         self.row_len = layout.row_len
+        self.rows_per_token = rows_per_token
+        self.num_tokens = num_row_tokens(layout.out_features, rows_per_token)
         self.embed = nn.Linear(layout.chunk_size, d_model)
         self.merge = (
             nn.Linear(layout.num_chunks * d_model, d_model) if layout.num_chunks > 1 else None
         )
         self.norm = nn.LayerNorm(d_model)
         self.scale_embed = nn.Linear(1, d_model)
+        self.group = nn.Linear(rows_per_token * d_model, d_model) if rows_per_token > 1 else None
 
     def forward(self, rows: torch.Tensor) -> torch.Tensor:
-        """``(B, out, chunks, chunk_size)`` rows -> ``(B, out, d)`` tokens."""
+        """``(B, out, chunks, chunk_size)`` rows -> ``(B, ceil(out / g), d)`` tokens."""
         scaled = rows * self.scale
         tokens = self.embed(scaled)  # (B, out, chunks, d)
         if self.merge is not None:
@@ -141,11 +158,17 @@ class RowEncoder(nn.Module):
             tokens = tokens.squeeze(-2)
         # zero padding of the last chunk does not count towards the RMS
         rms = scaled.float().pow(2).sum((-1, -2)).div(self.row_len).add(1e-12).sqrt()  # (B, out)
-        return self.norm(tokens) + self.scale_embed(rms.log().unsqueeze(-1).to(tokens.dtype))
+        tokens = self.norm(tokens) + self.scale_embed(rms.log().unsqueeze(-1).to(tokens.dtype))
+        if self.group is None:
+            return tokens  # (B, out, d)
+        pad = self.num_tokens * self.rows_per_token - tokens.shape[1]
+        if pad:
+            tokens = F.pad(tokens, (0, 0, 0, pad))  # zero embeddings for the missing rows
+        return self.group(tokens.flatten(-2).unflatten(-1, (self.num_tokens, -1)))  # (B, G, d)
 
 
 class RowDecoder(nn.Module):
-    """Decodes one token per row into the row's values (the inverse of :class:`RowEncoder`).
+    """Decodes row tokens into the rows' values (the inverse of :class:`RowEncoder`).
 
     The normalised row token is projected to all ``num_chunks * chunk_size``
     values at once, so every chunk of a long row has its own output weights
@@ -153,26 +176,42 @@ class RowDecoder(nn.Module):
     result is divided by ``sqrt(in_features)`` so unit-scale outputs are
     weight-scale.
 
+    With ``rows_per_token = g > 1`` each token is first split into ``g`` row
+    embeddings by its own projection per slot (``d -> g d``), then each row
+    embedding is projected to its values as above; rows past ``out_features``
+    (the padding of the last group) are dropped.
+
     Args:
         layout: the layer's token layout.
         d_model: token width.
         init_scale: multiplies the output projection's default init (small
             values make the first generated parameters close to the base).
+        rows_per_token: rows per token ``g``.
     """
 
-    def __init__(self, layout: LinearLayout, d_model: int, init_scale: float = 1.0):
+    def __init__(
+        self, layout: LinearLayout, d_model: int, init_scale: float = 1.0, rows_per_token: int = 1
+    ):
         super().__init__()
         self.scale = 1.0 / math.sqrt(layout.in_features)
         self.chunks = (layout.num_chunks, layout.chunk_size)
+        self.out_features = layout.out_features
+        self.rows_per_token = rows_per_token
+        self.num_tokens = num_row_tokens(layout.out_features, rows_per_token)
         self.norm = nn.LayerNorm(d_model)
+        self.ungroup = nn.Linear(d_model, rows_per_token * d_model) if rows_per_token > 1 else None
         self.proj = nn.Linear(d_model, layout.num_chunks * layout.chunk_size)
         with torch.no_grad():
             self.proj.weight.mul_(init_scale)
             self.proj.bias.mul_(init_scale)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        """``(B, out, d)`` tokens -> ``(B, out, chunks, chunk_size)`` rows."""
-        return (self.proj(self.norm(tokens)) * self.scale).unflatten(-1, self.chunks)
+        """``(B, ceil(out / g), d)`` tokens -> ``(B, out, chunks, chunk_size)`` rows."""
+        x = self.norm(tokens)
+        if self.ungroup is not None:
+            x = self.ungroup(x).unflatten(-1, (self.rows_per_token, -1)).flatten(1, 2)
+            x = x[:, : self.out_features]  # (B, out, d)
+        return (self.proj(x) * self.scale).unflatten(-1, self.chunks)
 
 
 def check_task_inputs(tokens: torch.Tensor, mask: torch.Tensor, task_dim: int) -> None:

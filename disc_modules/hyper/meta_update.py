@@ -40,9 +40,10 @@ class MetaUpdate(TensorDictModuleBase):
         d_model: token width.
         gate: ``"sigmoid"`` or ``"exp"``.
         default_step_size: ``eta`` when the input has no ``step_size_key``.
+        rows_per_token: rows per pseudo-gradient token ``g`` (as the tokenizer's).
 
     Keyword Args:
-        pseudo_grads_key: input ``{i: (B, out_i, d)}``.
+        pseudo_grads_key: input ``{i: (B, ceil(out_i / g), d)}``.
         params_key: parameters read and overwritten with the updated ones.
         step_size_key: input ``(B,)`` schedule value ``eta_t`` (optional).
     """
@@ -53,6 +54,7 @@ class MetaUpdate(TensorDictModuleBase):
         d_model: int,
         gate: str = "sigmoid",
         default_step_size: float = 1e-2,
+        rows_per_token: int = 1,
         *,
         pseudo_grads_key: NestedKey = PSEUDO_GRADS_KEY,
         params_key: NestedKey = PARAMS_KEY,
@@ -66,7 +68,9 @@ class MetaUpdate(TensorDictModuleBase):
         self.default_step_size = default_step_size
         self.in_keys = [pseudo_grads_key, params_key, step_size_key]
         self.out_keys = [params_key]
-        self.decoders = nn.ModuleList([RowDecoder(lay, d_model) for lay in spec.layers])
+        self.decoders = nn.ModuleList(
+            [RowDecoder(lay, d_model, rows_per_token=rows_per_token) for lay in spec.layers]
+        )
         self.step_logit = nn.Parameter(torch.zeros(len(spec.layers)))
 
     def layer_gates(self) -> torch.Tensor:

@@ -44,6 +44,11 @@ class HyperConfig:
             (the first generated parameters differ from the base by about this
             fraction of the default initialisation).
         dropout: dropout inside the attention blocks.
+        rows_per_token: parameter rows per token ``g`` in the WIN, the
+            tokenizer and the meta-update (1: one token per output neuron, the
+            paper's). The simulators then attend over ``g`` times fewer tokens
+            per layer (``g^2`` less attention); each token's rows get their own
+            slot projections (see :class:`~disc_modules.hyper.layers.RowEncoder`).
     """
 
     task_dim: int = 384
@@ -59,6 +64,7 @@ class HyperConfig:
     step_gate: str = "sigmoid"
     win_init_scale: float = 0.1
     dropout: float = 0.0
+    rows_per_token: int = 1
 
 
 class TaskProjection(TensorDictModule):
@@ -222,6 +228,10 @@ class HyperPolicy(TensorDictSequential):
         c = config
         if c.num_steps < 0:
             raise ValueError(f"num_steps must be >= 0, got {c.num_steps}.")
+        if isinstance(c.rows_per_token, bool) or not isinstance(c.rows_per_token, int):
+            raise TypeError(f"rows_per_token must be an int, got {c.rows_per_token!r}.")
+        if c.rows_per_token < 1:
+            raise ValueError(f"rows_per_token must be >= 1, got {c.rows_per_token}.")
         if c.d_model % c.num_heads:
             raise ValueError(f"d_model={c.d_model} is not divisible by num_heads={c.num_heads}.")
         if c.step_gate not in STEP_GATES:
@@ -236,10 +246,13 @@ class HyperPolicy(TensorDictSequential):
             c.win_self_attention,
             c.dropout,
             init_scale=c.win_init_scale,
+            rows_per_token=c.rows_per_token,
         )
         block_args = (spec, c.d_model, c.num_heads, c.ffn_mult, c.dropout)
         if c.share_steps and c.num_steps:
-            shared = RefinementStep.build(*block_args, gate=c.step_gate)
+            shared = RefinementStep.build(
+                *block_args, gate=c.step_gate, rows_per_token=c.rows_per_token
+            )
             steps = [
                 RefinementStep(
                     shared.tokenizer, shared.forward_sim, shared.backward_sim, shared.meta_update, s
@@ -248,7 +261,10 @@ class HyperPolicy(TensorDictSequential):
             ]
         else:
             steps = [
-                RefinementStep.build(*block_args, step_size=s, gate=c.step_gate) for s in sizes
+                RefinementStep.build(
+                    *block_args, step_size=s, gate=c.step_gate, rows_per_token=c.rows_per_token
+                )
+                for s in sizes
             ]
         policy = cls(spec, c.task_dim, TaskProjection(c.task_dim, c.d_model), win, steps)
         policy.config = c

@@ -38,21 +38,23 @@ def cosine_step_sizes(
 
 
 class ParamTokenizer(TensorDictModuleBase):
-    """Current parameters -> one token per row of each layer (``omega_i``).
+    """Current parameters -> row tokens of each layer (``omega_i``).
 
     Args:
         spec: the target layout.
         d_model: token width.
+        rows_per_token: rows per token ``g`` (1: one token per row, the paper's).
 
     Keyword Args:
         params_key: input parameter TensorDict.
-        param_tokens_key: output ``{i: (B, out_i, d)}``.
+        param_tokens_key: output ``{i: (B, ceil(out_i / g), d)}``.
     """
 
     def __init__(
         self,
         spec: TargetSpec,
         d_model: int,
+        rows_per_token: int = 1,
         *,
         params_key: NestedKey = PARAMS_KEY,
         param_tokens_key: NestedKey = PARAM_TOKENS_KEY,
@@ -61,7 +63,9 @@ class ParamTokenizer(TensorDictModuleBase):
         self.spec = spec
         self.in_keys = [params_key]
         self.out_keys = [param_tokens_key]
-        self.encoders = nn.ModuleList([RowEncoder(lay, d_model) for lay in spec.layers])
+        self.encoders = nn.ModuleList(
+            [RowEncoder(lay, d_model, rows_per_token) for lay in spec.layers]
+        )
         self.layer_embed = nn.Parameter(torch.randn(len(spec.layers), d_model) * 0.02)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -183,12 +187,13 @@ class RefinementStep(TensorDictSequential):
         dropout: float = 0.0,
         step_size: float = 1e-2,
         gate: str = "sigmoid",
+        rows_per_token: int = 1,
     ) -> RefinementStep:
         """A step with freshly initialised blocks and default keys."""
         return cls(
-            ParamTokenizer(spec, d_model),
+            ParamTokenizer(spec, d_model, rows_per_token),
             ForwardSimulator(spec, d_model, num_heads, ffn_mult, dropout),
             BackwardSimulator(spec, d_model, num_heads, ffn_mult, dropout),
-            MetaUpdate(spec, d_model, gate=gate),
+            MetaUpdate(spec, d_model, gate=gate, rows_per_token=rows_per_token),
             step_size=step_size,
         )

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from disc_modules.hyper.layers import CrossAttention, RowDecoder
+from disc_modules.hyper.layers import CrossAttention, RowDecoder, num_row_tokens
 from disc_modules.keys import PARAMS_KEY, TASK_EMBED_KEY, TASK_MASK_KEY
 from disc_modules.target import TargetSpec
 
@@ -38,6 +38,8 @@ class WeightInitNetwork(TensorDictModuleBase):
             is cheaper for targets with thousands of rows.
         dropout: dropout inside the decoder.
         init_scale: scale of the decoders' initial output projection.
+        rows_per_token: parameter rows per query token ``g`` (1: one per row, the
+            paper's); see :class:`~disc_modules.hyper.layers.RowDecoder`.
 
     Keyword Args:
         task_embed_key: input ``(B, L, d)`` task embedding.
@@ -55,6 +57,7 @@ class WeightInitNetwork(TensorDictModuleBase):
         self_attention: bool = True,
         dropout: float = 0.0,
         init_scale: float = 0.1,
+        rows_per_token: int = 1,
         *,
         task_embed_key: NestedKey = TASK_EMBED_KEY,
         task_mask_key: NestedKey = TASK_MASK_KEY,
@@ -64,8 +67,9 @@ class WeightInitNetwork(TensorDictModuleBase):
         self.spec = spec
         self.in_keys = [task_embed_key, task_mask_key]
         self.out_keys = [params_key]
+        self.num_tokens = [num_row_tokens(lay.out_features, rows_per_token) for lay in spec.layers]
         self.row_queries = nn.ParameterList(
-            [nn.Parameter(torch.randn(lay.out_features, d_model) * 0.02) for lay in spec.layers]
+            [nn.Parameter(torch.randn(n, d_model) * 0.02) for n in self.num_tokens]
         )
         self.layer_embed = nn.Parameter(torch.randn(len(spec.layers), d_model) * 0.02)
         if self_attention:
@@ -90,7 +94,10 @@ class WeightInitNetwork(TensorDictModuleBase):
             )
         self.out_norm = nn.LayerNorm(d_model)
         self.decoders = nn.ModuleList(
-            [RowDecoder(lay, d_model, init_scale=init_scale) for lay in spec.layers]
+            [
+                RowDecoder(lay, d_model, init_scale=init_scale, rows_per_token=rows_per_token)
+                for lay in spec.layers
+            ]
         )
         base = spec.init_params(1)[0]
         self.base = nn.ParameterList(
@@ -111,8 +118,8 @@ class WeightInitNetwork(TensorDictModuleBase):
         batch = embed.shape[0]
         queries = torch.cat(
             [q + self.layer_embed[i] for i, q in enumerate(self.row_queries)], 0
-        )  # (N_rows, d)
-        x = queries.unsqueeze(0).expand(batch, -1, -1)  # (B, N_rows, d)
+        )  # (N_tokens, d)
+        x = queries.unsqueeze(0).expand(batch, -1, -1)  # (B, N_tokens, d)
         if self.decoder is not None:
             for layer in self.decoder.layers:
                 x = _decoder_layer(layer, x, embed, mask)
@@ -120,12 +127,7 @@ class WeightInitNetwork(TensorDictModuleBase):
             for block in self.cross:
                 x = block(x, embed, key_mask=mask)
         x = self.out_norm(x)
-        rows = [
-            dec(t)
-            for dec, t in zip(
-                self.decoders, x.split([lay.out_features for lay in self.spec.layers], 1)
-            )
-        ]
+        rows = [dec(t) for dec, t in zip(self.decoders, x.split(self.num_tokens, 1))]
         # Parameter arithmetic in fp32 whatever the autocast context: in bf16,
         # 1 + delta rounds to 1 for |delta| < 2^-8 and every task would start alike.
         with torch.autocast(embed.device.type, enabled=False):
