@@ -47,13 +47,15 @@ PRESETS: dict[str, Preset] = {
         TargetMLPConfig(256, 4),
     ),
     # `cpu` with four parameter rows per token: the simulators attend over a
-    # quarter of the tokens (1/16 of the attention), and d = 60 keeps the
-    # trainable count within 3% of `cpu`'s (docs/architecture.md).
+    # quarter of the tokens (1/16 of the attention). d = 60 and a 1-layer WIN
+    # pay for the slot projections: 1,164,834 trainable against `cpu`'s
+    # 1,161,274, and every baseline's matched width is the same for both
+    # (python -m disc_modules.policies --preset cpu_g4; docs/architecture.md).
     "cpu_g4": Preset(
         HyperConfig(
             d_model=60,
             num_heads=4,
-            win_layers=2,
+            win_layers=1,
             num_steps=1,
             win_self_attention=False,
             rows_per_token=4,
