@@ -1,6 +1,8 @@
 """Success rates with bootstrap intervals, and paired comparisons of two results files.
 
     python -m disc_modules.stats results/a.json results/b.json
+    python -m disc_modules.stats --runs a_seed0.json a_seed1.json --against b_seed0.json \
+        b_seed1.json --labels A B --results results/a_vs_b.json    # seed by seed, pooled
 
 Both files must come from ``recipes/bc_metaworld.py`` (or share its ``per_task``
 layout with per-episode ``outcomes``) and cover the same tasks and evaluation
@@ -24,6 +26,7 @@ __all__ = [
     "episode_outcomes",
     "success_interval",
     "paired_difference",
+    "paired_seeds_difference",
     "run_interval",
     "paired_run_difference",
 ]
@@ -76,6 +79,102 @@ def paired_difference(first: dict, second: dict, seed: int = 0) -> dict:
         "ci95": [float(out["ci_low"]), float(out["ci_high"])],
         "probability_of_improvement": float(out["probability_of_improvement"]),
     }
+
+
+def paired_seeds_difference(first: list[dict], second: list[dict], seed: int = 0) -> dict:
+    """``first - second`` over several training seeds: run ``k`` of each side is paired.
+
+    Each pair must cover the same tasks, episodes and configurations (as
+    :func:`paired_difference` checks); the episodes of all pairs are pooled into one
+    paired bootstrap, as the comparison runner's tables do (``recipes/compare_metaworld.py``).
+
+    Raises:
+        ValueError: the sides hold different numbers of runs, or a pair is not paired.
+    """
+    from torchrl.collectors import paired_comparison
+
+    if len(first) != len(second) or not first:
+        raise ValueError(
+            f"pair the runs seed by seed: got {len(first)} against {len(second)} results files."
+        )
+    for a, b in zip(first, second):
+        paired_difference(a, b)  # raises if this pair is not on the same configurations
+    mine = torch.cat([episode_outcomes(r)[1] for r in first])
+    theirs = torch.cat([episode_outcomes(r)[1] for r in second])
+    out = paired_comparison(mine, theirs, generator=torch.Generator().manual_seed(seed))
+    return {
+        "difference": float(out["estimate"]),
+        "ci95": [float(out["ci_low"]), float(out["ci_high"])],
+        "probability_of_improvement": float(out["probability_of_improvement"]),
+        "episodes": int(mine.numel()),
+    }
+
+
+def _pooled_interval(records: list[dict], seed: int = 0) -> dict:
+    from torchrl.collectors import bootstrap_estimate
+
+    wins = torch.cat([episode_outcomes(r)[1] for r in records])
+    est = bootstrap_estimate(wins, statistic="mean", generator=torch.Generator().manual_seed(seed))
+    return {"mean": float(est["estimate"]), "ci95": [float(est["ci_low"]), float(est["ci_high"])]}
+
+
+def _seeds_report(ns) -> None:
+    """``--runs ... --against ...``: per-run and pooled success, the paired difference."""
+    from disc_modules.guards import UsageError, check_results_path
+    from disc_modules.provenance import provenance, provenance_line
+    from disc_modules.report import write_json_and_markdown
+
+    if ns.results:
+        try:
+            check_results_path(ns.results, ns.overwrite)
+        except UsageError as err:
+            raise SystemExit(f"error: {err}") from None
+    labels = ns.labels or ["runs", "against"]
+    sides = {
+        label: [(path, json.loads(Path(path).read_text())) for path in paths]
+        for label, paths in zip(labels, (ns.runs, ns.against))
+    }
+    try:
+        diff = paired_seeds_difference(*[[r for _, r in runs] for runs in sides.values()])
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
+    record = {**provenance(), "sides": {}, "difference": diff}
+    lines = [
+        f"# {labels[0]} against {labels[1]}, paired seed by seed",
+        "",
+        "| side | success [95% CI] | per run | train seeds |",
+        "|---|---|---|---|",
+    ]
+    for label, runs in sides.items():
+        pooled = _pooled_interval([r for _, r in runs])
+        train_seeds = [r.get("seeds", {}).get("train_seed") for _, r in runs]
+        record["sides"][label] = {
+            "files": [p for p, _ in runs],
+            "per_run": [r["overall"] for _, r in runs],
+            "train_seeds": train_seeds,
+            **pooled,
+        }
+        per_run = ", ".join(f"{100 * r['overall']:.1f}" for _, r in runs)
+        lines.append(
+            f"| {label} | {100 * pooled['mean']:.1f} [{100 * pooled['ci95'][0]:.1f}, "
+            f"{100 * pooled['ci95'][1]:.1f}] | {per_run} | {train_seeds} |"
+        )
+    lo, hi = diff["ci95"]
+    lines += [
+        "",
+        f"Paired difference ({labels[0]} - {labels[1]}) over {diff['episodes']} episodes: "
+        f"**{100 * diff['difference']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]**, "
+        f"P({labels[0]} better on a configuration) {diff['probability_of_improvement']:.2f}.",
+        "",
+        "Files: " + "; ".join(f"{k}: {', '.join(v['files'])}" for k, v in record["sides"].items()),
+        "",
+        provenance_line(record),
+        "",
+    ]
+    text = "\n".join(lines)
+    if ns.results:
+        write_json_and_markdown(Path(ns.results), record, text)
+    print(text)
 
 
 def _two_stage_means(values: torch.Tensor, num_resamples: int, seed: int) -> torch.Tensor:
@@ -150,11 +249,28 @@ def main(argv=None) -> None:
 
     parser = argparse.ArgumentParser(
         description="Success with a 95%% bootstrap interval of two results files, and their "
-        "paired difference on the configurations both evaluated."
+        "paired difference on the configurations both evaluated; or, with --runs and "
+        "--against, of two sets of training seeds paired run by run."
     )
-    parser.add_argument("first", help="a results JSON (with per-episode outcomes)")
-    parser.add_argument("second", help="another results JSON on the same configurations")
+    parser.add_argument("first", nargs="?", help="a results JSON (with per-episode outcomes)")
+    parser.add_argument("second", nargs="?", help="another results JSON on the same configurations")
+    parser.add_argument("--runs", nargs="+", default=None, help="results JSONs, one per seed")
+    parser.add_argument(
+        "--against", nargs="+", default=None, help="the other side's JSONs, in the same seed order"
+    )
+    parser.add_argument("--labels", nargs=2, default=None, help="names of the two sides")
+    parser.add_argument(
+        "--results", default=None, help="with --runs: write this JSON and a Markdown beside it"
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --results")
     ns = parser.parse_args(argv)
+    if ns.runs or ns.against:
+        if not (ns.runs and ns.against) or ns.first:
+            parser.error("give --runs and --against together, without positional files.")
+        _seeds_report(ns)
+        return
+    if not (ns.first and ns.second):
+        parser.error("give two results files, or --runs ... --against ....")
     args = [ns.first, ns.second]
     first, second = (json.loads(Path(p).read_text()) for p in args)
     for path, rec in zip(args, (first, second)):

@@ -213,8 +213,19 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
 
 
 def train(
-    args: Args, env_config: MetaWorldConfig, text: FrozenTextEncoder, device: torch.device
+    args: Args,
+    env_config: MetaWorldConfig,
+    text: FrozenTextEncoder,
+    device: torch.device,
+    timings: dict | None = None,
 ) -> Path:
+    """Collect the demos (once; a finished store is reused), train, save the policy file.
+
+    ``timings``: gets ``collect_seconds`` (near 0 when the store was already complete).
+    """
+    import time
+
+    t0 = time.perf_counter()
     data_dir = args.data_dir or f"data/{suite(args).name}/{args.obs}_d{args.demos}"
     if args.post_success_steps and not args.data_dir:
         data_dir += f"_post{args.post_success_steps}"
@@ -226,6 +237,8 @@ def train(
         ),
         progress=args.progress,
     )  # fmt: skip
+    if timings is not None:
+        timings["collect_seconds"] = time.perf_counter() - t0
     if args.obs == "pixels":  # one memory-mapped copy with the chunks, sampled from disk
         memmap_dir = Path(args.out_dir) / "buffer"
         demos = load_demos(data_dir, args.tasks, args.instruction_style, memmap_dir, args.horizon)
@@ -251,9 +264,17 @@ def _train_stats(args: Args) -> dict:
 
 
 def write_results(
-    args: Args, result: dict, checkpoint: Path, train_seconds: float | None, started: dict
+    args: Args,
+    result: dict,
+    checkpoint: Path,
+    train_seconds: float | None,
+    started: dict,
+    timings: dict | None = None,
 ) -> Path:
-    """``started``: :func:`provenance` taken when the run began (the code that trained)."""
+    """``started``: :func:`provenance` taken when the run began (the code that trained).
+
+    ``timings``: ``collect_seconds`` and ``wall_seconds`` (the whole run, this process).
+    """
     results = results_path(args)
     trained = _train_stats(args) if train_seconds else {}  # read once; eval-only runs: none
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
@@ -291,7 +312,8 @@ def write_results(
         },
         "args": asdict(args),
         "eval_seconds": result["seconds"],
-        "train_seconds": train_seconds,
+        "train_seconds": train_seconds,  # collection included
+        **(timings or {}),
         "train_diagnostics": trained.get("diagnostics"),
         # the step loop over every process of a resumed run (train_seconds: this process,
         # demo collection included)
@@ -471,6 +493,8 @@ def main(argv=None, args_class: type = Args) -> dict:
     plain_logs()  # no ANSI colour codes in log files
     import time
 
+    wall0 = time.perf_counter()
+    timings: dict = {}
     started = provenance()  # the commit and command of the code that runs, not of a later HEAD
     args = parse_dataclass(args_class, argv)
     if args.threads:
@@ -500,7 +524,7 @@ def main(argv=None, args_class: type = Args) -> dict:
         checkpoint = Path(args.checkpoint)
     else:
         t0 = time.perf_counter()
-        checkpoint = train(args, env_config, text, device)
+        checkpoint = train(args, env_config, text, device, timings)
         train_seconds = time.perf_counter() - t0
     try:
         policy = load_policy(checkpoint, text).to(device)
@@ -552,7 +576,8 @@ def main(argv=None, args_class: type = Args) -> dict:
             device=device,
             progress=args.progress,
         )
-    path = write_results(args, result, checkpoint, train_seconds, started)
+    timings["wall_seconds"] = time.perf_counter() - wall0
+    path = write_results(args, result, checkpoint, train_seconds, started, timings)
     summary = json.loads(path.read_text())
     print(path.with_suffix(".md").read_text())
     return summary

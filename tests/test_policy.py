@@ -243,3 +243,25 @@ def test_auto_preset_is_paper_on_cuda_and_cpu_otherwise():
     assert resolve_preset("cpu", on_cuda=True) == "cpu"  # a named preset is kept
     with pytest.raises(ValueError, match="Unknown preset 'gpu'"):
         resolve_preset("gpu", on_cuda=True)
+
+
+def test_grouped_cpu_preset_keeps_the_trainable_budget_of_cpu(text_encoder):
+    """cpu_g4 may replace cpu only at the same budget: within 1% of its trainable count,
+    and every baseline's matched width (the comparison's runs) the same at both presets."""
+    from disc_modules.policies import matched_sizes, policy_size
+    from disc_modules.presets import PRESETS
+
+    assert PRESETS["cpu_g4"].hyper.rows_per_token == 4
+    assert PRESETS["cpu_g4"].target == PRESETS["cpu"].target  # the same generated policy
+    cpu = matched_sizes("cpu", "metaworld_state", text_encoder)
+    budget = policy_size("disc", None, "cpu_g4", text_encoder=text_encoder)
+    assert abs(budget / cpu["disc"][1] - 1) < 0.01, (budget, cpu["disc"])
+    for name, (width, _) in cpu.items():
+        if name == "disc":
+            continue
+        step = 8 if name == "octo" else 4  # match_width's grid (policies.matched_sizes)
+        miss = {
+            w: abs(policy_size(name, w, "cpu_g4", text_encoder=text_encoder) - budget)
+            for w in (width - step, width, width + step)
+        }
+        assert min(miss, key=miss.get) == width, (name, miss)  # the same width is matched

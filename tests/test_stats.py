@@ -64,3 +64,34 @@ def test_paired_run_difference_pairs_episode_by_episode():
         paired_run_difference(first, [r[:2] for r in second])
     with pytest.raises(ValueError, match="same"):
         run_interval([[1, 0], [1]])
+
+
+def test_seeds_are_paired_run_by_run_and_pooled(tmp_path):
+    import json
+
+    from disc_modules.stats import main, paired_seeds_difference
+
+    a = [_record({"reach": [1, 1, 1, 1]}), _record({"reach": [1, 1, 0, 1]})]
+    b = [_record({"reach": [1, 0, 1, 0]}), _record({"reach": [0, 0, 0, 1]})]
+    d = paired_seeds_difference(a, b)
+    assert d["difference"] == pytest.approx((7 - 3) / 8) and d["episodes"] == 8
+    with pytest.raises(ValueError, match="seed by seed"):
+        paired_seeds_difference(a, b[:1])
+    with pytest.raises(ValueError, match="different configurations"):
+        paired_seeds_difference(a, [b[0], _record({"reach": [0, 0, 0, 1]}, "k in [4, 8)")])
+    files = []
+    for i, rec in enumerate(a + b):
+        path = tmp_path / f"r{i}.json"
+        path.write_text(
+            json.dumps({**rec, "overall": sum(rec["per_task"]["reach"]["outcomes"]) / 4})
+        )
+        files.append(str(path))
+    out = tmp_path / "a_vs_b.json"
+    argv = ["--runs", *files[:2], "--against", *files[2:], "--labels", "A", "B"]
+    main([*argv, "--results", str(out)])
+    record = json.loads(out.read_text())
+    assert record["difference"]["difference"] == pytest.approx(0.5)
+    assert record["sides"]["A"]["per_run"] == [1.0, 0.75] and "git_commit" in record
+    assert "+50.0 points" in out.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit, match="already exists"):  # a written result is kept
+        main([*argv, "--results", str(out)])
