@@ -1,4 +1,5 @@
-"""Named configurations: ``paper`` (the authors' sizes, for a GPU) and ``cpu`` (a laptop)."""
+"""Named configurations: ``paper`` (the authors' sizes, for a GPU), ``cpu`` (a laptop) and
+``cpu_g4`` (``cpu`` at the same trainable size with four parameter rows per token)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ __all__ = [
     "Preset",
     "PRESETS",
     "resolve_preset",
+    "recorded_preset",
     "build_disc_policy",
     "libero_obs_config",
     "metaworld_obs_config",
@@ -66,18 +68,38 @@ PRESETS: dict[str, Preset] = {
 
 
 def resolve_preset(preset: str, on_cuda: bool) -> str:
-    """The preset a recipe's ``--preset`` names: ``auto`` is ``paper`` on CUDA, else ``cpu``.
+    """The preset a recipe's ``--preset`` names: ``auto`` is ``paper`` on CUDA, else ``cpu_g4``.
 
-    Recipes record this resolved name, so a comparison can tell which sizes a run had.
+    ``cpu_g4`` trains 2.3x faster than ``cpu`` at the same trainable size and scored
+    +0.9 [-0.1, +1.9] points against it on ML45 state, seeds 0-1
+    (results/metaworld_ml45_state_g4_vs_cpu.md). Recipes record this resolved name,
+    so a comparison can tell which sizes a run had.
 
     Raises:
         ValueError: ``preset`` is neither ``auto`` nor a key of :data:`PRESETS`.
     """
     if preset == "auto":
-        return "paper" if on_cuda else "cpu"
+        return "paper" if on_cuda else "cpu_g4"
     if preset not in PRESETS:
         raise ValueError(f"Unknown preset {preset!r}; choose auto or one of {list(PRESETS)}.")
     return preset
+
+
+def recorded_preset(record: dict) -> str:
+    """The preset a recipe's results record ran with, resolved.
+
+    Records name it at top level (``"preset"``, since ``auto`` became ``cpu_g4`` on
+    CPU); an older record has only its ``args``, where ``auto`` meant ``paper`` on
+    CUDA and ``cpu`` otherwise.
+    """
+    if "preset" in record:
+        return record["preset"]
+    run = record.get("args", {})
+    preset = run.get("preset", "auto")
+    if preset != "auto":
+        return preset
+    on_gpu = bool(record.get("machine", {}).get("cuda")) and run.get("device") != "cpu"
+    return "paper" if on_gpu else "cpu"
 
 
 def libero_obs_config(
@@ -147,7 +169,11 @@ def _print_sizes() -> None:  # pragma: no cover - documentation helper
     from disc_modules.language import FrozenTextEncoder
 
     text = FrozenTextEncoder.from_config()
-    rows = [("paper", libero_obs_config(), 7), ("cpu", metaworld_obs_config(), 4)]
+    rows = [
+        ("paper", libero_obs_config(), 7),
+        ("cpu", metaworld_obs_config(), 4),
+        ("cpu_g4", metaworld_obs_config(), 4),
+    ]
     print(
         "| preset | target | generated params / task | hypernetwork params | obs encoder params |"
     )

@@ -81,7 +81,7 @@ class Args:
     width: int | None = arg(None, "the baseline's size knob")
     preset: str = arg(
         "auto",
-        "cpu, paper, or auto (paper on CUDA, cpu otherwise)",
+        "a preset of disc_modules.presets, or auto (paper on CUDA, cpu_g4 otherwise)",
         choices=["auto", "cpu", "paper"],
     )
     image_size: int = arg(128, "stored / rendered image side")

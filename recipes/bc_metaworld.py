@@ -87,7 +87,7 @@ class Args:
     width: int | None = arg(None, "the baseline's size knob (see python -m disc_modules.policies)")
     preset: str = arg(
         "auto",
-        "model size: a preset of disc_modules.presets, or auto (paper on CUDA, cpu otherwise)",
+        "model size: a preset of disc_modules.presets, or auto (paper on CUDA, cpu_g4 otherwise)",
         choices=["auto", *PRESETS],
     )
     num_steps: int | None = arg(None, "refinement steps T (default: the preset's)")
@@ -276,6 +276,7 @@ def write_results(
     ``timings``: ``collect_seconds`` and ``wall_seconds`` (the whole run, this process).
     """
     results = results_path(args)
+    build = read_build(checkpoint)
     trained = _train_stats(args) if train_seconds else {}  # read once; eval-only runs: none
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
     if shared_scene(args):
@@ -296,7 +297,8 @@ def write_results(
         "policy": args.policy,
         "checkpoint": str(checkpoint),
         "checkpoint_sha256": file_sha256(Path(checkpoint)),
-        "policy_revision": policy_revision(args.policy, read_build(checkpoint)),
+        "policy_revision": policy_revision(args.policy, build),
+        "preset": build["preset"],  # resolved (--preset auto names no sizes)
         "observation": args.obs,
         "episodes_per_task": args.eval_episodes,
         "seeds": {

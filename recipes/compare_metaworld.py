@@ -50,6 +50,7 @@ from disc_modules.policies import (  # noqa: E402
     policy_revision,
     policy_size,
 )
+from disc_modules.presets import PRESETS  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
 RECIPES = {
@@ -98,7 +99,7 @@ class Args:
         None, "shared scene: scenes of each run's language-swap matrix (default: the recipe's, 20)"
     )
     preset: str = arg(
-        "cpu", "DISC preset whose trainable count every baseline matches", choices=["cpu", "paper"]
+        "cpu", "DISC preset whose trainable count every baseline matches", choices=sorted(PRESETS)
     )
     threads: int | None = arg(
         None, "torch CPU threads per run (1 when another job shares a small machine)"
@@ -246,7 +247,7 @@ def policy_command(
         "--eval-episodes", str(args.eval_episodes),
         "--chunk-mode", args.chunk_mode,
         "--seed", str(seed),
-        "--device", "cpu" if args.preset == "cpu" else "auto",
+        "--device", "auto" if args.preset == "paper" else "cpu",
         "--out-dir", str(Path(args.out_dir) / run_name(name, seed)),
         "--results", str(result),
         "--demos", str(args.demos),

@@ -47,7 +47,7 @@ from disc_modules.cli import arg, parse_dataclass, same_recipe_settings  # noqa:
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
-from disc_modules.presets import resolve_preset  # noqa: E402
+from disc_modules.presets import recorded_preset  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.stats import paired_difference, success_interval  # noqa: E402
 
@@ -182,8 +182,7 @@ def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | N
                 f"evaluated on {found[1]} instructions: not that cell."
             )
         cmd = cell_command(args, variant, trained, evaluated)
-        on_gpu = bool(record.get("machine", {}).get("cuda")) and run.get("device") != "cpu"
-        run = {**run, "preset": resolve_preset(run.get("preset", "auto"), on_gpu)}
+        run = {**run, "preset": recorded_preset(record)}
         if not same_recipe_settings(RECIPE, run, cmd, REUSE_SKIP):
             raise SystemExit(
                 f"--reuse {name}={reuse[name]} was run with other settings than this cell "

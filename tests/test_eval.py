@@ -259,6 +259,10 @@ def test_recipe_smoke_run_writes_results(tmp_path):
     assert 0.0 <= record["overall"] <= 1.0 and record["episodes_per_task"] == 1
     for field in ("command", "git_commit", "machine", "seeds", "per_category"):
         assert field in record
+    assert record["preset"] == "cpu_g4"  # --preset auto, resolved on a CPU
+    # the whole run's time and its parts: demos collected here, then training, evaluation
+    assert 0 < record["collect_seconds"] < record["train_seconds"] < record["wall_seconds"]
+    assert record["eval_seconds"] < record["wall_seconds"]
     assert results.with_suffix(".md").exists()
     assert (tmp_path / "run" / "policy.safetensors").exists()
     # the same command with the same --seed on the same demos: bit-identical weights

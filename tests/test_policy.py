@@ -235,11 +235,11 @@ def test_chunked_generation_matches_one_batch(cpu_policy):
         torch.testing.assert_close(chunked.get(key), value, atol=1e-5, rtol=1e-4)
 
 
-def test_auto_preset_is_paper_on_cuda_and_cpu_otherwise():
+def test_auto_preset_is_paper_on_cuda_and_cpu_g4_otherwise():
     from disc_modules.presets import resolve_preset
 
     assert resolve_preset("auto", on_cuda=True) == "paper"
-    assert resolve_preset("auto", on_cuda=False) == "cpu"
+    assert resolve_preset("auto", on_cuda=False) == "cpu_g4"
     assert resolve_preset("cpu", on_cuda=True) == "cpu"  # a named preset is kept
     with pytest.raises(ValueError, match="Unknown preset 'gpu'"):
         resolve_preset("gpu", on_cuda=True)
@@ -265,3 +265,13 @@ def test_grouped_cpu_preset_keeps_the_trainable_budget_of_cpu(text_encoder):
             for w in (width - step, width, width + step)
         }
         assert min(miss, key=miss.get) == width, (name, miss)  # the same width is matched
+
+
+def test_a_record_names_its_resolved_preset_and_older_ones_meant_cpu_by_auto():
+    from disc_modules.presets import recorded_preset
+
+    assert recorded_preset({"preset": "cpu_g4", "args": {"preset": "auto"}}) == "cpu_g4"
+    legacy = {"args": {"preset": "auto", "device": "auto"}, "machine": {"cuda": None}}
+    assert recorded_preset(legacy) == "cpu"  # before cpu_g4, auto on a CPU was cpu
+    assert recorded_preset({**legacy, "machine": {"cuda": "H100"}}) == "paper"
+    assert recorded_preset({"args": {"preset": "cpu"}}) == "cpu"
