@@ -52,7 +52,7 @@ from disc_modules.guards import (  # noqa: E402
 from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy, policy_revision  # noqa: E402
-from disc_modules.presets import libero_obs_config, resolve_preset  # noqa: E402
+from disc_modules.presets import PRESETS, libero_obs_config, resolve_preset  # noqa: E402
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.report import write_report  # noqa: E402
 from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
@@ -82,7 +82,7 @@ class Args:
     preset: str = arg(
         "auto",
         "a preset of disc_modules.presets, or auto (paper on CUDA, cpu_g4 otherwise)",
-        choices=["auto", "cpu", "paper"],
+        choices=["auto", *PRESETS],
     )
     image_size: int = arg(128, "stored / rendered image side")
     fast_render: bool = arg(
