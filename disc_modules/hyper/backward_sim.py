@@ -39,7 +39,9 @@ class BackwardSimulator(TensorDictModuleBase):
       the lower layer are the queries instead and the gradients the values.)
 
     ``J_h_1`` and ``g_0`` would only feed the input features, which have no
-    parameters, so they are not built (no dead parameters).
+    parameters, so they are not built (no dead parameters). With
+    ``HyperConfig.rows_per_token = g`` a token stands for ``g`` rows (neurons), so
+    ``out_i`` below reads ``ceil(out_i / g)``.
 
     Args:
         spec: the target layout.

@@ -30,6 +30,10 @@ class ForwardSimulator(TensorDictModuleBase):
         ffn_mult: feed-forward width in multiples of d.
         dropout: attention / FFN dropout.
 
+    With ``HyperConfig.rows_per_token = g`` every row token stands for ``g``
+    consecutive rows, so ``out_i`` below reads ``ceil(out_i / g)``: the block
+    attends over whatever tokens it is given.
+
     Keyword Args:
         param_tokens_key: input ``{i: (B, out_i, d)}`` row tokens.
         task_embed_key, task_mask_key: task embedding and mask.
