@@ -30,9 +30,20 @@ def markdown_table(record: dict, category_order: tuple[str, ...], category_of) -
         lines.append(
             f"| {task} | {category_of(task)} | {100 * row['success']:.0f}% | {row['mean_length']:.0f} |"
         )
+    times = [
+        f"{label} {record[key] / 60:.1f} min"
+        for key, label in (
+            ("collect_seconds", "demos"),
+            ("train_seconds", "demos + training"),
+            ("eval_seconds", "evaluation"),
+            ("wall_seconds", "whole run"),
+        )
+        if record.get(key) is not None
+    ]
     m = record["machine"]
     lines += [
         "",
+        *([f"Time: {', '.join(times)}  "] if times else []),
         f"Command: `{record['command']}`  ",
         f"Commit: `{record['git_commit']}`{' (dirty tree)' if record['git_dirty'] else ''}  ",
         f"Machine: {m['processor']}, {m['cpu_count']} CPUs, CUDA: {m['cuda']}  ",

@@ -263,7 +263,7 @@ def test_recipe_smoke_run_writes_results(tmp_path):
     # the whole run's time and its parts: demos collected here, then training, evaluation
     assert 0 < record["collect_seconds"] < record["train_seconds"] < record["wall_seconds"]
     assert record["eval_seconds"] < record["wall_seconds"]
-    assert results.with_suffix(".md").exists()
+    assert "whole run" in results.with_suffix(".md").read_text()
     assert (tmp_path / "run" / "policy.safetensors").exists()
     # the same command with the same --seed on the same demos: bit-identical weights
     twin = [tmp_path / "twin" if a == str(tmp_path / "run") else a for a in cmd]
