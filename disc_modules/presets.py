@@ -49,7 +49,8 @@ PRESETS: dict[str, Preset] = {
         TargetMLPConfig(256, 4),
     ),
     # `cpu` with four parameter rows per token: the simulators attend over a
-    # quarter of the tokens (1/16 of the attention). d = 60 and a 1-layer WIN
+    # quarter of the row tokens (1/16 of the attention between hidden layers,
+    # 1/4 over the 39 input tokens). d = 60 and a 1-layer WIN
     # pay for the slot projections: 1,164,834 trainable against `cpu`'s
     # 1,161,274, and every baseline's matched width is the same for both
     # (python -m disc_modules.policies --preset cpu_g4; docs/architecture.md).
@@ -70,9 +71,9 @@ PRESETS: dict[str, Preset] = {
 def resolve_preset(preset: str, on_cuda: bool) -> str:
     """The preset a recipe's ``--preset`` names: ``auto`` is ``paper`` on CUDA, else ``cpu_g4``.
 
-    ``cpu_g4`` trains 2.3x faster than ``cpu`` at the same trainable size and scored
-    +0.9 [-0.1, +1.9] points against it on ML45 state, seeds 0-1
-    (results/metaworld_ml45_state_g4_vs_cpu.md). Recipes record this resolved name,
+    ``cpu_g4``'s training step is 2.5x faster than ``cpu``'s at the same trainable
+    size (results/throughput_cpu_g4.md), and it scored +0.9 [-0.1, +1.9] points
+    against it on ML45 state, seeds 0-1, paired (results/metaworld_ml45_state_g4_vs_cpu.md). Recipes record this resolved name,
     so a comparison can tell which sizes a run had.
 
     Raises:
@@ -149,7 +150,8 @@ def build_disc_policy(
     """A :class:`DISCPolicy` of the named preset.
 
     Args:
-        preset: ``"paper"``, ``"cpu"`` or a :class:`Preset`.
+        preset: a key of :data:`PRESETS` (``"paper"``, ``"cpu"``, ``"cpu_g4"``) or a
+            :class:`Preset`.
         text_encoder: the frozen text encoder.
         obs_config: the observation encoder settings.
         action_dim, horizon: the action chunk shape.

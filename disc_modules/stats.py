@@ -85,8 +85,11 @@ def paired_seeds_difference(first: list[dict], second: list[dict], seed: int = 0
     """``first - second`` over several training seeds: run ``k`` of each side is paired.
 
     Each pair must cover the same tasks, episodes and configurations (as
-    :func:`paired_difference` checks); the episodes of all pairs are pooled into one
-    paired bootstrap, as the comparison runner's tables do (``recipes/compare_metaworld.py``).
+    :func:`paired_difference` checks) and, where both record it, the same training
+    seed; the episodes of all pairs are pooled into one paired bootstrap, as the
+    comparison runner's tables do (``recipes/compare_metaworld.py``). The interval
+    therefore covers evaluation noise, and the seeds' spread only through the pooled
+    episodes.
 
     Raises:
         ValueError: the sides hold different numbers of runs, or a pair is not paired.
@@ -97,8 +100,14 @@ def paired_seeds_difference(first: list[dict], second: list[dict], seed: int = 0
         raise ValueError(
             f"pair the runs seed by seed: got {len(first)} against {len(second)} results files."
         )
-    for a, b in zip(first, second):
+    for k, (a, b) in enumerate(zip(first, second)):
         paired_difference(a, b)  # raises if this pair is not on the same configurations
+        seeds = [r.get("seeds", {}).get("train_seed") for r in (a, b)]
+        if None not in seeds and seeds[0] != seeds[1]:
+            raise ValueError(
+                f"run {k} pairs training seed {seeds[0]} with {seeds[1]}: give both sides' "
+                "files in the same seed order."
+            )
     mine = torch.cat([episode_outcomes(r)[1] for r in first])
     theirs = torch.cat([episode_outcomes(r)[1] for r in second])
     out = paired_comparison(mine, theirs, generator=torch.Generator().manual_seed(seed))

@@ -40,6 +40,7 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 from disc_modules.cli import arg, parse_dataclass, recipe_args, same_recipe_settings  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
+from disc_modules.presets import PRESETS, recorded_preset  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import write_json_and_markdown  # noqa: E402
 from disc_modules.stats import paired_difference, success_interval  # noqa: E402
@@ -65,6 +66,7 @@ class Args:
     warmup_steps: int = arg(500, "linear warm-up steps")
     eval_episodes: int = arg(20, "evaluation configurations per task")
     seed: int = arg(0, "training seed")
+    preset: str = arg("cpu", "DISC preset of every variant", choices=sorted(PRESETS))
     threads: int | None = arg(None, "torch CPU threads per run (1 when two jobs share 2 cores)")
     table_only: bool = arg(False, "only tabulate finished variants")
     curves: bool = arg(
@@ -94,6 +96,7 @@ def variant_command(args: Args, name: str) -> list[str]:
         "--warmup-steps", str(args.warmup_steps),
         "--eval-episodes", str(args.eval_episodes),
         "--seed", str(args.seed),
+        "--preset", args.preset,
         "--no-progress",
         "--out-dir", str(Path(args.out_dir) / name),
         "--results", str(result_path(args, name)),
@@ -127,7 +130,8 @@ def _same_settings(record: dict, cmd: list[str], results_file: str | None = None
     ``<stem>_train_stats.json`` beside it records the same training settings.
     """
     wanted = recipe_args(RECIPE, cmd)
-    done = record.get("args", {})
+    # the preset it resolved to (a record's `auto` meant `cpu` on a CPU before `cpu_g4`)
+    done = {**record.get("args", {}), "preset": recorded_preset(record)}
     skip = set(_NOT_SETTINGS)
     if done.get("eval_only") and results_file:
         stats = Path(results_file).with_name(Path(results_file).stem + "_train_stats.json")
@@ -330,7 +334,7 @@ def main(argv=None) -> dict:
     md = [
         "# Meta-World ML45 (state): does the refinement help?",
         "",
-        f"DISC `cpu` preset, {args.steps} steps x 256, seed {args.seed}, 45 x 100 demos, "
+        f"DISC `{args.preset}` preset, {args.steps} steps x 256, seed {args.seed}, 45 x 100 demos, "
         f"{args.eval_episodes} novel configurations per task, temporal ensembling. Success in % "
         "with a 95% bootstrap interval over episodes (one training seed: the interval covers "
         "evaluation noise only). Paired difference against `win_only` on the same "

@@ -227,6 +227,9 @@ def check_args(args: Args) -> None:
         settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
         # a run directory of an earlier definition of the policy is not resumed
         settings["policy_revision"] = policy_revision(args.policy)
+        # the sizes, not the word: `auto` meant `cpu` on a CPU before `cpu_g4`
+        on_cuda = resolve_device(args.device).type == "cuda"
+        settings["preset"] = resolve_preset(args.preset, on_cuda=on_cuda)
         defaults = {**asdict(Args()), "policy_revision": 1}  # newer flags at defaults
         check_run_settings(args.out_dir, settings, defaults)
 

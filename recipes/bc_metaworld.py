@@ -508,6 +508,8 @@ def main(argv=None, args_class: type = Args) -> dict:
             settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
             # a run directory of an earlier definition of the policy is not resumed
             settings["policy_revision"] = policy_revision(args.policy)
+            # the sizes, not the word: `auto` meant `cpu` on a CPU before `cpu_g4`
+            settings["preset"] = resolve_preset(args.preset, on_cuda=device.type == "cuda")
             defaults = asdict(args_class())  # values of settings newer than a run's record
             defaults["policy_revision"] = 1
             check_run_settings(args.out_dir, settings, defaults)

@@ -50,7 +50,7 @@ from disc_modules.policies import (  # noqa: E402
     policy_revision,
     policy_size,
 )
-from disc_modules.presets import PRESETS  # noqa: E402
+from disc_modules.presets import PRESETS, recorded_preset  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 
 RECIPES = {
@@ -347,10 +347,11 @@ def reused_record(args: Args, name: str, seed: int, path: Path) -> dict:
     expected = {k: getattr(args, k) for k in SHARED_SETTINGS}
     expected.update(
         policy=name, seed=seed, tasks=sorted(args.tasks), obs="state", eval_seed_offset=0,
-        policy_revision=policy_revision(name),
+        policy_revision=policy_revision(name), preset=args.preset,
     )  # fmt: skip
     found = {
         **run,
+        "preset": recorded_preset(record),  # resolved: a record's `auto` names no sizes
         "policy": run.get("policy", record.get("policy")),
         "tasks": sorted(run.get("tasks", [])),
         "post_success_steps": run.get("post_success_steps", 0),  # older runs: none kept

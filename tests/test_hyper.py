@@ -209,6 +209,15 @@ def test_grouped_rows_give_fewer_tokens_and_every_row_its_own_slot():
     grad = dec.ungroup.weight.grad.view(4, 32, 32)
     assert grad[1].abs().sum() > 0
     assert grad[0].abs().sum() == 0 and grad[2].abs().sum() == 0 and grad[3].abs().sum() == 0
+    # the decoder's order is the encoder's: row 9 (slot 1 of the short last group) comes
+    # from token 2 only
+    tokens = torch.randn(1, 3, 32, requires_grad=True)
+    dec(tokens)[0, 9].sum().backward()
+    seen = tokens.grad.abs().sum(-1)[0]
+    assert seen[2] > 0 and seen[:2].abs().sum() == 0
+    # one token per row (the paper's, and every file before rows_per_token) has no slot weights
+    plain = [n for n, _ in build().named_parameters()]
+    assert not [n for n in plain if "group" in n]
 
 
 def test_grouped_hyper_policy_trains_and_rejects_a_bad_group_size():

@@ -212,3 +212,38 @@ def test_a_run_or_result_of_an_earlier_policy_definition_is_not_resumed_or_reuse
     film = {"args": dict(old, policy="film"), "policy": "film"}
     (tmp_path / "film.json").write_text(json.dumps(film))
     assert compare.reused_record(cargs, "film", 0, tmp_path / "film.json")["policy"] == "film"
+
+
+def test_a_run_or_result_of_auto_before_cpu_g4_is_not_taken_for_cpu_g4(tmp_path):
+    """`--preset auto` named `cpu` on a CPU before `cpu_g4`: a run directory or a results
+    file from then is resumed or reused for the sizes it had, not for the word."""
+    from dataclasses import asdict
+
+    recipe = _recipe("bc_metaworld")
+    out = tmp_path / "run"
+    argv = ["--tasks", "reach", "--out-dir", str(out), "--results", str(tmp_path / "r.json")]
+    args = parse_dataclass(recipe.Args, argv)
+    old = {k: v for k, v in asdict(args).items() if k not in recipe.RUN_INDEPENDENT}
+    out.mkdir()
+    (out / "run_settings.json").write_text(json.dumps({**old, "policy_revision": 1}))
+    with pytest.raises(SystemExit, match="preset: 'auto' -> 'cpu_g4'"):
+        recipe.main(argv)
+    compare = _recipe("compare_metaworld")
+    cargs = parse_dataclass(compare.Args, ["--tasks", "reach", "--preset", "cpu_g4"])
+    shared = {k: getattr(cargs, k) for k in compare.SHARED_SETTINGS}
+    legacy = dict(old, **shared, seed=0, tasks=["reach"], eval_seed_offset=0, obs="state")
+    legacy["preset"] = "auto"
+    path = tmp_path / "disc.json"
+    path.write_text(json.dumps({"args": legacy, "policy": "disc", "machine": {"cuda": None}}))
+    with pytest.raises(SystemExit, match="preset: 'cpu' there, 'cpu_g4' here"):
+        compare.reused_record(cargs, "disc", 0, path)
+    path.write_text(json.dumps({"args": legacy, "policy": "disc", "preset": "cpu_g4"}))
+    assert compare.reused_record(cargs, "disc", 0, path)["policy"] == "disc"
+    ablate = _recipe("ablate_refinement")
+    aargs = parse_dataclass(ablate.Args, [])
+    cmd = ablate.variant_command(aargs, "t1_sigmoid")
+    assert cmd[cmd.index("--preset") + 1] == "cpu"
+    wanted = ablate.recipe_args(ablate.RECIPE, cmd)
+    record = {"args": {**wanted, "preset": "auto"}, "machine": {"cuda": None}}
+    assert ablate._same_settings(record, cmd)  # an older default run was the cpu preset
+    assert not ablate._same_settings({**record, "preset": "cpu_g4"}, cmd)

@@ -77,6 +77,9 @@ def test_seeds_are_paired_run_by_run_and_pooled(tmp_path):
     assert d["difference"] == pytest.approx((7 - 3) / 8) and d["episodes"] == 8
     with pytest.raises(ValueError, match="seed by seed"):
         paired_seeds_difference(a, b[:1])
+    seeded = [{**r, "seeds": {**r["seeds"], "train_seed": s}} for s, r in enumerate(a)]
+    with pytest.raises(ValueError, match="training seed 1 with 0"):
+        paired_seeds_difference(seeded[::-1], seeded)
     with pytest.raises(ValueError, match="different configurations"):
         paired_seeds_difference(a, [b[0], _record({"reach": [0, 0, 0, 1]}, "k in [4, 8)")])
     files = []

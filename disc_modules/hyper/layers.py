@@ -209,8 +209,8 @@ class RowDecoder(nn.Module):
         """``(B, ceil(out / g), d)`` tokens -> ``(B, out, chunks, chunk_size)`` rows."""
         x = self.norm(tokens)
         if self.ungroup is not None:
-            x = self.ungroup(x).unflatten(-1, (self.rows_per_token, -1)).flatten(1, 2)
-            x = x[:, : self.out_features]  # (B, out, d)
+            x = self.ungroup(x).unflatten(-1, (self.rows_per_token, -1)).flatten(-3, -2)
+            x = x[..., : self.out_features, :]  # (B, out, d)
         return (self.proj(x) * self.scale).unflatten(-1, self.chunks)
 
 
