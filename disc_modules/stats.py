@@ -139,17 +139,29 @@ def _seeds_report(ns) -> None:
         except UsageError as err:
             raise SystemExit(f"error: {err}") from None
     labels = ns.labels or ["runs", "against"]
+    paths = [ns.runs] if ns.against is None else [ns.runs, ns.against]
+    if ns.labels is None:
+        labels = labels[: len(paths)]
+    if len(labels) != len(paths):
+        raise SystemExit(f"error: --labels takes {len(paths)} name(s), one per side.")
     sides = {
-        label: [(path, json.loads(Path(path).read_text())) for path in paths]
-        for label, paths in zip(labels, (ns.runs, ns.against))
+        label: [(path, json.loads(Path(path).read_text())) for path in group]
+        for label, group in zip(labels, paths)
     }
-    try:
-        diff = paired_seeds_difference(*[[r for _, r in runs] for runs in sides.values()])
-    except ValueError as err:
-        raise SystemExit(f"error: {err}") from None
+    diff = None
+    if ns.against is not None:
+        try:
+            diff = paired_seeds_difference(*[[r for _, r in runs] for runs in sides.values()])
+        except ValueError as err:
+            raise SystemExit(f"error: {err}") from None
     record = {**provenance(), "sides": {}, "difference": diff}
+    title = (
+        f"{labels[0]}, seeds pooled"
+        if diff is None
+        else (f"{labels[0]} against {labels[1]}, paired seed by seed")
+    )
     lines = [
-        f"# {labels[0]} against {labels[1]}, paired seed by seed",
+        f"# {title}",
         "",
         "| side | success [95% CI] | per run | train seeds |",
         "|---|---|---|---|",
@@ -168,12 +180,15 @@ def _seeds_report(ns) -> None:
             f"| {label} | {100 * pooled['mean']:.1f} [{100 * pooled['ci95'][0]:.1f}, "
             f"{100 * pooled['ci95'][1]:.1f}] | {per_run} | {train_seeds} |"
         )
-    lo, hi = diff["ci95"]
+    if diff is not None:
+        lo, hi = diff["ci95"]
+        lines += [
+            "",
+            f"Paired difference ({labels[0]} - {labels[1]}) over {diff['episodes']} episodes: "
+            f"**{100 * diff['difference']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]**, "
+            f"P({labels[0]} better on a configuration) {diff['probability_of_improvement']:.2f}.",
+        ]
     lines += [
-        "",
-        f"Paired difference ({labels[0]} - {labels[1]}) over {diff['episodes']} episodes: "
-        f"**{100 * diff['difference']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]**, "
-        f"P({labels[0]} better on a configuration) {diff['probability_of_improvement']:.2f}.",
         "",
         "Files: " + "; ".join(f"{k}: {', '.join(v['files'])}" for k, v in record["sides"].items()),
         "",
@@ -267,15 +282,17 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--against", nargs="+", default=None, help="the other side's JSONs, in the same seed order"
     )
-    parser.add_argument("--labels", nargs=2, default=None, help="names of the two sides")
+    parser.add_argument(
+        "--labels", nargs="+", default=None, help="names of the sides (one per --runs/--against)"
+    )
     parser.add_argument(
         "--results", default=None, help="with --runs: write this JSON and a Markdown beside it"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --results")
     ns = parser.parse_args(argv)
     if ns.runs or ns.against:
-        if not (ns.runs and ns.against) or ns.first:
-            parser.error("give --runs and --against together, without positional files.")
+        if not ns.runs or ns.first:
+            parser.error("give --runs (and optionally --against), without positional files.")
         _seeds_report(ns)
         return
     if not (ns.first and ns.second):

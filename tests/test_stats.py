@@ -98,3 +98,9 @@ def test_seeds_are_paired_run_by_run_and_pooled(tmp_path):
     assert "+50.0 points" in out.with_suffix(".md").read_text()
     with pytest.raises(SystemExit, match="already exists"):  # a written result is kept
         main([*argv, "--results", str(out)])
+    alone = tmp_path / "a.json"  # one side: its runs pooled, no pairing
+    main(["--runs", *files[:2], "--labels", "A", "--results", str(alone)])
+    record = json.loads(alone.read_text())
+    assert record["difference"] is None and record["sides"]["A"]["mean"] == pytest.approx(7 / 8)
+    with pytest.raises(SystemExit, match="--labels takes 2"):
+        main(["--runs", *files[:2], "--against", *files[2:], "--labels", "A"])
