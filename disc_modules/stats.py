@@ -49,13 +49,18 @@ def episode_outcomes(record: dict) -> tuple[list[str], torch.Tensor]:
     return tasks, torch.tensor([o for t in tasks for o in per_task[t]["outcomes"]]).float()
 
 
-def success_interval(record: dict, seed: int = 0) -> dict:
-    """Mean success with a 95% bootstrap interval over episodes."""
+def _pooled_interval(records: list[dict], seed: int = 0) -> dict:
+    """Mean success of the records' episodes pooled, with a 95% bootstrap interval."""
     from torchrl.collectors import bootstrap_estimate
 
-    _, wins = episode_outcomes(record)
+    wins = torch.cat([episode_outcomes(r)[1] for r in records])
     est = bootstrap_estimate(wins, statistic="mean", generator=torch.Generator().manual_seed(seed))
     return {"mean": float(est["estimate"]), "ci95": [float(est["ci_low"]), float(est["ci_high"])]}
+
+
+def success_interval(record: dict, seed: int = 0) -> dict:
+    """Mean success with a 95% bootstrap interval over episodes."""
+    return _pooled_interval([record], seed)
 
 
 def paired_difference(first: dict, second: dict, seed: int = 0) -> dict:
@@ -119,14 +124,6 @@ def paired_seeds_difference(first: list[dict], second: list[dict], seed: int = 0
     }
 
 
-def _pooled_interval(records: list[dict], seed: int = 0) -> dict:
-    from torchrl.collectors import bootstrap_estimate
-
-    wins = torch.cat([episode_outcomes(r)[1] for r in records])
-    est = bootstrap_estimate(wins, statistic="mean", generator=torch.Generator().manual_seed(seed))
-    return {"mean": float(est["estimate"]), "ci95": [float(est["ci_low"]), float(est["ci_high"])]}
-
-
 def _seeds_report(ns) -> None:
     """``--runs ... --against ...``: per-run and pooled success, the paired difference."""
     from disc_modules.guards import UsageError, check_results_path
@@ -138,10 +135,8 @@ def _seeds_report(ns) -> None:
             check_results_path(ns.results, ns.overwrite)
         except UsageError as err:
             raise SystemExit(f"error: {err}") from None
-    labels = ns.labels or ["runs", "against"]
     paths = [ns.runs] if ns.against is None else [ns.runs, ns.against]
-    if ns.labels is None:
-        labels = labels[: len(paths)]
+    labels = ns.labels or ["runs", "against"][: len(paths)]
     if len(labels) != len(paths):
         raise SystemExit(f"error: --labels takes {len(paths)} name(s), one per side.")
     sides = {
