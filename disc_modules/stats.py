@@ -25,6 +25,7 @@ import torch
 __all__ = [
     "episode_outcomes",
     "success_interval",
+    "pooled_interval",
     "paired_difference",
     "paired_seeds_difference",
     "run_interval",
@@ -49,8 +50,9 @@ def episode_outcomes(record: dict) -> tuple[list[str], torch.Tensor]:
     return tasks, torch.tensor([o for t in tasks for o in per_task[t]["outcomes"]]).float()
 
 
-def _pooled_interval(records: list[dict], seed: int = 0) -> dict:
-    """Mean success of the records' episodes pooled, with a 95% bootstrap interval."""
+def pooled_interval(records: list[dict], seed: int = 0) -> dict:
+    """Mean success of the records' episodes pooled (several training seeds, say), with a
+    95% bootstrap interval over those episodes."""
     from torchrl.collectors import bootstrap_estimate
 
     wins = torch.cat([episode_outcomes(r)[1] for r in records])
@@ -60,7 +62,7 @@ def _pooled_interval(records: list[dict], seed: int = 0) -> dict:
 
 def success_interval(record: dict, seed: int = 0) -> dict:
     """Mean success with a 95% bootstrap interval over episodes."""
-    return _pooled_interval([record], seed)
+    return pooled_interval([record], seed)
 
 
 def paired_difference(first: dict, second: dict, seed: int = 0) -> dict:
@@ -162,7 +164,7 @@ def _seeds_report(ns) -> None:
         "|---|---|---|---|",
     ]
     for label, runs in sides.items():
-        pooled = _pooled_interval([r for _, r in runs])
+        pooled = pooled_interval([r for _, r in runs])
         train_seeds = [r.get("seeds", {}).get("train_seed") for _, r in runs]
         record["sides"][label] = {
             "files": [p for p, _ in runs],

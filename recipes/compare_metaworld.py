@@ -459,18 +459,14 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
     the seeds both policies have, episode ``i`` of task ``t`` at seed ``s``
     against the same in DISC's run (same configuration, same seed index).
     """
-    from torchrl.collectors import bootstrap_estimate, paired_comparison
-
-    from disc_modules.stats import episode_outcomes
+    from disc_modules.stats import paired_seeds_difference, pooled_interval
 
     seeds = sorted(runs)
-    pooled = torch.cat([episode_outcomes(runs[s])[1] for s in seeds])
-    gen = torch.Generator().manual_seed(0)
-    est = bootstrap_estimate(pooled, statistic="mean", generator=gen)
+    pooled = pooled_interval([runs[s] for s in seeds])
     out = {
         "seeds": seeds,
-        "success": float(pooled.mean()),
-        "ci95": [float(est["ci_low"]), float(est["ci_high"])],
+        "success": pooled["mean"],
+        "ci95": pooled["ci95"],
         "per_seed": {s: runs[s]["overall"] for s in seeds},
         "per_category": {
             c: sum(runs[s]["per_category"][c]["success"] for s in seeds) / len(seeds)
@@ -493,14 +489,9 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
     if disc_runs:
         both = [s for s in seeds if s in disc_runs]
         if both:
-            mine = torch.cat([episode_outcomes(runs[s])[1] for s in both])
-            theirs = torch.cat([episode_outcomes(disc_runs[s])[1] for s in both])
-            cmp = paired_comparison(mine, theirs, generator=torch.Generator().manual_seed(0))
-            out["vs_disc"] = {
-                "seeds": both,
-                "difference": float(cmp["estimate"]),
-                "ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
-            }
+            # raises if a pair was evaluated on other configurations: not a paired gap
+            cmp = paired_seeds_difference([runs[s] for s in both], [disc_runs[s] for s in both])
+            out["vs_disc"] = {"seeds": both, "difference": cmp["difference"], "ci95": cmp["ci95"]}
     return out
 
 
@@ -513,9 +504,9 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
     Per policy: success pooled over the seeds that have one, 95% interval, and the
     paired difference to the same seeds' canonical episodes.
     """
-    from torchrl.collectors import bootstrap_estimate, paired_comparison
+    from torchrl.collectors import paired_comparison
 
-    from disc_modules.stats import episode_outcomes
+    from disc_modules.stats import episode_outcomes, pooled_interval
 
     folder = Path(args.results).with_name(Path(args.results).stem + "_heldout")
     out = {}
@@ -534,12 +525,12 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
                 f"{folder}: the held-out runs of {name} evaluated other configurations than "
                 "its canonical runs; rerun them with the same --eval-episodes."
             )
-        est = bootstrap_estimate(held, statistic="mean", generator=torch.Generator().manual_seed(0))
+        interval = pooled_interval(list(found.values()))
         cmp = paired_comparison(held, canon, generator=torch.Generator().manual_seed(0))
         out[name] = {
             "seeds": list(found),
-            "heldout": float(held.mean()),
-            "ci95": [float(est["ci_low"]), float(est["ci_high"])],
+            "heldout": interval["mean"],
+            "ci95": interval["ci95"],
             "canonical": float(canon.mean()),
             "difference": float(cmp["estimate"]),
             "difference_ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
