@@ -34,7 +34,7 @@ def provenance() -> dict:
 
     dirty = git("diff", "--name-only", "HEAD").splitlines()  # tracked files, staged or not
     return {
-        "command": " ".join(shlex.quote(a) for a in ["python", *sys.argv]),
+        "command": " ".join(shlex.quote(a) for a in ["python", *_invocation(sys.argv, repo)]),
         "git_commit": git("rev-parse", "HEAD") or "unknown",
         "git_dirty": bool(dirty),
         "git_dirty_files": dirty,
@@ -49,6 +49,24 @@ def provenance() -> dict:
         },
         "utc_time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
+
+
+def _invocation(argv: list[str], repo: Path) -> list[str]:
+    """``argv`` as a command to retype in the checkout's root: a script of the checkout by
+    its path from there (``recipes/bc_metaworld.py``, not ``/work/jobs1/recipes/...``), a
+    module of the package as ``-m disc_modules.stats`` (how ``python -m`` was called, which
+    ``sys.argv[0]`` shows as a file path); anything else as given."""
+    if not argv or not argv[0].endswith(".py"):
+        return list(argv)
+    try:
+        where = Path(argv[0]).resolve().relative_to(repo)
+    except ValueError:  # a script outside the checkout
+        return list(argv)
+    if where.parts[0] == "disc_modules":
+        parts = where.with_suffix("").parts
+        module = ".".join(parts[:-1] if parts[-1] == "__main__" else parts)
+        return ["-m", module, *argv[1:]]
+    return [where.as_posix(), *argv[1:]]
 
 
 def provenance_line(record: dict) -> str:

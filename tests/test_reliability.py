@@ -411,3 +411,24 @@ def test_provenance_names_the_files_that_differed_from_the_commit(monkeypatch):
     assert "commit `abc123` with uncommitted changes to disc_modules/hyper.py, results/x.md" in line
     clean = dict(record, git_dirty=False, git_dirty_files=[])
     assert "uncommitted" not in prov.provenance_line(clean)
+
+
+def test_provenance_records_a_command_to_retype_in_the_checkout(monkeypatch, tmp_path):
+    from disc_modules import provenance as prov
+
+    repo = Path(prov.__file__).resolve().parent.parent
+    cases = {
+        # `python -m disc_modules.stats`: sys.argv[0] is the module's file
+        (str(repo / "disc_modules" / "stats.py"), "--runs", "a b.json"): (
+            "python -m disc_modules.stats --runs 'a b.json'"
+        ),
+        # a recipe started by absolute path (the comparison runner's children)
+        (str(repo / "recipes" / "bc_metaworld.py"), "--seed", "1"): (
+            "python recipes/bc_metaworld.py --seed 1"
+        ),
+        (str(tmp_path / "mine.py"), "--x"): f"python {tmp_path / 'mine.py'} --x",
+        ("-c",): "python -c",
+    }
+    for argv, expected in cases.items():
+        monkeypatch.setattr(prov.sys, "argv", list(argv))
+        assert prov.provenance()["command"] == expected
