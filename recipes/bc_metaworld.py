@@ -20,6 +20,7 @@ import sys
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import ClassVar
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -65,6 +66,9 @@ from disc_modules.train.trainer import fit_and_save, resolve_device, train_confi
 @dataclass
 class Args:
     """Meta-World behaviour cloning with DISC (collect, train, evaluate, report)."""
+
+    #: the preset ``--preset auto`` names on a CPU (measured per benchmark: docs/architecture.md)
+    cpu_preset: ClassVar[str] = "cpu_g4"
 
     tasks: list[str] = arg(
         lambda: metaworld_tasks("ml45_train"), "Meta-World tasks (default: the 45 ML45 train tasks)"
@@ -177,7 +181,7 @@ class Args:
 
 def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     torch.manual_seed(args.seed)  # the initial weights are part of what --seed fixes
-    preset = resolve_preset(args.preset, on_cuda=device.type == "cuda")
+    preset = resolve_preset(args.preset, device.type == "cuda", type(args).cpu_preset)
     overrides = {
         name: getattr(args, name)
         for name in ("num_steps", "share_steps", "step_gate")
@@ -509,7 +513,9 @@ def main(argv=None, args_class: type = Args) -> dict:
             # a run directory of an earlier definition of the policy is not resumed
             settings["policy_revision"] = policy_revision(args.policy)
             # the sizes, not the word: `auto` meant `cpu` on a CPU before `cpu_g4`
-            settings["preset"] = resolve_preset(args.preset, on_cuda=device.type == "cuda")
+            settings["preset"] = resolve_preset(
+                args.preset, device.type == "cuda", type(args).cpu_preset
+            )
             defaults = asdict(args_class())  # values of settings newer than a run's record
             defaults["policy_revision"] = 1
             check_run_settings(args.out_dir, settings, defaults)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -30,11 +31,16 @@ import bc_metaworld  # noqa: E402
 
 from disc_modules.cli import arg  # noqa: E402
 from disc_modules.envs.metaworld import metaworld_tasks  # noqa: E402
+from disc_modules.presets import PRESETS  # noqa: E402
 
 
 @dataclass
 class Args(bc_metaworld.Args):
     """Shared-scene behaviour cloning (collect, train, evaluate, language-swap confusion, report)."""
+
+    # cpu_g4 (the Meta-World default) scored far below cpu here at 3,000 steps
+    # (results/shared_scene_state_g4_vs_cpu.md)
+    cpu_preset: ClassVar[str] = "cpu"
 
     tasks: list[str] = arg(
         lambda: metaworld_tasks("shared_scene"), "shared-scene tasks (default: all 9)"
@@ -43,6 +49,12 @@ class Args(bc_metaworld.Args):
     eval_episodes: int = arg(50, "evaluation episodes (scenes) per task")
     confusion_episodes: int = arg(
         20, "scenes of the language-swap confusion matrix, each run with all 9 instructions"
+    )
+    preset: str = arg(
+        "auto",
+        "model size: a preset of disc_modules.presets, or auto (paper on CUDA, cpu otherwise: "
+        "cpu_g4 scored below cpu on this benchmark)",
+        choices=["auto", *PRESETS],
     )
 
 

@@ -240,6 +240,9 @@ def test_auto_preset_is_paper_on_cuda_and_cpu_g4_otherwise():
 
     assert resolve_preset("auto", on_cuda=True) == "paper"
     assert resolve_preset("auto", on_cuda=False) == "cpu_g4"
+    # a recipe's own CPU choice (the shared scene's is cpu), and never on CUDA
+    assert resolve_preset("auto", False, cpu_default="cpu") == "cpu"
+    assert resolve_preset("auto", True, cpu_default="cpu") == "paper"
     assert resolve_preset("cpu", on_cuda=True) == "cpu"  # a named preset is kept
     with pytest.raises(ValueError, match="Unknown preset 'gpu'"):
         resolve_preset("gpu", on_cuda=True)

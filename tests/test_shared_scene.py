@@ -279,6 +279,7 @@ def test_recipe_smoke(tmp_path):
         "--tasks-per-batch", "2", "--confusion-episodes", "1",
     )  # fmt: skip
     assert record["benchmark"].startswith("Shared scene")
+    assert record["preset"] == "cpu"  # `auto` on a CPU: cpu_g4 scored below cpu here
     assert set(record["per_task"]) == set(tasks)
     assert len(record["confusion"]["counts"]) == 9
     assert (tmp_path / "results_confusion.png").stat().st_size > 0
