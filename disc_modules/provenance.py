@@ -16,7 +16,7 @@ __all__ = ["provenance", "provenance_line"]
 
 
 def provenance() -> dict:
-    """The exact command line, git commit, machine and time.
+    """The command line (as :func:`_invocation` writes it), git commit, machine and time.
 
     ``git_dirty`` says whether tracked files differed from the commit when the run
     started, and ``git_dirty_files`` names them (so a reader can tell a results file
@@ -34,7 +34,9 @@ def provenance() -> dict:
 
     dirty = git("diff", "--name-only", "HEAD").splitlines()  # tracked files, staged or not
     return {
-        "command": " ".join(shlex.quote(a) for a in ["python", *_invocation(sys.argv, repo)]),
+        "command": " ".join(
+            shlex.quote(a) for a in ["python", *_invocation(sys.argv, repo, Path.cwd())]
+        ),
         "git_commit": git("rev-parse", "HEAD") or "unknown",
         "git_dirty": bool(dirty),
         "git_dirty_files": dirty,
@@ -51,12 +53,14 @@ def provenance() -> dict:
     }
 
 
-def _invocation(argv: list[str], repo: Path) -> list[str]:
-    """``argv`` as a command to retype in the checkout's root: a script of the checkout by
-    its path from there (``recipes/bc_metaworld.py``, not ``/work/jobs1/recipes/...``), a
-    module of the package as ``-m disc_modules.stats`` (how ``python -m`` was called, which
-    ``sys.argv[0]`` shows as a file path); anything else as given."""
-    if not argv or not argv[0].endswith(".py"):
+def _invocation(argv: list[str], repo: Path, cwd: Path) -> list[str]:
+    """``argv`` as a command to retype, when it ran from the checkout's root ``cwd == repo``:
+    a script of the checkout by its path from there (``recipes/bc_metaworld.py``, not
+    ``/work/jobs1/recipes/...``), a module of the package as ``-m disc_modules.stats`` (how
+    ``python -m`` was called, which ``sys.argv[0]`` shows as a file path). Anything else,
+    and any command run from another directory (whose other arguments are relative to
+    it), as given."""
+    if not argv or not argv[0].endswith(".py") or cwd.resolve() != repo.resolve():
         return list(argv)
     try:
         where = Path(argv[0]).resolve().relative_to(repo)

@@ -67,7 +67,8 @@ from disc_modules.train.trainer import fit_and_save, resolve_device, train_confi
 class Args:
     """Meta-World behaviour cloning with DISC (collect, train, evaluate, report)."""
 
-    #: the preset ``--preset auto`` names on a CPU (measured per benchmark: docs/architecture.md)
+    #: the preset ``--preset auto`` names on a CPU: cpu_g4 matched cpu on ML45 at a third of
+    #: the step (docs/architecture.md); a subclass for another benchmark may choose otherwise
     cpu_preset: ClassVar[str] = "cpu_g4"
 
     tasks: list[str] = arg(
@@ -179,9 +180,15 @@ class Args:
     progress: bool = arg(True, "progress bars")
 
 
+def run_preset(args: Args, device: torch.device) -> str:
+    """The preset the run builds: ``--preset``, with ``auto`` resolved for ``device`` and the
+    recipe's :attr:`Args.cpu_preset`."""
+    return resolve_preset(args.preset, device.type == "cuda", type(args).cpu_preset)
+
+
 def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     torch.manual_seed(args.seed)  # the initial weights are part of what --seed fixes
-    preset = resolve_preset(args.preset, device.type == "cuda", type(args).cpu_preset)
+    preset = run_preset(args, device)
     overrides = {
         name: getattr(args, name)
         for name in ("num_steps", "share_steps", "step_gate")
@@ -513,9 +520,9 @@ def main(argv=None, args_class: type = Args) -> dict:
             # a run directory of an earlier definition of the policy is not resumed
             settings["policy_revision"] = policy_revision(args.policy)
             # the sizes, not the word: `auto` meant `cpu` on a CPU before `cpu_g4`
-            settings["preset"] = resolve_preset(
-                args.preset, device.type == "cuda", type(args).cpu_preset
-            )
+            # (a shared-scene run directory from while `auto` was cpu_g4 there too is refused;
+            # `--preset cpu_g4` resumes it)
+            settings["preset"] = run_preset(args, device)
             defaults = asdict(args_class())  # values of settings newer than a run's record
             defaults["policy_revision"] = 1
             check_run_settings(args.out_dir, settings, defaults)

@@ -9,8 +9,9 @@ Nine tasks, "put the <red|green|blue> block in the <yellow|purple|white> bowl",
 in one scene (:mod:`disc_modules.envs.shared_scene`): all blocks and bowls are
 present in every episode and placed at random, so only the instruction says
 what to do. This is ``recipes/bc_metaworld.py`` on those tasks, with the same
-trainer, sizes, flags and guarantees (resume, no overwrite, recorded
-provenance), plus a language-swap pass: ``--confusion-episodes`` scenes, each
+trainer, flags and guarantees (resume, no overwrite, recorded provenance) and one
+other default size (``--preset auto`` is ``cpu`` on a CPU: ``cpu_g4`` scored below
+it here), plus a language-swap pass: ``--confusion-episodes`` scenes, each
 run with all 9 instructions, give an instructed x achieved matrix that is
 appended to the results Markdown and plotted to ``<results stem>_confusion.png``.
 

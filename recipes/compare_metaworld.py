@@ -739,7 +739,15 @@ def main(argv=None) -> dict:
     runs = {name: r for name, r in runs.items() if r}
     if not runs:
         raise SystemExit(f"No finished results under {Path(args.results).with_suffix('')}/ yet.")
-    summaries = {name: policy_summary(r, runs.get("disc")) for name, r in runs.items()}
+    summaries = {}
+    for name, by_seed in runs.items():
+        try:
+            summaries[name] = policy_summary(by_seed, runs.get("disc"))
+        except ValueError as err:  # a gap to DISC on other configurations is no paired gap
+            raise SystemExit(
+                f"{name} against disc: {err} Rerun one of them with the same "
+                "--eval-episodes and tasks."
+            ) from None
     heldout = heldout_summary(args, runs)
     out = Path(args.results)
     benchmark = (

@@ -247,3 +247,22 @@ def test_a_run_or_result_of_auto_before_cpu_g4_is_not_taken_for_cpu_g4(tmp_path)
     record = {"args": {**wanted, "preset": "auto"}, "machine": {"cuda": None}}
     assert ablate._same_settings(record, cmd)  # an older default run was the cpu preset
     assert not ablate._same_settings({**record, "preset": "cpu_g4"}, cmd)
+
+
+def test_runner_pairs_a_policy_with_disc_only_on_the_same_configurations():
+    compare = _recipe("compare_metaworld")
+
+    def record(wins: list[int], configurations: list[int]) -> dict:
+        per_task = {"reach": {"outcomes": wins, "success": sum(wins) / len(wins)}}
+        return {
+            "per_task": per_task, "overall": sum(wins) / len(wins), "eval_seconds": 1.0,
+            "per_category": {"others": {"success": sum(wins) / len(wins)}},
+            "seeds": {"train_seed": 0, "eval_configurations": configurations},
+        }  # fmt: skip
+
+    disc = {0: record([1, 1, 0, 0], [0, 1, 2, 3])}
+    row = compare.policy_summary({0: record([1, 1, 1, 0], [0, 1, 2, 3])}, disc)
+    assert row["vs_disc"]["difference"] == pytest.approx(0.25)
+    assert row["success"] == pytest.approx(0.75) and row["ci95"][0] <= 0.75 <= row["ci95"][1]
+    with pytest.raises(ValueError, match="different configurations"):
+        compare.policy_summary({0: record([1, 1, 1, 0], [4, 5, 6, 7])}, disc)

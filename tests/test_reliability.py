@@ -413,22 +413,28 @@ def test_provenance_names_the_files_that_differed_from_the_commit(monkeypatch):
     assert "uncommitted" not in prov.provenance_line(clean)
 
 
-def test_provenance_records_a_command_to_retype_in_the_checkout(monkeypatch, tmp_path):
-    from disc_modules import provenance as prov
+def test_provenance_records_a_command_to_retype_in_the_checkout(tmp_path):
+    from disc_modules.provenance import _invocation
 
-    repo = Path(prov.__file__).resolve().parent.parent
+    repo = Path(__file__).resolve().parent.parent
     cases = {
         # `python -m disc_modules.stats`: sys.argv[0] is the module's file
-        (str(repo / "disc_modules" / "stats.py"), "--runs", "a b.json"): (
-            "python -m disc_modules.stats --runs 'a b.json'"
-        ),
+        (str(repo / "disc_modules" / "stats.py"), "--runs", "a.json"): [
+            "-m", "disc_modules.stats", "--runs", "a.json"
+        ],
+        (str(repo / "disc_modules" / "train" / "__main__.py"), "-h"): [
+            "-m", "disc_modules.train", "-h"
+        ],
         # a recipe started by absolute path (the comparison runner's children)
-        (str(repo / "recipes" / "bc_metaworld.py"), "--seed", "1"): (
-            "python recipes/bc_metaworld.py --seed 1"
-        ),
-        (str(tmp_path / "mine.py"), "--x"): f"python {tmp_path / 'mine.py'} --x",
-        ("-c",): "python -c",
-    }
+        (str(repo / "recipes" / "bc_metaworld.py"), "--seed", "1"): [
+            "recipes/bc_metaworld.py", "--seed", "1"
+        ],
+        ("recipes/bc_metaworld.py",): ["recipes/bc_metaworld.py"],
+        (str(tmp_path / "mine.py"), "--x"): [str(tmp_path / "mine.py"), "--x"],
+        ("",): [""],
+    }  # fmt: skip
     for argv, expected in cases.items():
-        monkeypatch.setattr(prov.sys, "argv", list(argv))
-        assert prov.provenance()["command"] == expected
+        assert _invocation(list(argv), repo, cwd=repo) == expected
+    # from another directory the other arguments are relative to it: kept as typed
+    script = [str(repo / "recipes" / "bc_metaworld.py"), "--results", "r.json"]
+    assert _invocation(script, repo, cwd=tmp_path) == script

@@ -265,6 +265,7 @@ def _run_recipe(tmp_path, *flags: str) -> dict:
         "--steps", "4", "--warmup-steps", "1", "--eval-episodes", "1", "--max-steps", "150",
         "--data-dir", str(tmp_path / "demos"), "--out-dir", str(tmp_path / "run"),
         "--results", str(results), "--threads", "1", "--no-progress", "--logger", "none",
+        "--device", "cpu",
     ]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
