@@ -78,6 +78,8 @@ def instruction_confusion(
 
     tasks = list(SHARED_SCENE_TASKS)
     seeds = [config_seed(tasks[0], seed_offset + k, "eval") for k in range(episodes)]
+    # closing a TorchRL batched env (SerialEnv too) raises this process's thread count
+    threads = torch.get_num_threads()
     env = SerialEnv(
         len(tasks),
         [
@@ -125,6 +127,7 @@ def instruction_confusion(
                 lines.update(followed=float(np.trace(counts[:, :9]) / counts.sum()))
     finally:
         env.close()
+        torch.set_num_threads(threads)
     rates = counts / counts.sum(1, keepdims=True)
     return {
         **_lifted_summary(lifted_counts),

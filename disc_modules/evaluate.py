@@ -282,7 +282,7 @@ def evaluate_tasks(
 
     if config.chunk_mode not in ("ensemble", "first"):
         raise ValueError(f"chunk_mode must be 'ensemble' or 'first', got {config.chunk_mode!r}.")
-    threads = torch.get_num_threads()  # ParallelEnv changes this process's count
+    threads = torch.get_num_threads()  # a batched env's close() changes this process's count
     env = make_task_env(env_fns, config.num_workers)
     num_envs = env.batch_size.numel()  # the tasks, then any padding sub-envs
     ensemble = (

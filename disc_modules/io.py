@@ -38,7 +38,7 @@ _BUILD_KEY = "disc_build"
 _BUILD_FIELDS = {
     "policy", "preset", "width", "hyper_overrides", "action_dim", "horizon", "text_model",
     "obs_config", "instruction_style", "paraphrases", "text_encoder", "octo_attention",
-    "policy_revision",
+    "policy_revision", "train_seed",
 }  # fmt: skip
 #: no integer setting of a policy of this library comes near this; a larger one is crafted
 _MAX_INT = 1 << 16
@@ -55,7 +55,7 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
         policy: the trained policy (any policy of the library).
         path: ``.safetensors`` destination.
         build: ``{"policy", "preset", "width", "hyper_overrides", "action_dim", "horizon",
-            "text_model", "instruction_style"}``; the observation-encoder config and
+            "text_model", "instruction_style", "train_seed"}``; the observation-encoder config and
             the text encoder's fingerprint are taken from the policy.
     """
     from torch.nn.utils import parametrize
@@ -190,6 +190,9 @@ def read_build(path: str | Path) -> dict:
         )
     for key in ("width", "hyper_overrides", "action_dim", "horizon", "obs_config"):
         _check_ints(build.get(key), key, path)
+    seed = build.get("train_seed")  # files written before it was recorded have none
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+        raise PolicyFileError(f"{path}: train_seed must be an integer, not {seed!r}.")
     _check_positive_int(build.get("policy_revision", 1), "policy_revision", path)
     for key in ("action_dim", "horizon"):
         _check_positive_int(build.get(key), key, path)

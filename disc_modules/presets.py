@@ -70,15 +70,9 @@ PRESETS: dict[str, Preset] = {
 
 def resolve_preset(preset: str, on_cuda: bool, cpu_default: str = "cpu_g4") -> str:
     """The preset a recipe's ``--preset`` names: ``auto`` is ``paper`` on CUDA, else
-    ``cpu_default`` (``cpu_g4`` unless a recipe asks for another).
-
-    ``cpu_g4``'s training step is 2.5x faster than ``cpu``'s at the same trainable
-    size (results/throughput_cpu_g4.md), and it scored +0.9 [-0.1, +1.9] points
-    against it on ML45 state, seeds 0-1, paired (results/metaworld_ml45_state_g4_vs_cpu.md). Recipes record this resolved name,
-    so a comparison can tell which sizes a run had. On the shared scene ``cpu_g4`` fell
-    well below ``cpu`` (results/shared_scene_state_g4_vs_cpu.md), so
-    ``recipes/bc_shared_scene.py`` sets ``Args.cpu_preset = "cpu"``, which
-    ``recipes/bc_metaworld.py`` passes here.
+    ``cpu_default`` (``cpu_g4`` unless a recipe asks for another). Recipes record this
+    resolved name, so a comparison can tell which sizes a run had; why each recipe's
+    CPU default is what it is sits beside its ``Args.cpu_preset``.
 
     Raises:
         ValueError: ``preset`` is neither ``auto`` nor a key of :data:`PRESETS`.

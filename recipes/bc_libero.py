@@ -331,6 +331,7 @@ def run(args: Args, started: dict) -> dict | None:
             "action_dim": 7,
             "horizon": args.horizon,
             "text_model": args.text_model,
+            "train_seed": args.seed,  # an --eval-only run of the file records this seed
         }
         checkpoint = fit_and_save(
             policy,
@@ -410,7 +411,8 @@ def run(args: Args, started: dict) -> dict | None:
         "episodes_per_task": args.eval_episodes,
         "chunk_mode": args.chunk_mode,
         "seeds": {
-            "train_seed": args.seed,
+            # the file's, not --seed (which trains): None for files that predate the record
+            "train_seed": read_build(checkpoint).get("train_seed") if args.eval_only else args.seed,
             "eval_init_states": f"fixed init states 0..{args.eval_episodes - 1}",
         },
         "args": asdict(args),

@@ -67,8 +67,10 @@ from disc_modules.train.trainer import fit_and_save, resolve_device, train_confi
 class Args:
     """Meta-World behaviour cloning with DISC (collect, train, evaluate, report)."""
 
-    #: the preset ``--preset auto`` names on a CPU: cpu_g4 matched cpu on ML45 at a third of
-    #: the step (docs/architecture.md); a subclass for another benchmark may choose otherwise
+    #: the preset ``--preset auto`` names on a CPU: cpu_g4's step is 2.5x faster than cpu's at
+    #: the same trainable size (results/throughput_cpu_g4.md) and it scored +0.9 [-0.1, +1.9]
+    #: against it on ML45 state, seeds 0-1 (results/metaworld_ml45_state_g4_vs_cpu.md);
+    #: a subclass for another benchmark may choose otherwise (docs/architecture.md)
     cpu_preset: ClassVar[str] = "cpu_g4"
 
     tasks: list[str] = arg(
@@ -219,6 +221,7 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
         "text_model": args.text_model,
         "instruction_style": args.instruction_style,
         "paraphrases": args.paraphrases,
+        "train_seed": args.seed,  # an --eval-only run of the file records this seed
     }
     return policy, build
 
@@ -313,7 +316,8 @@ def write_results(
         "observation": args.obs,
         "episodes_per_task": args.eval_episodes,
         "seeds": {
-            "train_seed": args.seed,
+            # the file's, not --seed (which trains): None for files that predate the record
+            "train_seed": build.get("train_seed") if args.eval_only else args.seed,
             "demo_configurations": demo_rule,
             "eval_configurations": eval_rule
             + f"k in [{args.eval_seed_offset}, {args.eval_seed_offset + args.eval_episodes})",
@@ -466,6 +470,12 @@ def check_args(args: Args, argv=None) -> None:
                 )
             if flag != "text_model":
                 setattr(args, flag, stored)
+        stored_seed = build.get("train_seed")
+        if _given("--seed", argv) and stored_seed is not None and args.seed != stored_seed:
+            raise UsageError(
+                f"--seed {args.seed} contradicts the checkpoint, which was trained with seed "
+                f"{stored_seed}; omit the flag (an evaluation records the file's seed)."
+            )
     if args.instruction_style == "name" and (
         args.paraphrases != "none" or args.instructions != "canonical"
     ):

@@ -495,6 +495,31 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
     return out
 
 
+def _check_heldout_pair(path: Path, heldout: dict, canonical: dict) -> None:
+    """A held-out run pairs with a canonical run only if it evaluated that run's policy
+    file (same SHA-256) on the same tasks, episodes and configurations.
+
+    Raises:
+        SystemExit: naming the file and what differs.
+    """
+    from disc_modules.stats import paired_difference
+
+    mine, theirs = heldout.get("checkpoint_sha256"), canonical.get("checkpoint_sha256")
+    if mine and theirs and mine != theirs:
+        raise SystemExit(
+            f"{path} evaluated {heldout.get('checkpoint')!r}, not the policy file of its "
+            f"canonical run ({canonical.get('checkpoint')!r}, another SHA-256); rerun it with "
+            "--eval-only --checkpoint on that file."
+        )
+    try:
+        paired_difference(heldout, canonical)
+    except ValueError as err:
+        raise SystemExit(
+            f"{path} does not pair with its canonical run: {err} Rerun it with the same "
+            "--eval-episodes and tasks."
+        ) from None
+
+
 def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, dict]:
     """Held-out wording per policy, from ``<results>_heldout/<policy>[_seed<k>].json``.
 
@@ -502,7 +527,10 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
     ``--instructions heldout`` (``bc_shared_scene.py --eval-only ...``), on the same
     configurations; the comparison does not make them, it tabulates the ones there.
     Per policy: success pooled over the seeds that have one, 95% interval, and the
-    paired difference to the same seeds' canonical episodes.
+    paired difference to the same seeds' canonical episodes. Each held-out file must
+    have evaluated its canonical run's policy file on the same configurations
+    (:func:`_check_heldout_pair`); the files' recorded training seed is not compared,
+    as ``--eval-only`` recorded ``--seed`` (0) there before it recorded the file's.
     """
     from torchrl.collectors import paired_comparison
 
@@ -518,13 +546,10 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
         }
         if not found:
             continue
+        for seed, record in found.items():
+            _check_heldout_pair(folder / f"{run_name(name, seed)}.json", record, by_seed[seed])
         held = torch.cat([episode_outcomes(found[s])[1] for s in found])
         canon = torch.cat([episode_outcomes(by_seed[s])[1] for s in found])
-        if held.shape != canon.shape:
-            raise SystemExit(
-                f"{folder}: the held-out runs of {name} evaluated other configurations than "
-                "its canonical runs; rerun them with the same --eval-episodes."
-            )
         interval = pooled_interval(list(found.values()))
         cmp = paired_comparison(held, canon, generator=torch.Generator().manual_seed(0))
         out[name] = {

@@ -1,4 +1,5 @@
 import os
+import warnings
 
 import pytest
 import torch
@@ -16,6 +17,18 @@ torch.set_num_threads(1)
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Every test starts at one thread, whatever the test before it left: a TorchRL
+    ``ParallelEnv`` sets this process's count when it starts and when it closes
+    (``min(initial, current + workers)``), and the small training tests ran ~25x
+    slower at two threads beside other work on two cores."""
+    yield
+    if torch.get_num_threads() != 1:
+        warnings.warn(f"this test left torch at {torch.get_num_threads()} threads", stacklevel=1)
+        torch.set_num_threads(1)
 
 
 def task_batch(batch: int = 3, length: int = 6, dim: int = 16, valid=None) -> TensorDict:

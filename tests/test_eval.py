@@ -250,6 +250,8 @@ def test_recipe_smoke_run_writes_results(tmp_path):
         "1",
         "--logger",
         "csv",
+        "--seed",
+        "3",
     ]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
@@ -307,6 +309,8 @@ def test_recipe_smoke_run_writes_results(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     again = json.loads((tmp_path / "again.json").read_text())
     assert again["per_task"] == record["per_task"]
+    # it records the file's training seed, not its own --seed default (0)
+    assert again["seeds"]["train_seed"] == record["seeds"]["train_seed"] == 3
     # the filmed episode is the first evaluation episode of that task: same length
     (video,) = again["videos"]
     assert video["task"] == "button-press" and Path(video["path"]).exists()
@@ -315,6 +319,18 @@ def test_recipe_smoke_run_writes_results(tmp_path):
 
     with av.open(video["path"]) as container:
         assert sum(1 for _ in container.decode(video=0)) == video["steps"] + 1
+    # an --eval-only --seed that contradicts the file is refused before any work
+    proc = subprocess.run(
+        cmd[:2]
+        + ["--eval-only", "--checkpoint", str(tmp_path / "run" / "policy.safetensors")]
+        + ["--seed", "4", "--results", str(tmp_path / "seed4.json"), "--threads", "1"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+        env=env,
+    )
+    assert proc.returncode != 0 and "trained with seed 3" in proc.stderr
 
 
 @pytest.mark.slow

@@ -109,6 +109,29 @@ def test_heldout_table_pairs_each_policy_with_its_canonical_runs_and_with_disc(t
     assert "held-out minus DISC's held-out" in text and "(seeds 0)" in text
 
 
+def test_heldout_table_refuses_a_file_of_another_checkpoint_or_other_configurations(tmp_path):
+    compare = _recipe("compare_metaworld")
+
+    def record(sha: str, scenes: str = "k in [0, 4)") -> dict:
+        return {
+            "per_task": {"red-block-in-white-bowl": {"outcomes": [1, 0, 1, 0]}},
+            "seeds": {"eval_configurations": scenes},
+            "checkpoint": f"runs/{sha}/policy.safetensors",
+            "checkpoint_sha256": sha,
+        }
+
+    folder = tmp_path / "cmp_heldout"
+    folder.mkdir()
+    args = compare.parse_dataclass(compare.Args, ["--results", str(tmp_path / "cmp.json")])
+    (folder / "disc.json").write_text(json.dumps(record("aaa")))
+    assert compare.heldout_summary(args, {"disc": {0: record("aaa")}})["disc"]["seeds"] == [0]
+    with pytest.raises(SystemExit, match="not the policy file of its canonical run"):
+        compare.heldout_summary(args, {"disc": {0: record("bbb")}})
+    (folder / "disc.json").write_text(json.dumps(record("aaa", "k in [4, 8)")))
+    with pytest.raises(SystemExit, match="different configurations"):
+        compare.heldout_summary(args, {"disc": {0: record("aaa")}})
+
+
 def test_paraphrase_cells_of_a_baseline_train_at_the_matched_width(tmp_path):
     from disc_modules.policies import matched_sizes
 

@@ -212,7 +212,9 @@ def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader(tmp_pa
                 policy, 1, MetaWorldConfig(max_steps=200), chunk_mode="first", progress=False
             )
 
+    torch.set_num_threads(1)
     follower = run(_ExpertByInstruction())
+    assert torch.get_num_threads() == 1  # closing its SerialEnv of 9 had made it 2
     assert follower["diagonal"] == 1.0
     assert follower["lifted_instructed"] == 1.0 and follower["lifted_other"] == 0.0
     assert np.array_equal(np.asarray(follower["counts"])[:, :9], np.eye(9, dtype=int))
