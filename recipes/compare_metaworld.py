@@ -129,6 +129,12 @@ class Args:
         "resulting trainable count)",
     )
     progress: bool = arg(True, "one progress bar over the runs (runs done / total, current, ETA)")
+    heldout_wording: bool = arg(
+        False,
+        "after each run, evaluate its policy file again on held-out wording (paraphrases no "
+        "training string uses; --instructions heldout) on the same configurations, into "
+        "<results stem>_heldout/; the table's held-out section pairs them with the runs",
+    )
     checkpoints_from: str | None = arg(
         None,
         "COMPARISON.json of a finished comparison: evaluate its checkpoints (each run's "
@@ -416,6 +422,81 @@ def run_policy(
     return record
 
 
+def heldout_path(args: Args, name: str, seed: int) -> Path:
+    """Where (``name``, ``seed``)'s held-out wording results go (read by :func:`heldout_summary`)."""
+    results = Path(args.results)
+    return results.with_name(results.stem + "_heldout") / f"{run_name(name, seed)}.json"
+
+
+def heldout_command(args: Args, name: str, seed: int, record: dict) -> list[str]:
+    """The ``--eval-only`` command that evaluates a finished run's policy file on the
+    held-out wording, on the run's own configurations (``--eval-episodes``)."""
+    run = run_name(name, seed)
+    cmd = [
+        sys.executable,
+        str(RECIPES[args.benchmark]),
+        "--eval-only",
+        "--checkpoint", record["checkpoint"],
+        "--instructions", "heldout",
+        "--eval-episodes", str(record["episodes_per_task"]),
+        "--chunk-mode", args.chunk_mode,
+        "--out-dir", str(Path(args.out_dir) / f"{run}_heldout"),
+        "--results", str(heldout_path(args, name, seed)),
+        "--no-progress",
+    ]  # fmt: skip
+    if args.tasks and sorted(args.tasks) != sorted(metaworld_tasks(BENCHMARKS[args.benchmark][0])):
+        cmd += ["--tasks", *args.tasks]
+    if args.benchmark == "shared_scene":
+        cmd += ["--confusion-episodes", "0"]  # the swap pass is the canonical run's
+    if name == "dp" and args.dp_inference_steps is not None:
+        cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    return cmd
+
+
+def run_heldout(args: Args, name: str, seed: int, record: dict) -> Path:
+    """Evaluate a finished run's policy file on held-out wording (kept when the results
+    file there already evaluated that very file).
+
+    Raises:
+        SystemExit: the run's policy file is gone, a results file there evaluated another
+            file (without ``--overwrite``), or the evaluation failed.
+    """
+    path = heldout_path(args, name, seed)
+    if path.exists():
+        done = json.loads(path.read_text())
+        if done.get("checkpoint_sha256") == record.get("checkpoint_sha256"):
+            print(f"[compare] {name} seed {seed} held-out wording: reusing {path}", flush=True)
+            return path
+        if not args.overwrite:
+            raise SystemExit(
+                f"{path} evaluated another policy file than {name} seed {seed}'s run; pass "
+                "--overwrite to evaluate this one and replace it, or --results elsewhere."
+            )
+    if not Path(record.get("checkpoint", "")).is_file():
+        raise SystemExit(
+            f"{name} seed {seed}: its policy file {record.get('checkpoint')!r} is gone, so its "
+            "held-out wording cannot be evaluated; rerun the run (--overwrite) or drop "
+            "--heldout-wording."
+        )
+    cmd = heldout_command(args, name, seed, record)
+    if path.exists():
+        cmd.append("--overwrite")
+    log = Path(args.out_dir) / f"{run_name(name, seed)}_heldout.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"[compare] {name} seed {seed} held-out wording: {' '.join(cmd[1:])} (log: {log})",
+          flush=True)  # fmt: skip
+    with open(log, "a") as out:
+        done = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT)
+    if done.returncode != 0:
+        raise SystemExit(
+            f"{name} seed {seed} held-out wording failed with exit code {done.returncode}; "
+            f"see {log}."
+        )
+    return path
+
+
 def train_minutes(record: dict) -> float | None:
     """Training time of a run: the trainer's own total, else summed from its training log.
 
@@ -524,8 +605,8 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
     """Held-out wording per policy, from ``<results>_heldout/<policy>[_seed<k>].json``.
 
     Those files are evaluation-only runs of a run's checkpoint with
-    ``--instructions heldout`` (``bc_shared_scene.py --eval-only ...``), on the same
-    configurations; the comparison does not make them, it tabulates the ones there.
+    ``--instructions heldout`` on the same configurations: ``--heldout-wording``
+    makes them (:func:`run_heldout`), or a ``--eval-only`` command run by hand.
     Per policy: success pooled over the seeds that have one, 95% interval, and the
     paired difference to the same seeds' canonical episodes. Each held-out file must
     have evaluated its canonical run's policy file on the same configurations
@@ -536,18 +617,17 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
 
     from disc_modules.stats import episode_outcomes, pooled_interval
 
-    folder = Path(args.results).with_name(Path(args.results).stem + "_heldout")
     out = {}
     for name, by_seed in runs.items():
         found = {
-            seed: json.loads((folder / f"{run_name(name, seed)}.json").read_text())
+            seed: json.loads(heldout_path(args, name, seed).read_text())
             for seed in sorted(by_seed)
-            if (folder / f"{run_name(name, seed)}.json").exists()
+            if heldout_path(args, name, seed).exists()
         }
         if not found:
             continue
         for seed, record in found.items():
-            _check_heldout_pair(folder / f"{run_name(name, seed)}.json", record, by_seed[seed])
+            _check_heldout_pair(heldout_path(args, name, seed), record, by_seed[seed])
         held = torch.cat([episode_outcomes(found[s])[1] for s in found])
         canon = torch.cat([episode_outcomes(by_seed[s])[1] for s in found])
         interval = pooled_interval(list(found.values()))
@@ -559,7 +639,7 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
             "canonical": float(canon.mean()),
             "difference": float(cmp["estimate"]),
             "difference_ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
-            "files": [str(folder / f"{run_name(name, s)}.json") for s in found],
+            "files": [str(heldout_path(args, name, s)) for s in found],
             "outcomes": {s: episode_outcomes(found[s])[1] for s in found},
         }
     disc = out.get("disc")
@@ -758,6 +838,8 @@ def main(argv=None) -> dict:
                     bar.update()
                     continue
             runs[name][seed] = run_policy(args, name, seed, sizes[name][0], cmd)
+            if args.heldout_wording and not args.table_only:
+                run_heldout(args, name, seed, runs[name][seed])
             bar.update()
     finally:
         bar.close()

@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -130,6 +131,50 @@ def test_heldout_table_refuses_a_file_of_another_checkpoint_or_other_configurati
     (folder / "disc.json").write_text(json.dumps(record("aaa", "k in [4, 8)")))
     with pytest.raises(SystemExit, match="different configurations"):
         compare.heldout_summary(args, {"disc": {0: record("aaa")}})
+
+
+def test_heldout_wording_pass_evaluates_the_runs_policy_file_once(tmp_path, monkeypatch):
+    compare = _recipe("compare_metaworld")
+    checkpoint = tmp_path / "run" / "policy.safetensors"
+    checkpoint.parent.mkdir()
+    checkpoint.write_bytes(b"weights")
+    record = {"checkpoint": str(checkpoint), "checkpoint_sha256": "aaa", "episodes_per_task": 7}
+    argv = ["--benchmark", "shared_scene", "--results", str(tmp_path / "cmp.json")]
+    args = compare.fill_defaults(
+        compare.parse_dataclass(compare.Args, [*argv, "--out-dir", str(tmp_path / "runs")])
+    )
+    calls = []
+
+    def fake_run(cmd, **kw):  # the recipe: writes the results file it was given
+        calls.append(cmd)
+        out = Path(cmd[cmd.index("--results") + 1])
+        out.parent.mkdir(parents=True, exist_ok=True)
+        sha = "bbb" if "--overwrite" in cmd else "aaa"
+        out.write_text(json.dumps({"checkpoint_sha256": sha}))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(compare.subprocess, "run", fake_run)
+    path = compare.run_heldout(args, "film", 1, record)
+    assert path == tmp_path / "cmp_heldout" / "film_seed1.json" and path.exists()
+    (cmd,) = calls
+    flag = {k: cmd[cmd.index(k) + 1] for k in ("--checkpoint", "--instructions", "--eval-episodes")}
+    assert flag == {
+        "--checkpoint": str(checkpoint),
+        "--instructions": "heldout",
+        "--eval-episodes": "7",
+    }
+    assert "--eval-only" in cmd and cmd[cmd.index("--confusion-episodes") + 1] == "0"
+    compare.run_heldout(args, "film", 1, record)  # the same policy file: kept, not rerun
+    assert len(calls) == 1
+    other = dict(record, checkpoint_sha256="bbb")
+    with pytest.raises(SystemExit, match="evaluated another policy file"):
+        compare.run_heldout(args, "film", 1, other)
+    args.overwrite = True
+    compare.run_heldout(args, "film", 1, other)
+    assert len(calls) == 2 and "--overwrite" in calls[-1]
+    checkpoint.unlink()
+    with pytest.raises(SystemExit, match="is gone"):
+        compare.run_heldout(args, "film", 2, record)
 
 
 def test_paraphrase_cells_of_a_baseline_train_at_the_matched_width(tmp_path):
