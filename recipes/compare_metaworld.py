@@ -619,15 +619,12 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
 
     out = {}
     for name, by_seed in runs.items():
-        found = {
-            seed: json.loads(heldout_path(args, name, seed).read_text())
-            for seed in sorted(by_seed)
-            if heldout_path(args, name, seed).exists()
-        }
+        paths = {seed: heldout_path(args, name, seed) for seed in sorted(by_seed)}
+        found = {seed: json.loads(p.read_text()) for seed, p in paths.items() if p.exists()}
         if not found:
             continue
         for seed, record in found.items():
-            _check_heldout_pair(heldout_path(args, name, seed), record, by_seed[seed])
+            _check_heldout_pair(paths[seed], record, by_seed[seed])
         held = torch.cat([episode_outcomes(found[s])[1] for s in found])
         canon = torch.cat([episode_outcomes(by_seed[s])[1] for s in found])
         interval = pooled_interval(list(found.values()))
@@ -639,7 +636,7 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
             "canonical": float(canon.mean()),
             "difference": float(cmp["estimate"]),
             "difference_ci95": [float(cmp["ci_low"]), float(cmp["ci_high"])],
-            "files": [str(heldout_path(args, name, s)) for s in found],
+            "files": [str(paths[s]) for s in found],
             "outcomes": {s: episode_outcomes(found[s])[1] for s in found},
         }
     disc = out.get("disc")

@@ -21,9 +21,9 @@ def _seed():
 
 @pytest.fixture(autouse=True)
 def _one_thread():
-    """Every test starts at one thread, whatever the test before it left: a TorchRL
-    ``ParallelEnv`` sets this process's count when it starts and when it closes
-    (``min(initial, current + workers)``), and the small training tests ran ~25x
+    """Every test starts at one thread, whatever the test before it left: closing a
+    TorchRL batched env (``SerialEnv`` or ``ParallelEnv``) sets this process's count to
+    ``min(initial, current + workers)``, and the small training tests ran many times
     slower at two threads beside other work on two cores."""
     yield
     if torch.get_num_threads() != 1:
