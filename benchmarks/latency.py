@@ -240,11 +240,14 @@ def generation_only(args, disc, device: torch.device) -> dict:
     """Weight generation per instruction for 90 instructions: one at a time, in chunks of
     ``disc.generation_chunk`` (the default) and in one batch.
 
-    The three are timed in interleaved rounds (each round generates the 90 instructions
+    The three are timed in interleaved rounds (each round generates the instructions
     each way in turn), so load that drifts on a shared machine reaches all three alike
     and their ratio holds within one run. Median over ``max(3, --runs // 10)`` rounds.
+    ``--tiny`` generates 10 instructions (one full chunk and a short one), not 90: the
+    tests check the three ways and the record, not the 90-instruction figure.
     """
-    many = (INSTRUCTIONS * 2)[:90]
+    count = 10 if args.tiny else 90
+    many = (INSTRUCTIONS * 2)[:count]
     chunk = disc.generation_chunk
     ways = {
         "per_instruction_one_at_a_time": 1,
@@ -279,13 +282,14 @@ def generation_only(args, disc, device: torch.device) -> dict:
     for name, values in times.items():
         q = statistics.quantiles(values, n=4)
         results[name] = {"median_ms": statistics.median(values), "iqr_ms": q[2] - q[0],
-                         "runs": rounds, "unit": "ms per instruction, 90 instructions"}  # fmt: skip
+                         "runs": rounds, "unit": f"ms per instruction, {count} instructions"}  # fmt: skip
     alone = results["per_instruction_one_at_a_time"]["median_ms"]
     record = {
         **provenance(),
         "device": str(device),
         "preset": args.preset,
         "generation_chunk": chunk,
+        "instructions": count,
         "seed": None,
         **results,
         "per_instruction_ms": {
@@ -301,9 +305,9 @@ def generation_only(args, disc, device: torch.device) -> dict:
             (f"in chunks of {chunk} (default)", "per_instruction_chunked"),
             ("in one batch", "per_instruction_one_batch")]  # fmt: skip
     lines = [
-        f"# DISC weight generation for 90 instructions ({device}, preset {args.preset})",
+        f"# DISC weight generation for {count} instructions ({device}, preset {args.preset})",
         "",
-        f"Interleaved rounds ({rounds}): each round generates the 90 instructions each way.",
+        f"Interleaved rounds ({rounds}): each round generates the {count} instructions each way.",
         "",
         "| how | ms per instruction (median) | IQR | relative to one at a time |",
         "|---|---|---|---|",

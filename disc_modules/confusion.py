@@ -26,7 +26,7 @@ from torchrl.envs import SerialEnv
 from disc_modules.console import StageLines
 from disc_modules.envs.metaworld import MetaWorldConfig, config_seed
 from disc_modules.envs.shared_scene import BLOCKS, BOWLS, SHARED_SCENE_TASKS
-from disc_modules.evaluate import TemporalEnsemble
+from disc_modules.evaluate import TemporalEnsemble, keep_thread_count
 
 __all__ = [
     "ACHIEVED_LABELS",
@@ -44,6 +44,7 @@ ACHIEVED_LABELS = tuple(f"{b}->{c}" for b in BLOCKS for c in BOWLS) + ("nothing"
 LIFTED_LABELS = (*BLOCKS, "none")
 
 
+@keep_thread_count()
 def instruction_confusion(
     policy,
     episodes: int,
@@ -78,8 +79,6 @@ def instruction_confusion(
 
     tasks = list(SHARED_SCENE_TASKS)
     seeds = [config_seed(tasks[0], seed_offset + k, "eval") for k in range(episodes)]
-    # closing a TorchRL batched env (SerialEnv too) raises this process's thread count
-    threads = torch.get_num_threads()
     env = SerialEnv(
         len(tasks),
         [
@@ -126,8 +125,7 @@ def instruction_confusion(
                     lifted_counts[i, b if b >= 0 else len(LIFTED_LABELS) - 1] += 1
                 lines.update(followed=float(np.trace(counts[:, :9]) / counts.sum()))
     finally:
-        env.close()
-        torch.set_num_threads(threads)
+        env.close()  # changes the thread count: keep_thread_count restores it
     rates = counts / counts.sum(1, keepdims=True)
     return {
         **_lifted_summary(lifted_counts),

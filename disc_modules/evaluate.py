@@ -14,10 +14,11 @@ taking each chunk's first action.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
@@ -31,7 +32,29 @@ from torchrl.envs.transforms import Transform
 from disc_modules.console import StageLines
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY
 
-__all__ = ["TemporalEnsemble", "EvalConfig", "make_task_env", "evaluate_tasks", "summarize"]
+__all__ = [
+    "TemporalEnsemble",
+    "EvalConfig",
+    "make_task_env",
+    "keep_thread_count",
+    "evaluate_tasks",
+    "summarize",
+]
+
+
+@contextlib.contextmanager
+def keep_thread_count() -> Iterator[None]:
+    """Restore torch's CPU thread count on exit (a context manager or a decorator).
+
+    Closing a TorchRL batched env (``SerialEnv`` too) sets this process's count to
+    ``min(initial, current + workers)``, so after an evaluation the rest of the
+    process (training, the next test) would run on another count than it asked for.
+    """
+    threads = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class TemporalEnsemble(TensorDictModuleBase):
@@ -257,6 +280,7 @@ class _EpisodeTicker(TensorDictModuleBase):
         self.finished.zero_()
 
 
+@keep_thread_count()
 def evaluate_tasks(
     policy: TensorDictModuleBase,
     env_fns: list[Callable[[], EnvBase]],
@@ -282,7 +306,6 @@ def evaluate_tasks(
 
     if config.chunk_mode not in ("ensemble", "first"):
         raise ValueError(f"chunk_mode must be 'ensemble' or 'first', got {config.chunk_mode!r}.")
-    threads = torch.get_num_threads()  # a batched env's close() changes this process's count
     env = make_task_env(env_fns, config.num_workers)
     num_envs = env.batch_size.numel()  # the tasks, then any padding sub-envs
     ensemble = (
@@ -326,8 +349,7 @@ def evaluate_tasks(
     finally:
         bar.close()
         evaluator.shutdown()
-        env.close()
-        torch.set_num_threads(threads)
+        env.close()  # changes the thread count: keep_thread_count restores it
     success = torch.stack(successes).float()  # (episodes, tasks)
     length = torch.stack(lengths).float()
     per_task = {

@@ -228,6 +228,23 @@ def training_checkpoint(args: Args, name: str, seed: int, missing_ok: bool = Fal
         raise SystemExit(f"{name} seed {seed}: {err}") from None
 
 
+def _task_flags(args: Args) -> list[str]:
+    """``--tasks`` for a subset of the benchmark's tasks (none for all of them)."""
+    if args.tasks and sorted(args.tasks) != sorted(metaworld_tasks(BENCHMARKS[args.benchmark][0])):
+        return ["--tasks", *args.tasks]
+    return []
+
+
+def _sampler_and_thread_flags(args: Args, name: str) -> list[str]:
+    """DP's DDIM step count (DP runs only) and ``--threads``: the last flags of a run."""
+    cmd = []
+    if name == "dp" and args.dp_inference_steps is not None:
+        cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    return cmd
+
+
 def policy_command(
     args: Args,
     name: str,
@@ -261,16 +278,12 @@ def policy_command(
           if args.post_success_steps else []),
         "--no-progress",
     ]  # fmt: skip
-    if args.tasks and sorted(args.tasks) != sorted(metaworld_tasks(BENCHMARKS[args.benchmark][0])):
-        cmd += ["--tasks", *args.tasks]
+    cmd += _task_flags(args)
     if width is not None:
         cmd += ["--width", str(width)]
     if args.benchmark == "shared_scene" and args.confusion_episodes is not None:
         cmd += ["--confusion-episodes", str(args.confusion_episodes)]
-    if name == "dp" and args.dp_inference_steps is not None:
-        cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
-    if args.threads:
-        cmd += ["--threads", str(args.threads)]
+    cmd += _sampler_and_thread_flags(args, name)
     if args.checkpoints_from:
         checkpoint = training_checkpoint(args, name, seed, missing_ok)
         cmd += ["--eval-only", "--checkpoint", str(checkpoint)]
@@ -444,15 +457,10 @@ def heldout_command(args: Args, name: str, seed: int, record: dict) -> list[str]
         "--results", str(heldout_path(args, name, seed)),
         "--no-progress",
     ]  # fmt: skip
-    if args.tasks and sorted(args.tasks) != sorted(metaworld_tasks(BENCHMARKS[args.benchmark][0])):
-        cmd += ["--tasks", *args.tasks]
+    cmd += _task_flags(args)
     if args.benchmark == "shared_scene":
         cmd += ["--confusion-episodes", "0"]  # the swap pass is the canonical run's
-    if name == "dp" and args.dp_inference_steps is not None:
-        cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
-    if args.threads:
-        cmd += ["--threads", str(args.threads)]
-    return cmd
+    return cmd + _sampler_and_thread_flags(args, name)
 
 
 def run_heldout(args: Args, name: str, seed: int, record: dict) -> Path:

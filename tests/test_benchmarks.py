@@ -40,11 +40,13 @@ def test_latency_generation_rounds_tiny(tmp_path):
         assert r[key]["median_ms"] > 0 and r[key]["runs"] == 3
     alone, chunked = (r[k]["median_ms"] for k in keys[:2])
     assert r["chunked_over_alone"] == chunked / alone
+    assert r["instructions"] == 10 and r[keys[0]]["unit"].endswith("10 instructions")
     assert "relative to one at a time" in (tmp_path / "gen.md").read_text()
 
 
 def test_latency_tiny(tmp_path):
-    r = run("latency.py", tmp_path / "lat.json")
+    # the cpu preset: its generation is ~4x cheaper than the paper's, which the test above runs
+    r = run("latency.py", tmp_path / "lat.json", "--preset", "cpu")
     for key in (
         "generation_1",
         "generation_90",
@@ -67,7 +69,7 @@ def test_latency_tiny(tmp_path):
     }
     for key in ("command", "git_commit", "machine"):
         assert key in r
-    assert (tmp_path / "lat.md").exists()
+    assert r["preset"] == "cpu" and (tmp_path / "lat.md").exists()
 
 
 def test_throughput_tiny(tmp_path):

@@ -16,7 +16,13 @@ from torchrl.envs.utils import check_env_specs
 
 from disc_modules.envs.metaworld import config_seed, expert_policy, task_category
 from disc_modules.envs.torchrl_metaworld import make_torchrl_env
-from disc_modules.evaluate import EvalConfig, TemporalEnsemble, evaluate_tasks, summarize
+from disc_modules.evaluate import (
+    EvalConfig,
+    TemporalEnsemble,
+    evaluate_tasks,
+    keep_thread_count,
+    summarize,
+)
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
 
 pytestmark = pytest.mark.metaworld
@@ -136,6 +142,20 @@ class PidRecorder(TensorDictModuleBase):
         return td
 
 
+def test_keep_thread_count_restores_the_count_as_a_decorator_and_on_error():
+    @keep_thread_count()
+    def changes_it(fail: bool):
+        torch.set_num_threads(2)
+        if fail:
+            raise RuntimeError("boom")
+
+    changes_it(False)
+    assert torch.get_num_threads() == 1
+    with pytest.raises(RuntimeError):
+        changes_it(True)
+    assert torch.get_num_threads() == 1
+
+
 @pytest.mark.parametrize(
     "lengths, workers, batch",
     [
@@ -152,6 +172,7 @@ def test_eval_workers_divide_the_tasks_among_processes(lengths, workers, batch):
         cfg = EvalConfig(episodes_per_task=2, max_steps=8, chunk_mode="first")
         cfg.num_workers = num_workers
         results[num_workers] = evaluate_tasks(policy, fns, tasks, cfg, progress=False)
+        assert torch.get_num_threads() == 1  # closing the batched env raised it; restored
         if num_workers > 1:
             assert len(policy.pids) == workers and os.getpid() not in policy.pids
             assert policy.batches == {batch}  # one policy call per step for every env
@@ -334,17 +355,31 @@ def test_recipe_smoke_run_writes_results(tmp_path):
 
 
 @pytest.mark.slow
-def test_comparison_runner_tabulates_and_resumes(tmp_path):
+def _comparison_runner(tmp_path, monkeypatch):
+    """``recipes/compare_metaworld.py``'s ``main`` run in this process (its training runs
+    are still subprocesses): a fresh interpreter per call cost ~8 s of imports each."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "_test_compare_metaworld", ROOT / "recipes" / "compare_metaworld.py"
+    )
+    module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))
+    return module.main
+
+
+def test_comparison_runner_tabulates_and_resumes(tmp_path, monkeypatch, capsys):
+    runner = _comparison_runner(tmp_path, monkeypatch)
     cmd = [
-        sys.executable, str(ROOT / "recipes" / "compare_metaworld.py"),
         "--policies", "disc", "film", "--tasks", "drawer-open", "button-press", "--demos", "2",
         "--steps", "2", "--warmup-steps", "1", "--batch-size", "8", "--tasks-per-batch", "2",
         "--eval-episodes", "1", "--out-dir", str(tmp_path / "runs"),
         "--results", str(tmp_path / "cmp.json"),
     ]  # fmt: skip
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    runner(cmd)
     summary = json.loads((tmp_path / "cmp.json").read_text())
     assert list(summary["policies"]) == ["disc", "film"]
     film = summary["policies"]["film"]
@@ -362,60 +397,42 @@ def test_comparison_runner_tabulates_and_resumes(tmp_path):
     assert film["vs_disc"]["seeds"] == [0] and len(film["vs_disc"]["ci95"]) == 2
     assert (tmp_path / "cmp.png").stat().st_size > 0
     assert "| film |" in (tmp_path / "cmp.md").read_text()
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
-    assert again.returncode == 0 and again.stdout.count("reusing") == 2, again.stdout[-2000:]
+    capsys.readouterr()
+    runner(cmd)
+    out = capsys.readouterr().out
+    assert out.count("reusing") == 2, out[-2000:]
     # the trained checkpoints evaluated again with other evaluation settings, no training
     first = [
-        sys.executable, str(ROOT / "recipes" / "compare_metaworld.py"),
         "--policies", "film", "--tasks", "drawer-open", "button-press", "--demos", "2",
         "--steps", "2", "--warmup-steps", "1", "--batch-size", "8", "--tasks-per-batch", "2",
         "--eval-episodes", "1", "--chunk-mode", "first",
         "--checkpoints-from", str(tmp_path / "cmp.json"), "--out-dir", str(tmp_path / "runs_first"),
         "--results", str(tmp_path / "first.json"),
     ]  # fmt: skip
-    proc = subprocess.run(first, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    runner(first)
     record = json.loads((tmp_path / "first" / "film.json").read_text())
     trained = json.loads((tmp_path / "cmp" / "film.json").read_text())
     assert record["args"]["eval_only"] and record["chunk_mode"] == "first"
     assert record["checkpoint"] == trained["checkpoint"]
     assert "| n/a |" in (tmp_path / "first.md").read_text()  # no training time of its own
     # a table over policies the trained comparison lacks lists them as not run
-    hyperzero = [*first[:4], "hyperzero", *first[4:], "--table-only"]
-    proc = subprocess.run(
-        hyperzero, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    runner([*first[:2], "hyperzero", *first[2:], "--table-only"])
     assert json.loads((tmp_path / "first.json").read_text())["not_run"] == ["hyperzero seed 0"]
     other_steps = [a if a != "2" or first[i - 1] != "--steps" else "3" for i, a in enumerate(first)]
-    refused = subprocess.run(
-        [*other_steps[:-1], str(tmp_path / "other.json")], capture_output=True, text=True,
-        timeout=600, cwd=tmp_path, env=env,
-    )  # fmt: skip
-    assert refused.returncode != 0 and "--steps: 2 there, 3 here" in refused.stderr
+    with pytest.raises(SystemExit, match="--steps: 2 there, 3 here"):
+        runner([*other_steps[:-1], str(tmp_path / "other.json")])
     Path(trained["checkpoint"]).write_bytes(b"retrained")  # the file no longer matches
-    again = subprocess.run(
-        [*first[:-1], str(tmp_path / "other.json")], capture_output=True, text=True,
-        timeout=600, cwd=tmp_path, env=env,
-    )  # fmt: skip
-    assert again.returncode != 0 and "SHA-256 differs" in again.stderr
+    with pytest.raises(SystemExit, match="SHA-256 differs"):
+        runner([*first[:-1], str(tmp_path / "other.json")])
     # a table over a changed policy file is an error too, not a quiet "not run"
-    table = subprocess.run(
-        [*first, "--table-only"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
-    )
-    assert table.returncode != 0 and "SHA-256 differs" in table.stderr
+    with pytest.raises(SystemExit, match="SHA-256 differs"):
+        runner([*first, "--table-only"])
     # a policy file that is gone (run directories do not outlive a machine) still tabulates
     Path(trained["checkpoint"]).unlink()
-    table = subprocess.run(
-        [*first, "--table-only"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
-    )
-    assert table.returncode == 0, table.stderr[-3000:]
+    runner([*first, "--table-only"])
     assert json.loads((tmp_path / "first.json").read_text())["not_run"] == []
     # a result of an earlier definition of its policy (policies.POLICY_REVISIONS) is not reused
     film_file = tmp_path / "cmp" / "film.json"
     film_file.write_text(json.dumps(dict(json.loads(film_file.read_text()), policy_revision=0)))
-    table = subprocess.run(
-        [*cmd, "--table-only"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env
-    )
-    assert table.returncode == 0, table.stderr[-3000:]
+    runner([*cmd, "--table-only"])
     assert json.loads((tmp_path / "cmp.json").read_text())["not_run"] == ["film seed 0"]
