@@ -102,6 +102,12 @@ class Args:
     step_gate: str | None = arg(
         None, "refinement step-size gate (default: the preset's)", choices=["sigmoid", "exp"]
     )
+    rows_per_token: int | None = arg(
+        None, "DISC: parameter rows per token g (default: the preset's; an ablation knob)"
+    )
+    win_layers: int | None = arg(
+        None, "DISC: weight-initialization network layers (default: the preset's)"
+    )
     instruction_style: str = arg(
         "natural", "natural instructions or plain task names", choices=["natural", "name"]
     )
@@ -193,7 +199,7 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     preset = run_preset(args, device)
     overrides = {
         name: getattr(args, name)
-        for name in ("num_steps", "share_steps", "step_gate")
+        for name in ("num_steps", "share_steps", "step_gate", "rows_per_token", "win_layers")
         # `is` tests: num_steps=0 (WIN only) is a setting, though 0 == False
         if getattr(args, name) is not None and getattr(args, name) is not False
     }
@@ -484,6 +490,13 @@ def check_args(args: Args, argv=None) -> None:
         )
     if args.dp_inference_steps is not None and args.policy != "dp":
         raise UsageError("--dp-inference-steps applies to --policy dp only.")
+    for flag in ("rows_per_token", "win_layers"):
+        value = getattr(args, flag)
+        if value is not None and (args.policy != "disc" or value < 1):
+            raise UsageError(
+                f"--{flag.replace('_', '-')} sets DISC's hypernetwork: it needs --policy disc and "
+                f"a value >= 1, got {value} with --policy {args.policy}."
+            )
     check_results_path(results_path(args), args.overwrite)
     check_writable_dir(args.out_dir, "--out-dir")
 

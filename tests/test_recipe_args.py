@@ -334,3 +334,25 @@ def test_runner_pairs_a_policy_with_disc_only_on_the_same_configurations():
     assert row["success"] == pytest.approx(0.75) and row["ci95"][0] <= 0.75 <= row["ci95"][1]
     with pytest.raises(ValueError, match="different configurations"):
         compare.policy_summary({0: record([1, 1, 1, 0], [4, 5, 6, 7])}, disc)
+
+
+def test_hypernetwork_shape_flags_reach_the_win_and_are_disc_only(text_encoder):
+    from disc_modules.guards import UsageError
+    from disc_modules.hyper.win import WeightInitNetwork
+
+    recipe = _recipe("bc_metaworld")
+    flags = ["--preset", "cpu", "--rows-per-token", "4", "--win-layers", "1"]
+    policy, build = recipe.make_policy(
+        parse_dataclass(recipe.Args, flags), text_encoder, torch.device("cpu")
+    )
+    (win,) = [m for m in policy.modules() if isinstance(m, WeightInitNetwork)]
+    base, _ = recipe.make_policy(
+        parse_dataclass(recipe.Args, ["--preset", "cpu"]), text_encoder, torch.device("cpu")
+    )
+    (base_win,) = [m for m in base.modules() if isinstance(m, WeightInitNetwork)]
+    assert win.num_tokens == [-(-n // 4) for n in base_win.num_tokens]  # cpu is g = 1
+    assert len(win.cross) == 1 and len(base_win.cross) == 2
+    assert build["hyper_overrides"] == {"rows_per_token": 4, "win_layers": 1}
+    for bad in (["--policy", "film", "--rows-per-token", "4"], ["--win-layers", "0"]):
+        with pytest.raises(UsageError, match="sets DISC's hypernetwork"):
+            recipe.check_args(parse_dataclass(recipe.Args, bad), bad)
