@@ -172,7 +172,8 @@ def measure_one(name: str, args) -> dict:
         (metaworld_obs_config(), 4) if args.obs == "state" else (libero_obs_config(), 7)
     )
     n = args.batch_size
-    rate = matmul_gflops(device)
+    # --tiny: a 512 matmul (~1 ms), not 2048 (~2 s on one core in each of the ~11 processes)
+    rate = matmul_gflops(device, n=512 if args.tiny else 2048)
 
     def batch(grouped_k: int | None) -> TensorDict:
         if grouped_k:
