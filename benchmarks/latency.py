@@ -115,7 +115,8 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--generation-only",
         action="store_true",
-        help="only DISC weight generation: 1 instruction, 90 in chunks (the default) and in one batch",
+        help="only DISC weight generation for 90 instructions (10 with --tiny): one at a time, "
+        "in chunks (the default) and in one batch",
     )
     parser.add_argument("--tiny", action="store_true", help="tiny models and 3 runs (tests)")
     parser.add_argument(
@@ -237,8 +238,8 @@ def main(argv=None) -> dict:
 
 
 def generation_only(args, disc, device: torch.device) -> dict:
-    """Weight generation per instruction for 90 instructions: one at a time, in chunks of
-    ``disc.generation_chunk`` (the default) and in one batch.
+    """Weight generation per instruction for 90 instructions (10 with ``--tiny``): one at a
+    time, in chunks of ``disc.generation_chunk`` (the default) and in one batch.
 
     The three are timed in interleaved rounds (each round generates the instructions
     each way in turn), so load that drifts on a shared machine reaches all three alike

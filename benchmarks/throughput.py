@@ -27,8 +27,9 @@ Every configuration runs in its own process, so the peak resident memory
 (``VmHWM``) is that configuration's. FLOPs per step: matmul FLOPs from
 ``torch.profiler(with_flops=True)`` plus attention (``scaled_dot_product_attention``,
 which the profiler does not count: ``4 B H Q S d_h`` forward, twice that
-backward). The fp32 matmul rate (2048^3) is measured in the same process just
-before the configuration, and ``fraction`` = achieved FLOP/s / that rate.
+backward). The fp32 matmul rate (2048^3; 512^3 with ``--tiny``, recorded as ``matmul_n``)
+is measured in the same process just before the configuration, and ``fraction`` =
+achieved FLOP/s / that rate.
 """
 
 from __future__ import annotations
@@ -173,7 +174,8 @@ def measure_one(name: str, args) -> dict:
     )
     n = args.batch_size
     # --tiny: a 512 matmul (~1 ms), not 2048 (~2 s on one core in each of the ~11 processes)
-    rate = matmul_gflops(device, n=512 if args.tiny else 2048)
+    matmul_n = 512 if args.tiny else 2048
+    rate = matmul_gflops(device, n=matmul_n)
 
     def batch(grouped_k: int | None) -> TensorDict:
         if grouped_k:
@@ -205,7 +207,7 @@ def measure_one(name: str, args) -> dict:
             args.preset,
             width,
         ).to(device)
-    row: dict = {"trainable_params": count_trainable(policy)}
+    row: dict = {"trainable_params": count_trainable(policy), "matmul_n": matmul_n}
     if family == "target":
         return {**row, **_measure_target(name, policy, args, device, rate)}
     if family == "disc":

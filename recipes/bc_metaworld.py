@@ -188,6 +188,11 @@ class Args:
     progress: bool = arg(True, "progress bars")
 
 
+# Args fields that change DISC's hypernetwork from its preset (HyperConfig fields); an
+# --eval-only run takes them from the policy file
+HYPER_OVERRIDE_FLAGS = ("num_steps", "share_steps", "step_gate", "rows_per_token", "win_layers")
+
+
 def run_preset(args: Args, device: torch.device) -> str:
     """The preset the run builds: ``--preset``, with ``auto`` resolved for ``device`` and the
     recipe's :attr:`Args.cpu_preset`."""
@@ -199,7 +204,7 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
     preset = run_preset(args, device)
     overrides = {
         name: getattr(args, name)
-        for name in ("num_steps", "share_steps", "step_gate", "rows_per_token", "win_layers")
+        for name in HYPER_OVERRIDE_FLAGS
         # `is` tests: num_steps=0 (WIN only) is a setting, though 0 == False
         if getattr(args, name) is not None and getattr(args, name) is not False
     }
@@ -476,6 +481,15 @@ def check_args(args: Args, argv=None) -> None:
                 )
             if flag != "text_model":
                 setattr(args, flag, stored)
+        overrides, defaults = build.get("hyper_overrides") or {}, type(args)()
+        for flag in HYPER_OVERRIDE_FLAGS:
+            stored = overrides.get(flag, getattr(defaults, flag))
+            if _given("--" + flag.replace("_", "-"), argv) and getattr(args, flag) != stored:
+                raise UsageError(
+                    f"--{flag.replace('_', '-')} {getattr(args, flag)} contradicts the checkpoint, "
+                    f"whose hypernetwork has {flag} = {stored!r}; omit the flag."
+                )
+            setattr(args, flag, stored)  # the results record the evaluated file's settings
         stored_seed = build.get("train_seed")
         if _given("--seed", argv) and stored_seed is not None and args.seed != stored_seed:
             raise UsageError(

@@ -236,7 +236,7 @@ def _task_flags(args: Args) -> list[str]:
 
 
 def _sampler_and_thread_flags(args: Args, name: str) -> list[str]:
-    """DP's DDIM step count (DP runs only) and ``--threads``: the last flags of a run."""
+    """DP's DDIM step count (DP runs only) and ``--threads``."""
     cmd = []
     if name == "dp" and args.dp_inference_steps is not None:
         cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
@@ -353,6 +353,13 @@ def _reuse_entries(args: Args) -> dict[tuple[str, int], str]:
     return out
 
 
+# the recipes' hypernetwork flags (bc_metaworld.HYPER_OVERRIDE_FLAGS) at their defaults
+_PRESET_HYPERNETWORK = {
+    "num_steps": None, "share_steps": False, "step_gate": None, "rows_per_token": None,
+    "win_layers": None,
+}  # fmt: skip
+
+
 def reused_record(args: Args, name: str, seed: int, path: Path) -> dict:
     """An earlier run's results, after checking it used this comparison's settings.
 
@@ -376,6 +383,11 @@ def reused_record(args: Args, name: str, seed: int, path: Path) -> dict:
         "post_success_steps": run.get("post_success_steps", 0),  # older runs: none kept
         "policy_revision": record.get("policy_revision", 1),  # policies.POLICY_REVISIONS
     }
+    # the comparison runs every policy at its preset: a run with another hypernetwork
+    # (an ablation's --num-steps, --rows-per-token, ...) is not its DISC
+    for flag, default in _PRESET_HYPERNETWORK.items():
+        expected[flag] = default
+        found[flag] = run.get(flag, default)
     wrong = {k: (found.get(k), v) for k, v in expected.items() if found.get(k) != v}
     if wrong:
         detail = ", ".join(f"{k}: {a!r} there, {b!r} here" for k, (a, b) in wrong.items())

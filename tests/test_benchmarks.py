@@ -92,6 +92,7 @@ def test_throughput_tiny(tmp_path):
         assert row["gflop_per_step"] > 0 and row["matmul_gflops"] > 0, name
         assert 0 < row["fraction_of_matmul_rate"], name
         assert row["peak_memory_mb"] > 0, name  # each configuration in its own process
+        assert row["matmul_n"] == 512, name  # --tiny's size for the machine's rate
     for name in ("disc/per_sample", "disc/grouped_k8", "octo"):
         assert r["rows"][name]["saved_for_backward_mb"] > 0, name
     assert r["rows"]["target/baddbmm"]["inference_ms"] > 0

@@ -354,7 +354,6 @@ def test_recipe_smoke_run_writes_results(tmp_path):
     assert proc.returncode != 0 and "trained with seed 3" in proc.stderr
 
 
-@pytest.mark.slow
 def _comparison_runner(tmp_path, monkeypatch):
     """``recipes/compare_metaworld.py``'s ``main`` run in this process (its training runs
     are still subprocesses): a fresh interpreter per call cost ~8 s of imports each."""
@@ -363,14 +362,17 @@ def _comparison_runner(tmp_path, monkeypatch):
     spec = importlib.util.spec_from_file_location(
         "_test_compare_metaworld", ROOT / "recipes" / "compare_metaworld.py"
     )
-    module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclasses look it up there
     spec.loader.exec_module(module)
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["recipes/compare_metaworld.py"])  # what records name
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("PYTHONPATH", str(ROOT))
     return module.main
 
 
+@pytest.mark.slow
 def test_comparison_runner_tabulates_and_resumes(tmp_path, monkeypatch, capsys):
     runner = _comparison_runner(tmp_path, monkeypatch)
     cmd = [

@@ -356,3 +356,45 @@ def test_hypernetwork_shape_flags_reach_the_win_and_are_disc_only(text_encoder):
     for bad in (["--policy", "film", "--rows-per-token", "4"], ["--win-layers", "0"]):
         with pytest.raises(UsageError, match="sets DISC's hypernetwork"):
             recipe.check_args(parse_dataclass(recipe.Args, bad), bad)
+
+
+def test_hypernetwork_flags_come_from_the_policy_file_and_block_reuse(text_encoder, tmp_path):
+    from disc_modules.guards import UsageError
+    from disc_modules.io import save_policy
+
+    recipe = _recipe("bc_metaworld")
+    compare = _recipe("compare_metaworld")
+    defaults = parse_dataclass(recipe.Args, [])
+    assert compare._PRESET_HYPERNETWORK == {
+        k: getattr(defaults, k) for k in recipe.HYPER_OVERRIDE_FLAGS
+    }
+    flags = ["--preset", "cpu", "--tasks", "reach", "--rows-per-token", "4", "--num-steps", "0"]
+    policy, build = recipe.make_policy(
+        parse_dataclass(recipe.Args, flags), text_encoder, torch.device("cpu")
+    )
+    path = save_policy(policy, tmp_path / "g4.safetensors", build)
+    out = ["--results", str(tmp_path / "e.json"), "--out-dir", str(tmp_path / "run")]
+    given = ["--tasks", "reach", "--eval-only", "--checkpoint", str(path), *out]
+    args = parse_dataclass(recipe.Args, given)
+    recipe.check_args(args, given)
+    assert (args.rows_per_token, args.num_steps, args.win_layers) == (4, 0, None)
+    contradicting = [*given, "--rows-per-token", "2"]
+    with pytest.raises(UsageError, match="whose hypernetwork has rows_per_token = 4"):
+        recipe.check_args(parse_dataclass(recipe.Args, contradicting), contradicting)
+    # a result of that ablated DISC is not the comparison's DISC
+    cargs = parse_dataclass(compare.Args, ["--tasks", "reach", "--preset", "cpu"])
+    shared = {k: getattr(cargs, k) for k in compare.SHARED_SETTINGS}
+    run = dict(_asdict_args(args), **shared, seed=0, tasks=["reach"], eval_seed_offset=0)
+    record = tmp_path / "disc.json"
+    record.write_text(json.dumps({"args": run, "policy": "disc", "preset": "cpu"}))
+    with pytest.raises(SystemExit, match="rows_per_token: 4 there, None here"):
+        compare.reused_record(cargs, "disc", 0, record)
+    plain = {**run, "rows_per_token": None, "num_steps": None}
+    record.write_text(json.dumps({"args": plain, "policy": "disc", "preset": "cpu"}))
+    assert compare.reused_record(cargs, "disc", 0, record)["policy"] == "disc"
+
+
+def _asdict_args(args) -> dict:
+    from dataclasses import asdict
+
+    return json.loads(json.dumps(asdict(args)))
