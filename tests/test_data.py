@@ -181,3 +181,29 @@ def test_peg_insert_expert_succeeds_on_demo_seeds():
                 wins += 1
                 break
     assert wins == 8
+
+
+def test_small_collections_skip_the_worker_pool(tmp_path, monkeypatch, demo_dir):
+    """Under ``MIN_DEMOS_FOR_WORKERS`` demos no pool starts; at it the pool collects the
+    same demos (a thread pool stands in for the spawned one)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    started = []
+
+    def thread_pool(workers, mp_context=None):
+        started.append(workers)
+        return ThreadPoolExecutor(workers)
+
+    monkeypatch.setattr(demos_mod, "_make_pool", thread_pool)
+    config = DemoConfig(tasks=["reach", "drawer-open"], demos_per_task=2, workers=2)
+    collect_demos(tmp_path / "serial", config, progress=False)
+    assert started == []  # 4 demos < MIN_DEMOS_FOR_WORKERS
+    monkeypatch.setattr(demos_mod, "MIN_DEMOS_FOR_WORKERS", 4)
+    collect_demos(tmp_path / "pooled", config, progress=False)
+    assert started == [2]
+    serial, pooled, reference = (
+        load_demos(root).data for root in (tmp_path / "serial", tmp_path / "pooled", demo_dir)
+    )
+    for data in (serial, pooled):
+        assert torch.equal(data[STATE_KEY], reference[STATE_KEY])
+        assert torch.equal(data[ACTION_KEY], reference[ACTION_KEY])

@@ -72,7 +72,17 @@ from disc_modules.keys import (
     TASK_ID_KEY,
 )
 
-__all__ = ["DemoConfig", "collect_demos", "collect_task", "load_demos", "DemoSet"]
+__all__ = [
+    "DemoConfig",
+    "DemoSet",
+    "MIN_DEMOS_FOR_WORKERS",
+    "collect_demos",
+    "collect_task",
+    "load_demos",
+]
+
+MIN_DEMOS_FOR_WORKERS = 40
+"""Fewest demos still to collect for which :func:`collect_demos` starts worker processes."""
 
 
 @dataclass
@@ -85,7 +95,11 @@ class DemoConfig:
         demos_per_task: successful demonstrations per task (paper setting: 100).
         max_attempts_per_task: give up on a task after this many episodes.
         env: observation settings (state or pixels, camera, size, step limit).
-        workers: processes collecting tasks in parallel.
+        workers: processes collecting tasks in parallel. A collection of fewer than
+            :data:`MIN_DEMOS_FOR_WORKERS` demos runs in this process whatever this says:
+            starting a spawned worker (its torch and MuJoCo imports) costs more than
+            such a collection (4 state demos: 2.6 s in process, 30.6 s with 2 workers,
+            measured here beside two training jobs). The demos are the same either way.
         post_success_steps: expert steps kept after each demo's first success (0:
             demos end at it, as Meta-World's success test ends an evaluation
             episode). With n > 0 the demos also hold states at and past the goal.
@@ -308,7 +322,11 @@ def _collect_locked(root: Path, config: DemoConfig, settings: dict, progress: bo
     )
     results = map(_collect_to_disk, jobs)
     pool = None
-    if config.workers > 1 and len(jobs) > 1:
+    if (
+        config.workers > 1
+        and len(jobs) > 1
+        and len(jobs) * config.demos_per_task >= MIN_DEMOS_FOR_WORKERS
+    ):
         # A dead worker raises BrokenProcessPool here instead of hanging the collection,
         # and the workers exit if this process is killed.
         pool = _make_pool(config.workers)
