@@ -27,6 +27,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite, NonTensor, Stacked, TensorSpec
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.common import EnvMetaData
 from torchrl.envs.transforms import Transform
 
 from disc_modules.console import StageLines
@@ -36,6 +37,7 @@ __all__ = [
     "TemporalEnsemble",
     "EvalConfig",
     "make_task_env",
+    "BuiltOnceSerialEnv",
     "keep_thread_count",
     "evaluate_tasks",
     "summarize",
@@ -205,9 +207,48 @@ class _PlainNonTensorSpecs(Transform):
         return out
 
 
+class _Handover:
+    """Returns an env already built on its first call; builds a new one on any later call."""
+
+    def __init__(self, env: EnvBase, make: Callable[..., EnvBase], kwargs: dict):
+        self.env, self.make, self.kwargs = env, make, kwargs
+
+    def __call__(self, **kwargs) -> EnvBase:
+        env, self.env = self.env, None
+        return env if env is not None else self.make(**{**self.kwargs, **kwargs})
+
+
+class BuiltOnceSerialEnv(SerialEnv):
+    """A ``SerialEnv`` that builds each sub-env once instead of twice.
+
+    TorchRL's ``SerialEnv`` (0.15) builds every sub-env to read its specs, closes
+    it, and builds it again when it starts. A LIBERO scene costs ~15 s to build
+    here (its MuJoCo model compiles), so the spec pass was half of the LIBERO
+    smoke run's 72 s evaluation, and would be ~20 min for the 90 LIBERO-90 tasks.
+    Here the spec pass keeps the envs it built and the start takes those same
+    instances; a restart after ``close`` builds new ones, as ``SerialEnv`` does.
+    Hand-written on TorchRL's ``_get_metadata`` / ``_set_metadata`` hooks (the
+    one place the spec pass happens); the specs are those ``SerialEnv`` reads.
+    """
+
+    def _get_metadata(self, create_env_fn: list[Callable], create_env_kwargs: list[dict]):
+        built = []
+        for make, kwargs in zip(create_env_fn, create_env_kwargs):
+            env = make(**kwargs)
+            self._validate_worker_env(env)
+            built.append(env)
+        self.create_env_fn = [
+            _Handover(env, make, kwargs)
+            for env, make, kwargs in zip(built, create_env_fn, create_env_kwargs)
+        ]
+        # cloned: the metadata holds the live envs' own (locked) spec objects otherwise
+        meta = [EnvMetaData.metadata_from_env(env).clone() for env in built]
+        self._set_metadata(meta[0] if self._single_task else meta)
+
+
 def _serial_env(env_fns: list[Callable[[], EnvBase]]) -> EnvBase:
     """One worker's share of the tasks, stepped in turn (module level: picklable)."""
-    return TransformedEnv(SerialEnv(len(env_fns), env_fns), _PlainNonTensorSpecs())
+    return TransformedEnv(BuiltOnceSerialEnv(len(env_fns), env_fns), _PlainNonTensorSpecs())
 
 
 def make_task_env(env_fns: list[Callable[[], EnvBase]], num_workers: int = 1) -> EnvBase:
@@ -235,7 +276,7 @@ def make_task_env(env_fns: list[Callable[[], EnvBase]], num_workers: int = 1) ->
     if not env_fns:
         raise ValueError("make_task_env needs at least one env factory.")
     if num_workers <= 1:
-        return SerialEnv(len(env_fns), env_fns)
+        return BuiltOnceSerialEnv(len(env_fns), env_fns)
     share = math.ceil(len(env_fns) / num_workers)
     workers = math.ceil(len(env_fns) / share)
     padded = list(env_fns) + [env_fns[-1]] * (workers * share - len(env_fns))

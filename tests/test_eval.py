@@ -185,6 +185,35 @@ def test_eval_workers_divide_the_tasks_among_processes(lengths, workers, batch):
         assert parallel[task]["mean_length"] == (n or 8)
 
 
+def test_task_env_builds_each_env_once_and_fresh_ones_after_close():
+    """TorchRL's SerialEnv builds every env twice (once for its specs); ours once."""
+    from torchrl.envs import SerialEnv
+
+    from disc_modules.evaluate import make_task_env
+
+    built = []
+
+    def counted(length):
+        built.append(length)
+        return CountdownEnv(length)
+
+    fns = [functools.partial(counted, n) for n in (2, 3)]
+    SerialEnv(2, fns).rollout(1)
+    assert built == [2, 3, 2, 3]  # what this guards against (TorchRL 0.15)
+    built.clear()
+    env = make_task_env(fns)
+    assert built == [2, 3]  # specs read from the envs that will run
+    first = env.rollout(5, break_when_any_done=False)
+    assert built == [2, 3]
+    assert first["next", "done"].squeeze(-1).tolist()[0][:3] == [False, True, False]
+    env.close(raise_if_closed=False)
+    env.start()  # a restart: new envs, since the old ones are closed
+    assert built == [2, 3, 2, 3]
+    again = env.rollout(5, break_when_any_done=False)
+    assert torch.equal(again["next", "done"], first["next", "done"])
+    env.close()
+
+
 @pytest.mark.parametrize("workers", [1, 2])  # 2: a ParallelEnv [2, 2] with one padding env
 def test_eval_progress_advances_per_finished_episode(monkeypatch, workers):
     """Three tasks ending at steps 2, 4 and never: the bar moves as each one ends."""
