@@ -72,21 +72,16 @@ def test_latency_tiny(tmp_path):
     assert r["preset"] == "cpu" and (tmp_path / "lat.md").exists()
 
 
+# The parent process measured in a subprocess per configuration; these four cover its
+# table fields (the grouped/per-sample ratio, saved activations, inference time). The
+# other configurations are measured in this process by the next test: a child's imports
+# cost ~12 s each here, and 11 of them made this the suite's second-slowest test.
+PARENT_CONFIGS = ("disc/per_sample", "disc/grouped_k8", "octo", "target/baddbmm")
+
+
 def test_throughput_tiny(tmp_path):
-    r = run("throughput.py", tmp_path / "thr.json")
-    assert set(r["rows"]) == {
-        "disc/per_sample",
-        "disc/unique",
-        "disc/grouped_k4",
-        "disc/grouped_k8",
-        "disc/grouped_k16",
-        "film",
-        "octo",
-        "octo/full",
-        "dp",
-        "target/functional_call",
-        "target/baddbmm",
-    }
+    r = run("throughput.py", tmp_path / "thr.json", "--configs", *PARENT_CONFIGS)
+    assert tuple(r["rows"]) == PARENT_CONFIGS
     for name, row in r["rows"].items():
         assert row["samples_per_s"] > 0 and row["trainable_params"] > 0, name
         assert row["gflop_per_step"] > 0 and row["matmul_gflops"] > 0, name
@@ -97,9 +92,10 @@ def test_throughput_tiny(tmp_path):
         assert r["rows"][name]["saved_for_backward_mb"] > 0, name
     assert r["rows"]["target/baddbmm"]["inference_ms"] > 0
     assert r["grouped_over_per_sample"] > 0 and "command" in r
+    assert "disc/grouped_k8" in (tmp_path / "thr.md").read_text()
 
 
-def test_attention_flops_follow_the_op_signatures():
+def _throughput_module():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(
@@ -107,6 +103,25 @@ def test_attention_flops_follow_the_op_signatures():
     )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def test_every_throughput_configuration_measures(capsys):
+    """Each configuration the parent does not cover above, run as its child would be."""
+    module = _throughput_module()
+    widths = json.dumps(module.matched_widths(type("Args", (), {"tiny": True})()))
+    for name in module.CONFIGS:
+        if name in PARENT_CONFIGS:
+            continue
+        capsys.readouterr()
+        module.main(["--tiny", "--device", "cpu", "--one", name, "--widths-json", widths])
+        row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert row["samples_per_s"] > 0 and row["trainable_params"] > 0, name
+        assert row["gflop_per_step"] > 0 and 0 < row["fraction_of_matmul_rate"], name
+
+
+def test_attention_flops_follow_the_op_signatures():
+    module = _throughput_module()
 
     class Event:
         def __init__(self, name, shapes):
