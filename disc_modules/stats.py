@@ -160,22 +160,27 @@ def _seeds_report(ns) -> None:
     lines = [
         f"# {title}",
         "",
-        "| side | success [95% CI] | per run | train seeds |",
-        "|---|---|---|---|",
+        "| side | success [95% CI] | per run | train seeds | train min (mean) |",
+        "|---|---|---|---|---|",
     ]
     for label, runs in sides.items():
         pooled = pooled_interval([r for _, r in runs])
         train_seeds = [r.get("seeds", {}).get("train_seed") for _, r in runs]
+        # training time only where every run trained (an --eval-only record has none)
+        train_s = [r.get("train_seconds") for _, r in runs]
+        train_min = sum(train_s) / len(train_s) / 60 if None not in train_s else None
         record["sides"][label] = {
             "files": [p for p, _ in runs],
             "per_run": [r["overall"] for _, r in runs],
             "train_seeds": train_seeds,
+            "train_minutes_mean": train_min,
             **pooled,
         }
         per_run = ", ".join(f"{100 * r['overall']:.1f}" for _, r in runs)
         lines.append(
             f"| {label} | {100 * pooled['mean']:.1f} [{100 * pooled['ci95'][0]:.1f}, "
-            f"{100 * pooled['ci95'][1]:.1f}] | {per_run} | {train_seeds} |"
+            f"{100 * pooled['ci95'][1]:.1f}] | {per_run} | {train_seeds} | "
+            + (f"{train_min:.1f} |" if train_min is not None else "n/a |")
         )
     if diff is not None:
         lo, hi = diff["ci95"]

@@ -85,8 +85,9 @@ def test_seeds_are_paired_run_by_run_and_pooled(tmp_path):
     files = []
     for i, rec in enumerate(a + b):
         path = tmp_path / f"r{i}.json"
+        timed = {"train_seconds": 60.0 * (i + 1)} if i < 2 else {}  # side B: eval-only runs
         path.write_text(
-            json.dumps({**rec, "overall": sum(rec["per_task"]["reach"]["outcomes"]) / 4})
+            json.dumps({**rec, **timed, "overall": sum(rec["per_task"]["reach"]["outcomes"]) / 4})
         )
         files.append(str(path))
     out = tmp_path / "a_vs_b.json"
@@ -96,6 +97,9 @@ def test_seeds_are_paired_run_by_run_and_pooled(tmp_path):
     assert record["difference"]["difference"] == pytest.approx(0.5)
     assert record["sides"]["A"]["per_run"] == [1.0, 0.75] and "git_commit" in record
     assert "+50.0 points" in out.with_suffix(".md").read_text()
+    assert record["sides"]["A"]["train_minutes_mean"] == pytest.approx(1.5)
+    assert record["sides"]["B"]["train_minutes_mean"] is None
+    assert "| 1.5 |" in out.with_suffix(".md").read_text()
     with pytest.raises(SystemExit, match="already exists"):  # a written result is kept
         main([*argv, "--results", str(out)])
     alone = tmp_path / "a.json"  # one side: its runs pooled, no pairing
