@@ -7,7 +7,7 @@ from pathlib import Path
 
 from disc_modules.guards import atomic_write_text, check_results_path
 
-__all__ = ["write_report", "write_json_and_markdown", "markdown_table"]
+__all__ = ["write_report", "write_json_and_markdown", "markdown_table", "success_curve_chart"]
 
 
 def markdown_table(record: dict, category_order: tuple[str, ...], category_of) -> str:
@@ -88,4 +88,43 @@ def write_json_and_markdown(path: str | Path, record: dict, markdown: str) -> Pa
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(record, indent=1))
     atomic_write_text(path.with_suffix(".md"), markdown)
+    return path
+
+
+def success_curve_chart(
+    path: str | Path, steps: list[int], curves: dict[str, list[dict]], title: str
+) -> Path:
+    """A PNG of success against adaptation steps: a line and a 95% band per curve.
+
+    Args:
+        path: the PNG to write.
+        steps: the x values (adaptation steps, ascending; a symlog axis when they start
+            at 0 and there are more than two).
+        curves: label -> one ``{"mean": m, "ci95": [lo, hi]}`` per step (fractions).
+        title: the chart's title.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.6, 3.6))
+    for label, rows in curves.items():
+        ax.plot(steps, [100 * r["mean"] for r in rows], marker="o", label=label)
+        lows, highs = ([100 * r["ci95"][i] for r in rows] for i in (0, 1))
+        ax.fill_between(steps, lows, highs, alpha=0.15)
+    if steps[0] == 0 and len(steps) > 2:
+        ax.set_xscale("symlog", linthresh=max(1, steps[1]))
+    ax.set_xlabel("adaptation steps")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-3, 103)  # lines at 0 and 100 % stay visible
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
     return path

@@ -31,7 +31,7 @@ import torch
 from disc_modules.cli import arg, parse_dataclass
 from disc_modules.guards import UsageError, check_results_path
 from disc_modules.provenance import provenance, provenance_line
-from disc_modules.report import write_json_and_markdown
+from disc_modules.report import success_curve_chart, write_json_and_markdown
 from disc_modules.stats import paired_run_difference, run_interval
 
 
@@ -41,6 +41,11 @@ class Args:
 
     first: str = arg("", "FILE:INIT, e.g. results/fewshot_metaworld_reduced.json:generated")
     second: str = arg("", "FILE:INIT, e.g. results/fewshot_metaworld_reduced_film_lora.json:lora")
+    lines: list[str] | None = arg(
+        None,
+        "FILE:INIT ... (at least two; instead of --first/--second): a chart per K with a line "
+        "per entry, each later entry paired against the first",
+    )
     results: str = arg("results/fewshot_compare.json", "output JSON (a .md is written beside)")
     overwrite: bool = arg(False, "replace an existing results file")
     threads: int | None = arg(None, "torch CPU threads for the bootstrap (default: all cores)")
@@ -162,18 +167,124 @@ def markdown(record: dict) -> str:
     return "\n".join(lines)
 
 
+def overview(specs: list[str]) -> dict:
+    """Every entry's success per (K, step), and each later entry paired against the first."""
+    if len(specs) < 2:
+        raise UsageError(f"--lines takes at least two FILE:INIT entries, got {len(specs)}.")
+    # each later entry first, so the difference reads "entry minus reference"
+    pairs = [compare(spec, specs[0]) for spec in specs[1:]]  # each checks the pairing
+    first = pairs[0]
+    entries = [dict(first["second"], rows=[r["second"] for r in first["rows"]])]
+    for pair in pairs:
+        entries.append(dict(pair["first"], rows=[r["first"] for r in pair["rows"]]))
+    labels = [e["label"] for e in entries]
+    if len(set(labels)) != len(labels):
+        raise UsageError(f"two entries share a label ({labels}): give each policy/init once.")
+    keys = [
+        {"shots": r["shots"], "step": r["step"], "episodes": r["episodes"]} for r in first["rows"]
+    ]
+    return {
+        "grid": first["grid"],
+        "eval_configurations": first["eval_configurations"],
+        "keys": keys,
+        "entries": entries,
+        "against_first": [
+            {
+                "label": pair["first"]["label"],
+                "rows": [
+                    {"difference": r["difference"], "difference_ci95": r["difference_ci95"]}
+                    for r in pair["rows"]
+                ],
+            }
+            for pair in pairs
+        ],
+    }
+
+
+def _difference_text(difference: float, ci95: list[float]) -> str:
+    d, (lo, hi) = 100 * difference, (100 * v for v in ci95)
+    text = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+    return f"**{text}**" if lo > 0 or hi < 0 else text
+
+
+def overview_markdown(record: dict, charts: list[Path]) -> str:
+    grid, entries = record["grid"], record["entries"]
+    ref = entries[0]["label"]
+    seeds = len(grid["seeds"])
+    lines = [
+        f"# Few-shot adaptation: {', '.join(e['label'] for e in entries)}",
+        "",
+        "Files: " + "; ".join(f"{e['label']}: `{e['file']}`" for e in entries) + ". "
+        f"{len(grid['tasks'])} ML45 test tasks, seeds {grid['seeds']}, the same K-demo subsets "
+        "and evaluation configurations per cell. Success in % with 95% intervals of a "
+        "two-stage bootstrap (adaptation runs resampled within each task, then episodes; "
+        f"tasks fixed); 'minus {ref}': paired difference on the same episodes, bold where its "
+        "interval excludes 0. "
+        + (
+            "One adaptation seed per task: the intervals hold evaluation noise only."
+            if seeds == 1
+            else f"{seeds} adaptation seeds per task."
+        ),
+        "",
+    ]
+    for chart in charts:
+        lines += [f"![success vs steps]({chart.name})", ""]
+    header = ["K", "step", *(e["label"] for e in entries)]
+    header += [f"{o['label']} minus {ref}" for o in record["against_first"]]
+    lines += ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    for i, key in enumerate(record["keys"]):
+        cells = [str(key["shots"]), str(key["step"])]
+        for e in entries:
+            r = e["rows"][i]
+            cells.append(
+                f"{100 * r['mean']:.1f} [{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]"
+            )
+        for o in record["against_first"]:
+            cells.append(
+                _difference_text(o["rows"][i]["difference"], o["rows"][i]["difference_ci95"])
+            )
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", provenance_line(record), ""]
+    return "\n".join(lines)
+
+
+def overview_charts(record: dict, path: Path) -> list[Path]:
+    """One PNG per K beside ``path``: success against adaptation steps, a line and band per entry."""
+    grid, charts = record["grid"], []
+    n = len(grid["seeds"])
+    for shots in grid["shots"]:
+        at = [i for i, key in enumerate(record["keys"]) if key["shots"] == shots]
+        charts.append(
+            success_curve_chart(
+                path.with_name(f"{path.stem}_K{shots}.png"),
+                [record["keys"][i]["step"] for i in at],
+                {e["label"]: [e["rows"][i] for i in at] for e in record["entries"]},
+                f"K = {shots} demos, {len(grid['tasks'])} tasks x {n} seed{'s' * (n > 1)}",
+            )
+        )
+    return charts
+
+
 def main(argv=None) -> dict:
     args = parse_dataclass(Args, argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        if not args.first or not args.second:
-            raise UsageError("give --first FILE:INIT and --second FILE:INIT.")
+        if args.lines is not None and (args.first or args.second):
+            raise UsageError("give either --lines or --first/--second, not both.")
+        if args.lines is None and (not args.first or not args.second):
+            raise UsageError("give --first FILE:INIT and --second FILE:INIT (or --lines).")
         path = check_results_path(Path(args.results), args.overwrite)
-        record = {**provenance(), "seeds": {"bootstrap": 0}, **compare(args.first, args.second)}
+        found = overview(args.lines) if args.lines is not None else compare(args.first, args.second)
+        record = {**provenance(), "seeds": {"bootstrap": 0}, **found}
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
-    text = markdown(record)
+    if args.lines is not None:
+        charts = overview_charts(record, path)
+        record["charts"] = [str(c) for c in charts]
+        text = overview_markdown(record, charts)
+    else:
+        text = markdown(record)
     write_json_and_markdown(path, record, text)
     print(text)
     return record

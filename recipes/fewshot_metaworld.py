@@ -87,7 +87,7 @@ from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_buil
 from disc_modules.keys import EPISODE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
+from disc_modules.report import success_curve_chart, write_json_and_markdown  # noqa: E402
 from disc_modules.stats import run_interval, success_interval  # noqa: E402
 
 #: policies whose checkpoint has a hypernetwork (the others are entangled baselines)
@@ -457,36 +457,17 @@ def summarize_cells(args: Args, cells: dict[tuple, dict]) -> dict:
 
 def plot(args: Args, summary: dict, path: Path) -> list[Path]:
     """One PNG per K: success against adaptation steps, a line and 95% band per init."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     steps = sorted(args.steps_at)
-    charts = []
-    for k in args.shots:
-        fig, ax = plt.subplots(figsize=(5.2, 3.4))
-        for init in args.inits:
-            rows = [summary[init][str(k)][str(s)] for s in steps]
-            mean = [100 * r["mean"] for r in rows]
-            ax.plot(steps, mean, marker="o", label=init)
-            ax.fill_between(
-                steps, [100 * r["ci95"][0] for r in rows], [100 * r["ci95"][1] for r in rows],
-                alpha=0.2,
-            )  # fmt: skip
-        if steps[0] == 0 and len(steps) > 2:
-            ax.set_xscale("symlog", linthresh=max(1, steps[1]))
-        ax.set_xlabel("adaptation steps")
-        ax.set_ylabel("success (%)")
-        ax.set_ylim(-3, 103)  # lines at 0 and 100 % stay visible
-        ax.set_title(f"K = {k} demos, {len(args.tasks)} tasks x {len(args.seeds)} seeds")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        chart = path.with_name(f"{path.stem}_K{k}.png")
-        fig.savefig(chart, dpi=120)
-        plt.close(fig)
-        charts.append(chart)
-    return charts
+    n = len(args.seeds)
+    return [
+        success_curve_chart(
+            path.with_name(f"{path.stem}_K{k}.png"),
+            steps,
+            {init: [summary[init][str(k)][str(s)] for s in steps] for init in args.inits},
+            f"K = {k} demos, {len(args.tasks)} tasks x {n} seed{'s' * (n > 1)}",
+        )
+        for k in args.shots
+    ]
 
 
 def markdown(args: Args, record: dict, charts: list[Path]) -> str:

@@ -68,3 +68,33 @@ def test_grids_that_are_not_paired_are_refused(tmp_path):
     with pytest.raises(SystemExit, match="no per-episode outcomes.*--overwrite"):
         recipe.main(["--first", f"{a}:generated", "--second", f"{old_file}:lora",
                      "--results", str(tmp_path / "c.json")])  # fmt: skip
+
+
+def test_lines_chart_every_entry_and_pair_each_against_the_first(tmp_path):
+    recipe = _recipe()
+    a = write(tmp_path / "a.json", grid_record("generated", {0: 3, 10: 9}, "disc"))
+    b = write(tmp_path / "b.json", grid_record("lora", {0: 3, 10: 2}, "film"))
+    c = write(tmp_path / "c.json", grid_record("generated", {0: 1, 10: 9}, "hyperzero"))
+    out = tmp_path / "all.json"
+    specs = [f"{a}:generated", f"{b}:lora", f"{c}:generated"]
+    record = recipe.main(["--lines", *specs, "--results", str(out)])
+    assert [e["label"] for e in record["entries"]] == [
+        "disc generated", "film lora", "hyperzero generated"
+    ]  # fmt: skip
+    assert [e["rows"][1]["mean"] for e in record["entries"]] == pytest.approx([0.9, 0.2, 0.9])
+    film, hyperzero = record["against_first"]
+    assert film["rows"][1]["difference"] == pytest.approx(-0.7)
+    assert hyperzero["rows"][0]["difference"] == pytest.approx(-0.2)
+    assert hyperzero["rows"][1]["difference"] == 0.0
+    text = out.with_suffix(".md").read_text()
+    assert "| 1 | 10 | 90.0 [" in text and "**-70.0" in text and "**+0.0" not in text
+    assert (tmp_path / "all_K1.png").stat().st_size > 0 and "all_K1.png" in text
+    with pytest.raises(SystemExit, match="at least two"):
+        recipe.main(["--lines", specs[0], "--results", str(tmp_path / "one.json")])
+    with pytest.raises(SystemExit, match="share a label"):
+        recipe.main(["--lines", *specs, specs[0], "--results", str(tmp_path / "dup.json")])
+    with pytest.raises(SystemExit, match="not both"):
+        recipe.main(["--lines", *specs, "--first", specs[0], "--results", str(tmp_path / "x.json")])
+    other = write(tmp_path / "o.json", grid_record("lora", {0: 3, 10: 2}, "octo", (8,)))
+    with pytest.raises(SystemExit, match="adapted on other demos"):
+        recipe.main(["--lines", *specs, f"{other}:lora", "--results", str(tmp_path / "y.json")])
