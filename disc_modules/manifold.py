@@ -65,7 +65,7 @@ def generated_points(policy, tasks: list[str], paraphrases: str = "heldout") -> 
     """Theta, per layer and whole, for each task's canonical instruction and paraphrases.
 
     Args:
-        policy: a DISC policy (has ``generate``).
+        policy: a policy with a hypernetwork (DISC, HyperZero, HyPoGen: has ``generate``).
         tasks: Meta-World task names.
         paraphrases: ``"heldout"``, ``"train"`` or ``"none"`` (canonical only).
 
@@ -234,10 +234,11 @@ def main(argv=None) -> dict:
     from disc_modules.envs.metaworld import metaworld_tasks, task_category
     from disc_modules.guards import atomic_write_text, check_results_path
     from disc_modules.io import load_policy, read_build
+    from disc_modules.policies import HYPERNETWORK_POLICIES
     from disc_modules.provenance import provenance
 
     parser = argparse.ArgumentParser(
-        description="t-SNE, nearest neighbours and paraphrase spread of a DISC checkpoint's "
+        description="t-SNE, nearest neighbours and paraphrase spread of a hypernetwork checkpoint's "
         "generated parameters over the Meta-World tasks.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -261,10 +262,11 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     try:
         check_results_path(out.with_suffix(".json"), args.overwrite)
-        if read_build(args.checkpoint).get("policy", "disc") != "disc":
+        kind = read_build(args.checkpoint).get("policy", "disc")
+        if kind not in HYPERNETWORK_POLICIES:
             raise SystemExit(
-                f"error: {args.checkpoint} is a baseline; the manifold needs generated "
-                "parameters (a DISC checkpoint)."
+                f"error: {args.checkpoint} is a {kind} checkpoint, which has no hypernetwork; "
+                f"the manifold needs generated parameters ({', '.join(HYPERNETWORK_POLICIES)})."
             )
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None

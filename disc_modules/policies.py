@@ -33,6 +33,7 @@ from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
 
 __all__ = [
     "POLICIES",
+    "HYPERNETWORK_POLICIES",
     "POLICY_REVISIONS",
     "policy_revision",
     "SIZE_KNOBS",
@@ -45,6 +46,10 @@ __all__ = [
 ]
 
 POLICIES = ("disc", "hyperzero", "hypogen", "film", "octo", "dp")
+
+#: The policies whose hypernetwork writes a target network (``generate``): few-shot
+#: adaptation fine-tunes that target and the manifold reads it; the others are entangled.
+HYPERNETWORK_POLICIES = ("disc", "hyperzero", "hypogen")
 
 #: Bumped when a policy's definition changes what a run computes at the same
 #: settings; a results file records its policy's revision, and a runner reuses a

@@ -86,12 +86,10 @@ from disc_modules.guards import (  # noqa: E402
 from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
 from disc_modules.keys import EPISODE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
+from disc_modules.policies import HYPERNETWORK_POLICIES  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import success_curve_chart, write_json_and_markdown  # noqa: E402
 from disc_modules.stats import run_interval, success_interval  # noqa: E402
-
-#: policies whose checkpoint has a hypernetwork (the others are entangled baselines)
-HYPERNETWORK_POLICIES = ("disc", "hyperzero", "hypogen")
 
 
 @dataclass

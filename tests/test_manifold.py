@@ -51,3 +51,18 @@ def test_manifold_command_on_a_tiny_checkpoint(text_encoder, tmp_path):
     assert 0 < record["summary"]["paraphrase_within_over_between"]["theta"] < 2
     with pytest.raises(SystemExit, match="--overwrite"):
         main([str(ckpt), "--tasks", *tasks, "--out", str(out)])
+
+
+def test_manifold_reads_a_hypernetwork_baseline_and_refuses_an_entangled_one(
+    text_encoder, tmp_path
+):
+    from tests.test_adapt import _checkpoint
+
+    tasks = ["drawer-open", "reach"]
+    hyperzero = _checkpoint(text_encoder, tmp_path / "hz.safetensors", "hyperzero")
+    record = main([str(hyperzero), "--tasks", *tasks, "--paraphrases", "none",
+                   "--out", str(tmp_path / "hz")])  # fmt: skip
+    assert record["summary"]["tasks"] == 2 and record["summary"]["params_per_policy"] > 0
+    film = _checkpoint(text_encoder, tmp_path / "film.safetensors", "film")
+    with pytest.raises(SystemExit, match="film checkpoint, which has no hypernetwork"):
+        main([str(film), "--tasks", *tasks, "--out", str(tmp_path / "film")])
