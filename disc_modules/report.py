@@ -111,7 +111,8 @@ def success_curve_chart(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.6, 3.6))
+    many = len(curves) > 4  # then the legend goes beside the axes, off the lines
+    fig, ax = plt.subplots(figsize=(7.6 if many else 5.6, 3.6))
     for label, rows in curves.items():
         ax.plot(steps, [100 * r["mean"] for r in rows], marker="o", label=label)
         lows, highs = ([100 * r["ci95"][i] for r in rows] for i in (0, 1))
@@ -122,7 +123,10 @@ def success_curve_chart(
     ax.set_ylabel("success (%)")
     ax.set_ylim(-3, 103)  # lines at 0 and 100 % stay visible
     ax.set_title(title)
-    ax.legend(fontsize=7)
+    if many:
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    else:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)
