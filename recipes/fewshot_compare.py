@@ -127,13 +127,22 @@ def compare(first: str, second: str) -> dict:
     }
 
 
+def _success_text(estimate: dict) -> str:
+    """``mean [low, high]`` in % of a ``{"mean", "ci95"}`` estimate."""
+    m, (lo, hi) = estimate["mean"], estimate["ci95"]
+    return f"{100 * m:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _difference_text(difference: float, ci95: list[float]) -> str:
+    """A signed difference in points with its interval, bold where the interval excludes 0."""
+    d, (lo, hi) = 100 * difference, (100 * v for v in ci95)
+    text = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+    return f"**{text}**" if lo > 0 or hi < 0 else text
+
+
 def markdown(record: dict) -> str:
     a, b = record["first"]["label"], record["second"]["label"]
     grid = record["grid"]
-
-    def pct(m, ci):
-        return f"{100 * m:.1f} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
-
     lines = [
         f"# Few-shot adaptation, paired: {a} against {b}",
         "",
@@ -155,13 +164,10 @@ def markdown(record: dict) -> str:
         "|---|---|---|---|---|---|",
     ]
     for r in record["rows"]:
-        d, (lo, hi) = 100 * r["difference"], (100 * v for v in r["difference_ci95"])
-        text = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
-        if lo > 0 or hi < 0:
-            text = f"**{text}**"
+        text = _difference_text(r["difference"], r["difference_ci95"])
         lines.append(
-            f"| {r['shots']} | {r['step']} | {pct(r['first']['mean'], r['first']['ci95'])} | "
-            f"{pct(r['second']['mean'], r['second']['ci95'])} | {text} | {r['episodes']} |"
+            f"| {r['shots']} | {r['step']} | {_success_text(r['first'])} | "
+            f"{_success_text(r['second'])} | {text} | {r['episodes']} |"
         )
     lines += ["", provenance_line(record), ""]
     return "\n".join(lines)
@@ -201,12 +207,6 @@ def overview(specs: list[str]) -> dict:
     }
 
 
-def _difference_text(difference: float, ci95: list[float]) -> str:
-    d, (lo, hi) = 100 * difference, (100 * v for v in ci95)
-    text = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
-    return f"**{text}**" if lo > 0 or hi < 0 else text
-
-
 def overview_markdown(record: dict, charts: list[Path]) -> str:
     grid, entries = record["grid"], record["entries"]
     ref = entries[0]["label"]
@@ -234,11 +234,7 @@ def overview_markdown(record: dict, charts: list[Path]) -> str:
     lines += ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
     for i, key in enumerate(record["keys"]):
         cells = [str(key["shots"]), str(key["step"])]
-        for e in entries:
-            r = e["rows"][i]
-            cells.append(
-                f"{100 * r['mean']:.1f} [{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]"
-            )
+        cells += [_success_text(e["rows"][i]) for e in entries]
         for o in record["against_first"]:
             cells.append(
                 _difference_text(o["rows"][i]["difference"], o["rows"][i]["difference_ci95"])
