@@ -222,9 +222,10 @@ class BuiltOnceSerialEnv(SerialEnv):
     """A ``SerialEnv`` that builds each sub-env once instead of twice.
 
     TorchRL's ``SerialEnv`` (0.15) builds every sub-env to read its specs, closes
-    it, and builds it again when it starts. A LIBERO scene costs ~15 s to build
-    here (its MuJoCo model compiles), so the spec pass was half of the LIBERO
-    smoke run's 72 s evaluation, and would be ~20 min for the 90 LIBERO-90 tasks.
+    it, and builds it again when it starts. A LIBERO scene costs ~10 s to build
+    here (its MuJoCo model compiles; ``results/libero_env_cpu.md``), so the spec pass
+    would add ~15 min to an evaluation of the 90 LIBERO-90 tasks; 20 Meta-World envs
+    are built and reset ~1.9x faster (``python benchmarks/env_reuse.py``).
     Here the spec pass keeps the envs it built and the start takes those same
     instances; a restart after ``close`` builds new ones, as ``SerialEnv`` does.
     Hand-written on TorchRL's ``_get_metadata`` / ``_set_metadata`` hooks (the
@@ -328,6 +329,7 @@ def evaluate_tasks(
     tasks: list[str],
     config: EvalConfig,
     progress: bool = True,
+    env: EnvBase | None = None,
 ) -> dict:
     """Roll out ``policy`` on one env per task and count successes.
 
@@ -337,6 +339,17 @@ def evaluate_tasks(
             first success (``terminated``) and cycle through its own seeds.
         tasks: task names, aligned with ``env_fns``.
         config: :class:`EvalConfig`.
+        progress: a progress bar (else a log line every 10% of the rounds).
+        env: ``make_task_env(env_fns, config.num_workers)``, built by the caller, to
+            roll out on and leave open (``None``: built here and closed at the end).
+            A caller that evaluates many policies on the same configurations builds
+            it once: a Meta-World env loads its scene in ~0.3 s, a fifth of a 20-episode
+            evaluation (``benchmarks/env_reuse.py``). Its sub-envs go on cycling
+            their seeds, so with one seed each every call starts from the same states.
+
+    Raises:
+        ValueError: an unknown ``chunk_mode``, or an ``env`` with fewer sub-envs
+            than ``env_fns``.
 
     Returns:
         ``{"per_task": {task: {"success", "episodes", "mean_length", "outcomes"}}, "seconds"}``
@@ -347,7 +360,14 @@ def evaluate_tasks(
 
     if config.chunk_mode not in ("ensemble", "first"):
         raise ValueError(f"chunk_mode must be 'ensemble' or 'first', got {config.chunk_mode!r}.")
-    env = make_task_env(env_fns, config.num_workers)
+    owns_env = env is None
+    if env is None:
+        env = make_task_env(env_fns, config.num_workers)
+    elif env.batch_size.numel() < len(env_fns):
+        raise ValueError(
+            f"env has {env.batch_size.numel()} sub-envs for {len(env_fns)} tasks; build it "
+            "with make_task_env(env_fns, config.num_workers) from the same factories."
+        )
     num_envs = env.batch_size.numel()  # the tasks, then any padding sub-envs
     ensemble = (
         TemporalEnsemble(policy, config.ensemble_decay) if config.chunk_mode == "ensemble" else None
@@ -390,7 +410,8 @@ def evaluate_tasks(
     finally:
         bar.close()
         evaluator.shutdown()
-        env.close()  # changes the thread count: keep_thread_count restores it
+        if owns_env:
+            env.close()  # changes the thread count: keep_thread_count restores it
     success = torch.stack(successes).float()  # (episodes, tasks)
     length = torch.stack(lengths).float()
     per_task = {

@@ -38,7 +38,6 @@ preset).
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import os
@@ -70,12 +69,16 @@ from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_de
 from disc_modules.envs.metaworld import (  # noqa: E402
     MetaWorldConfig,
     check_tasks,
-    config_seed,
     metaworld_tasks,
     task_instruction,
 )
-from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
-from disc_modules.evaluate import EvalConfig, evaluate_tasks  # noqa: E402
+from disc_modules.envs.torchrl_metaworld import heldout_configuration_env_fns  # noqa: E402
+from disc_modules.evaluate import (  # noqa: E402
+    EvalConfig,
+    evaluate_tasks,
+    keep_thread_count,
+    make_task_env,
+)
 from disc_modules.guards import (  # noqa: E402
     UsageError,
     atomic_write_text,
@@ -276,7 +279,12 @@ def params_digest(task: str, params) -> str:
 
 
 class Evaluator:
-    """Evaluates target parameters on one task's held-out configurations, with a disk cache."""
+    """Evaluates target parameters on one task's held-out configurations, with a disk cache.
+
+    The envs of the task last evaluated stay open for the next call (the grid is
+    task-major: a task's 21 evaluations per seed share them, each starting from the
+    same configurations); :meth:`close` closes them.
+    """
 
     def __init__(self, args: Args, policy, instruction_style: str):
         self.args, self.policy, self.style = args, policy, instruction_style
@@ -286,6 +294,26 @@ class Evaluator:
             chunk_mode=args.chunk_mode,
             ensemble_decay=args.ensemble_decay,
         )
+        self._task: str | None = None
+        self._env = None
+
+    def env_fns(self, task: str) -> list:
+        """One env per held-out configuration, all stepped together (one round)."""
+        return heldout_configuration_env_fns(task, self.args.eval_episodes, self.style)
+
+    def _task_env(self, task: str):
+        if task != self._task:
+            self.close()
+            self._env = make_task_env(self.env_fns(task), self.config.num_workers)
+            self._task = task
+        return self._env
+
+    @keep_thread_count()  # closing a batched env changes the thread count
+    def close(self) -> None:
+        """Close the open task's envs (a later call builds them again)."""
+        if self._env is not None and not self._env.is_closed:
+            self._env.close()
+        self._task, self._env = None, None
 
     def __call__(self, task: str, params) -> dict:
         """``{"success", "outcomes", "mean_length", "seconds", "reused"}`` on ``task`` of target
@@ -293,21 +321,14 @@ class Evaluator:
         path = self.cache / f"{params_digest(task, params)}.json"
         if path.exists():
             return {**json.loads(path.read_text()), "reused": True}
-        seeds = [config_seed(task, k, "eval") for k in range(self.args.eval_episodes)]
-        # one env per configuration, all stepped together: one round and one batched
-        # policy call per step for every episode, instead of one episode after another;
-        # episode k still starts from configuration k
-        env_fns = [
-            functools.partial(
-                make_torchrl_env, task, [seed], MetaWorldConfig(obs_mode="state"), self.style
-            )
-            for seed in seeds
-        ]
-        names = [f"{task}#{k}" for k in range(len(seeds))]
+        env_fns = self.env_fns(task)
+        names = [f"{task}#{k}" for k in range(len(env_fns))]
         actor = (
             params if isinstance(params, torch.nn.Module) else AdaptedPolicy(self.policy, params)
         )
-        out = evaluate_tasks(actor, env_fns, names, self.config, progress=False)
+        out = evaluate_tasks(
+            actor, env_fns, names, self.config, progress=False, env=self._task_env(task)
+        )
         rows = [out["per_task"][name] for name in names]
         outcomes = [row["outcomes"][0] for row in rows]
         record = {
@@ -622,6 +643,7 @@ def main(argv=None) -> dict:
             bar.update()
     finally:
         bar.close()
+        evaluator.close()
     record = {
         **started,
         "benchmark": "Meta-World ML45 test tasks, few-shot adaptation",

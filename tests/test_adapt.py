@@ -21,6 +21,7 @@ from disc_modules.adapt import (
     least_similar_instruction,
     select_demos,
 )
+from disc_modules.envs.metaworld import config_seed
 from disc_modules.evaluate import TemporalEnsemble
 from disc_modules.keys import (
     ACTION_CHUNK_KEY,
@@ -374,7 +375,7 @@ def test_recipe_evaluates_all_configurations_of_a_cell_in_one_batched_round(tmp_
         started.append(seed)
         return CountdownEnv(3 if seed % 2 == 0 else None)  # even seeds succeed
 
-    monkeypatch.setattr(recipe, "make_torchrl_env", fake_env)
+    monkeypatch.setattr("disc_modules.envs.torchrl_metaworld.make_torchrl_env", fake_env)
     from disc_modules.cli import parse_dataclass
 
     args = parse_dataclass(
@@ -383,8 +384,18 @@ def test_recipe_evaluates_all_configurations_of_a_cell_in_one_batched_round(tmp_
     evaluator = recipe.Evaluator(args, policy=None, instruction_style="natural")
     actor = PidRecorder()
     row = evaluator("door-lock", actor)
-    seeds = [recipe.config_seed("door-lock", k, "eval") for k in range(4)]
+    seeds = [config_seed("door-lock", k, "eval") for k in range(4)]
     # every env holds one configuration (the runner may build an env more than once)
     assert list(dict.fromkeys(started)) == seeds and actor.batches == {(4,)}  # one round
     assert row["outcomes"] == [int(s % 2 == 0) for s in seeds] and not row["reused"]
     assert evaluator("door-lock", actor)["reused"]  # cached by the adapted weights' digest
+
+    # another policy on the same task: the task's open envs serve it, no new build
+    other = PidRecorder()
+    other.weight = torch.nn.Parameter(torch.ones(1))  # another digest: not the cached row
+    built = len(started)
+    assert not evaluator("door-lock", other)["reused"] and len(started) == built
+    evaluator("box-close", other)  # the next task: its own envs, the old ones closed
+    assert started[built:] == [config_seed("box-close", k, "eval") for k in range(4)]
+    evaluator.close()
+    assert evaluator._env is None and torch.get_num_threads() == 1

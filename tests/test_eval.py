@@ -214,6 +214,34 @@ def test_task_env_builds_each_env_once_and_fresh_ones_after_close():
     env.close()
 
 
+def test_evaluation_on_a_caller_built_env_reuses_it_and_leaves_it_open():
+    """``env=``: no env is built, the same one serves many calls, and it stays open."""
+    from disc_modules.evaluate import make_task_env
+
+    built = []
+
+    def counted(length):
+        built.append(length)
+        return CountdownEnv(length)
+
+    fns = [functools.partial(counted, n) for n in (2, None, 3)]
+    cfg = EvalConfig(episodes_per_task=2, max_steps=5, chunk_mode="first")
+    fresh = evaluate_tasks(PidRecorder(), fns, ["a", "b", "c"], cfg, progress=False)
+    assert built == [2, None, 3]
+    env = make_task_env(fns)
+    runs = [
+        evaluate_tasks(PidRecorder(), fns, ["a", "b", "c"], cfg, progress=False, env=env)
+        for _ in range(2)
+    ]
+    assert built == [2, None, 3] * 2  # the caller's env only, built once for both calls
+    assert runs[0]["per_task"] == runs[1]["per_task"] == fresh["per_task"]
+    assert not env.is_closed and torch.get_num_threads() == 1  # the caller's to close
+    with keep_thread_count():  # closing changes the thread count
+        env.close()
+    with pytest.raises(ValueError, match="2 sub-envs for 3 tasks"):
+        evaluate_tasks(PidRecorder(), fns, "abc", cfg, progress=False, env=make_task_env(fns[:2]))
+
+
 @pytest.mark.parametrize("workers", [1, 2])  # 2: a ParallelEnv [2, 2] with one padding env
 def test_eval_progress_advances_per_finished_episode(monkeypatch, workers):
     """Three tasks ending at steps 2, 4 and never: the bar moves as each one ends."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -12,6 +14,7 @@ from torchrl.envs.transforms import Compose, InitTracker, RenameTransform
 
 from disc_modules.envs.metaworld import (
     MetaWorldConfig,
+    config_seed,
     make_gym_env,
     render_image,
     suite_of,
@@ -20,7 +23,13 @@ from disc_modules.envs.metaworld import (
 from disc_modules.envs.transforms import InstructionTransform
 from disc_modules.keys import EXPERT_STATE_KEY, IMAGE_KEY, STATE_KEY
 
-__all__ = ["SeededMetaWorld", "MetaWorldTorchRLEnv", "make_torchrl_env", "make_expert_env"]
+__all__ = [
+    "SeededMetaWorld",
+    "MetaWorldTorchRLEnv",
+    "make_torchrl_env",
+    "make_expert_env",
+    "heldout_configuration_env_fns",
+]
 
 
 class SeededMetaWorld(gym.Env):
@@ -270,3 +279,25 @@ def make_torchrl_env(
         video=video,
         diagnostics=diagnostics,
     )
+
+
+def heldout_configuration_env_fns(
+    task: str, episodes: int, instruction_style: str = "natural"
+) -> list[functools.partial]:
+    """One state-observation env factory per held-out configuration of ``task``.
+
+    Factory ``k`` builds an env that always starts from ``config_seed(task, k, "eval")``,
+    so :func:`disc_modules.evaluate.evaluate_tasks` runs all ``episodes`` in one round,
+    one batched policy call per step (episode ``k`` = configuration ``k``), and an env
+    built from them can be reused for another policy on the same configurations.
+    """
+    return [
+        functools.partial(
+            make_torchrl_env,
+            task,
+            [config_seed(task, k, "eval")],
+            MetaWorldConfig(obs_mode="state"),
+            instruction_style,
+        )  # fmt: skip
+        for k in range(episodes)
+    ]
