@@ -225,7 +225,7 @@ class BuiltOnceSerialEnv(SerialEnv):
     it, and builds it again when it starts. A LIBERO scene costs ~10 s to build
     here (its MuJoCo model compiles; ``results/libero_env_cpu.md``), so the spec pass
     would add ~15 min to an evaluation of the 90 LIBERO-90 tasks; 20 Meta-World envs
-    are built and reset ~1.9x faster (``python benchmarks/env_reuse.py``).
+    are built and reset ~1.8x faster (``python benchmarks/env_reuse.py``).
     Here the spec pass keeps the envs it built and the start takes those same
     instances; a restart after ``close`` builds new ones, as ``SerialEnv`` does.
     Hand-written on TorchRL's ``_get_metadata`` / ``_set_metadata`` hooks (the
