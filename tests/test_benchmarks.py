@@ -219,3 +219,36 @@ def test_near_misses_reads_distances_from_rollouts_and_summarises_the_failed_one
     record = {**provenance(), "episodes": 3, "ensemble_decay": -0.5,
               "tasks": {"reach": {"disc": summary}}}  # fmt: skip
     assert f"sits {100 * summary['median_gripper_to_hand']:.1f} cm" in near.markdown(record)
+
+
+@pytest.mark.metaworld
+def test_env_reuse_times_fresh_and_reused_envs_and_refuses_differing_outcomes():
+    import functools
+    import importlib.util
+
+    from disc_modules.evaluate import EvalConfig
+    from tests.test_eval import CountdownEnv, PidRecorder
+
+    spec = importlib.util.spec_from_file_location(
+        "_env_reuse", ROOT / "benchmarks" / "env_reuse.py"
+    )
+    env_reuse = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(env_reuse)
+    cfg = EvalConfig(episodes_per_task=1, max_steps=4, chunk_mode="first")
+    fns = [functools.partial(CountdownEnv, n) for n in (2, None, 3)]
+    out = env_reuse.time_repeats(PidRecorder(), fns, 2, cfg)
+    assert len(out["fresh_seconds"]) == len(out["reused_seconds"]) == 2
+    assert out["successes"] == 2
+
+    class FirstEpisodeOnly(CountdownEnv):
+        """Succeeds in its first episode only: a reused env would change the outcome."""
+
+        episodes = 0
+
+        def _reset(self, tensordict=None):
+            self.episodes += 1
+            self.length = 2 if self.episodes == 1 else None
+            return super()._reset(tensordict)
+
+    with pytest.raises(SystemExit, match="other outcomes"):
+        env_reuse.time_repeats(PidRecorder(), [functools.partial(FirstEpisodeOnly, 2)], 2, cfg)
