@@ -298,6 +298,6 @@ def heldout_configuration_env_fns(
             [config_seed(task, k, "eval")],
             MetaWorldConfig(obs_mode="state"),
             instruction_style,
-        )  # fmt: skip
+        )
         for k in range(episodes)
     ]
