@@ -185,14 +185,35 @@ def test_peg_insert_expert_succeeds_on_demo_seeds():
 
 def test_small_collections_skip_the_worker_pool(tmp_path, monkeypatch, demo_dir):
     """Under ``MIN_DEMOS_FOR_WORKERS`` demos no pool starts; at it the pool collects the
-    same demos (a thread pool stands in for the spawned one)."""
+    same demos, in the same order even when the tasks finish in reverse (a thread pool
+    stands in for the spawned one)."""
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
-    started = []
+    started, finished = [], []
+    second_done = threading.Event()
+
+    class ReverseFinish(ThreadPoolExecutor):
+        """Runs the first task's job only once the second one has finished."""
+
+        def submit(self, fn, job):
+            def run():
+                if job[1] == config.tasks[0]:
+                    assert second_done.wait(120)
+                    out = fn(job)
+                    finished.append(job[1])
+                    return out
+                try:
+                    return fn(job)
+                finally:
+                    finished.append(job[1])
+                    second_done.set()
+
+            return super().submit(run)
 
     def thread_pool(workers, mp_context=None):
         started.append(workers)
-        return ThreadPoolExecutor(workers)
+        return ReverseFinish(workers)
 
     monkeypatch.setattr(demos_mod, "_make_pool", thread_pool)
     config = DemoConfig(tasks=["reach", "drawer-open"], demos_per_task=2, workers=2)
@@ -201,6 +222,8 @@ def test_small_collections_skip_the_worker_pool(tmp_path, monkeypatch, demo_dir)
     monkeypatch.setattr(demos_mod, "MIN_DEMOS_FOR_WORKERS", 4)
     collect_demos(tmp_path / "pooled", config, progress=False)
     assert started == [2]
+    assert finished == ["drawer-open", "reach"]  # recorded in this order, listed as asked:
+    assert list(load_demos(tmp_path / "pooled").manifest["tasks"]) == config.tasks
     serial, pooled, reference = (
         load_demos(root).data for root in (tmp_path / "serial", tmp_path / "pooled", demo_dir)
     )

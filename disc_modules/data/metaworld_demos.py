@@ -46,6 +46,7 @@ from disc_modules.data.storage import (
     distributed_rank,
     finished_tasks,
     open_store,
+    order_tasks,
     read_store,
     record_task,
     store_lock,
@@ -301,6 +302,7 @@ def _collect_locked(root: Path, config: DemoConfig, settings: dict, progress: bo
 
     manifest = open_store(root, settings)
     todo = _pending(root, manifest, config.tasks)
+    listed = list(manifest["tasks"])  # tasks recorded before this call keep their places
     jobs = [
         (
             str(root),
@@ -347,6 +349,9 @@ def _collect_locked(root: Path, config: DemoConfig, settings: dict, progress: bo
         bar.close()
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+    if pool is not None:  # recorded as the workers finished: back to the asked order
+        new = [t for t in config.tasks if t in manifest["tasks"] and t not in listed]
+        order_tasks(root, manifest, [t for t in manifest["tasks"] if t in listed] + new)
     return manifest
 
 

@@ -52,6 +52,7 @@ __all__ = [
     "open_store",
     "write_task",
     "record_task",
+    "order_tasks",
     "finished_tasks",
     "read_store",
     "tasks_to_read",
@@ -252,6 +253,24 @@ def _install(partial: Path, final: Path, tasks_dir: Path, task: str, attempts: i
 def record_task(root: str | Path, manifest: dict, task: str, info: dict) -> None:
     """Add ``task``'s manifest entry (after :func:`write_task`)."""
     manifest["tasks"][task] = info
+    _write_manifest(Path(root), manifest)
+
+
+def order_tasks(root: str | Path, manifest: dict, order: list[str]) -> None:
+    """List the manifest's tasks in ``order`` and write it (``order``: all of them, once each).
+
+    Workers record tasks as they finish; a collection puts them back in the order it
+    was asked for, so that reading the store (task ids, sampling) never depends on
+    which worker finished first.
+
+    Raises:
+        ValueError: ``order`` is not the manifest's tasks, each once.
+    """
+    if sorted(order) != sorted(manifest["tasks"]):
+        raise ValueError(
+            f"order {order} must name each of the manifest's tasks {list(manifest['tasks'])} once."
+        )
+    manifest["tasks"] = {t: manifest["tasks"][t] for t in order}
     _write_manifest(Path(root), manifest)
 
 
