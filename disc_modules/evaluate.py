@@ -343,7 +343,7 @@ def evaluate_tasks(
         env: ``make_task_env(env_fns, config.num_workers)``, built by the caller, to
             roll out on and leave open (``None``: built here and closed at the end).
             A caller that evaluates many policies on the same configurations builds
-            it once: a Meta-World env loads its scene in ~0.3 s, a fifth of a 20-episode
+            it once: a Meta-World env loads its scene in ~0.4 s, a fifth of a 20-episode
             evaluation (``benchmarks/env_reuse.py``). Its sub-envs go on cycling
             their seeds, so with one seed each every call starts from the same states.
 
