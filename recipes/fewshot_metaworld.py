@@ -301,10 +301,11 @@ class Evaluator:
         """One env per held-out configuration, all stepped together (one round)."""
         return heldout_configuration_env_fns(task, self.args.eval_episodes, self.style)
 
-    def _task_env(self, task: str):
+    def _task_env(self, task: str, env_fns: list):
+        """The open envs of ``task``, built from ``env_fns`` when another task's are open."""
         if task != self._task:
             self.close()
-            self._env = make_task_env(self.env_fns(task), self.config.num_workers)
+            self._env = make_task_env(env_fns, self.config.num_workers)
             self._task = task
         return self._env
 
@@ -327,7 +328,7 @@ class Evaluator:
             params if isinstance(params, torch.nn.Module) else AdaptedPolicy(self.policy, params)
         )
         out = evaluate_tasks(
-            actor, env_fns, names, self.config, progress=False, env=self._task_env(task)
+            actor, env_fns, names, self.config, progress=False, env=self._task_env(task, env_fns)
         )
         rows = [out["per_task"][name] for name in names]
         outcomes = [row["outcomes"][0] for row in rows]
