@@ -798,6 +798,47 @@ def plot(summaries: dict[str, dict], path: Path, categories) -> Path:
     return path
 
 
+def wording_bars(rows: dict[str, dict]) -> list[tuple[str, float, float, float, float]]:
+    """``(policy, canonical %, held-out %, held-out low %, held-out high %)`` per policy
+    of :func:`heldout_summary`, canonical on the same seeds as the held-out runs."""
+    return [
+        (name, 100 * r["canonical"], 100 * r["heldout"], 100 * r["ci95"][0], 100 * r["ci95"][1])
+        for name, r in rows.items()
+    ]
+
+
+def plot_wording(rows: dict[str, dict], path: Path) -> Path:
+    """Per policy, canonical against held-out wording (with its 95% interval) side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bars = wording_bars(rows)
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(bars), 3.2))
+    xs = range(len(bars))
+    canonical = [b[1] for b in bars]
+    heldout = [b[2] for b in bars]
+    ax.bar([x - 0.2 for x in xs], canonical, 0.4, label="canonical instruction", color="0.7")
+    ax.bar([x + 0.2 for x in xs], heldout, 0.4, label="held-out wording", color="tab:blue")
+    ax.errorbar(
+        [x + 0.2 for x in xs], heldout,
+        yerr=[[h - b[3] for h, b in zip(heldout, bars)], [b[4] - h for h, b in zip(heldout, bars)]],
+        fmt="none", color="black", capsize=3, lw=1,
+    )  # fmt: skip
+    for x, c, h in zip(xs, canonical, heldout):
+        ax.text(x - 0.2, c + 1.5, f"{c:.0f}", ha="center", fontsize=8)
+        ax.text(x + 0.2, h + 1.5, f"{h:.0f}", ha="center", fontsize=8)
+    ax.set_xticks(list(xs), [b[0] for b in bars])
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_policy_confusions(runs: dict[str, dict[int, dict]], out: Path) -> Path | None:
     """Each policy's language-swap matrix (seeds pooled), side by side: ``<out>_confusion.png``."""
     from disc_modules.confusion import mean_confusion, plot_confusions
@@ -911,6 +952,9 @@ def main(argv=None) -> dict:
     atomic_write_text(out, json.dumps(record, indent=2))
     chart = plot(summaries, out.with_suffix(".png"), categories)
     confusion_chart = plot_policy_confusions(runs, out)
+    wording_chart = (
+        plot_wording(heldout, out.with_name(out.stem + "_wording.png")) if heldout else None
+    )
     md = [
         f"# {benchmark}: DISC against the baselines, one harness",
         "",
@@ -945,6 +989,11 @@ def main(argv=None) -> dict:
         ),
         *table(summaries, sizes, categories),
         "",
+        *(
+            [f"![canonical against held-out wording]({wording_chart.name})", ""]
+            if wording_chart
+            else []
+        ),
         *heldout_table(heldout),
         *([f"Not run under these settings: {', '.join(missing)}.", ""] if missing else []),
         provenance_line(started),

@@ -108,6 +108,11 @@ def test_heldout_table_pairs_each_policy_with_its_canonical_runs_and_with_disc(t
     assert "vs_disc" not in rows["disc"]
     text = "\n".join(compare.heldout_table(rows))
     assert "held-out minus DISC's held-out" in text and "(seeds 0)" in text
+    bars = dict((b[0], b[1:]) for b in compare.wording_bars(rows))
+    assert bars["film"][:2] == pytest.approx((50.0, 10.0))  # canonical, held-out (%)
+    assert bars["film"][2] <= 10.0 <= bars["film"][3]  # the held-out interval brackets it
+    chart = compare.plot_wording(rows, tmp_path / "wording.png")
+    assert chart.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_heldout_table_refuses_a_file_of_another_checkpoint_or_other_configurations(tmp_path):
