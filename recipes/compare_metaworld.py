@@ -826,9 +826,9 @@ def plot_wording(rows: dict[str, dict], path: Path) -> Path:
         yerr=[[h - b[3] for h, b in zip(heldout, bars)], [b[4] - h for h, b in zip(heldout, bars)]],
         fmt="none", color="black", capsize=3, lw=1,
     )  # fmt: skip
-    for x, c, h in zip(xs, canonical, heldout):
+    for x, (_, c, h, _, high) in zip(xs, bars):  # labels above the bar / its interval
         ax.text(x - 0.2, c + 1.5, f"{c:.0f}", ha="center", fontsize=8)
-        ax.text(x + 0.2, h + 1.5, f"{h:.0f}", ha="center", fontsize=8)
+        ax.text(x + 0.2, high + 1.5, f"{h:.0f}", ha="center", fontsize=8)
     ax.set_xticks(list(xs), [b[0] for b in bars])
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
