@@ -69,7 +69,9 @@ class Args:
 
     variants: list[str] = arg(lambda: list(VARIANTS), f"variants, from {list(VARIANTS)}")
     preset: str = arg(
-        "cpu", "DISC size preset (baselines are matched to it)", choices=["cpu", "paper"]
+        "cpu",
+        "DISC size preset (baselines are matched to it); cpu_g4 is bc_metaworld.py's CPU default",
+        choices=["cpu", "cpu_g4", "paper"],
     )
     steps: int = arg(10_000, "training steps (the main run's budget)")
     warmup_steps: int = arg(500, "linear warm-up steps")
@@ -134,8 +136,8 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
     """The ``bc_metaworld.py`` arguments of one cell."""
     out_dir = Path(args.out_dir) / (variant if trained == "train" else f"{variant}_canonical")
     cmd = [
-        # the cpu preset runs on the CPU, as in compare_metaworld.py
-        "--preset", args.preset, "--device", "cpu" if args.preset == "cpu" else "auto",
+        # the cpu presets run on the CPU, as in compare_metaworld.py
+        "--preset", args.preset, "--device", "cpu" if args.preset.startswith("cpu") else "auto",
         "--eval-episodes", str(args.eval_episodes),
         "--no-progress",
         "--results", str(cell_path(args, variant, trained, evaluated)),
@@ -264,7 +266,7 @@ def main(argv=None) -> dict:
     md = [
         "# Meta-World ML45 (state): paraphrased instructions",
         "",
-        f"DISC `cpu` preset and baselines at its trainable count, {args.steps} steps x 256, "
+        f"DISC `{args.preset}` preset and baselines at its trainable count, {args.steps} steps x 256, "
         f"seed {args.seed}, 45 x 100 demos, "
         f"{args.eval_episodes} novel configurations per task, temporal ensembling. Success in % "
         "with a 95% bootstrap interval over the 900 episodes (one training seed: evaluation "
