@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import warnings
 
 from torch import nn
@@ -207,8 +208,26 @@ def matched_sizes(
             ``"shared_scene_state"`` (59-dim state) or ``"libero"`` (two cameras + proprio,
             7-dim action).
         text_encoder: reused if given (loading MiniLM takes a second).
+
+    Returns:
+        A new dict on every call. Without ``text_encoder`` (the packaged MiniLM) the
+        sizes are computed once per ``(preset, obs)`` in this process: matching every
+        baseline's width builds each policy a few dozen times (~20 s on 2 cores).
     """
-    text = text_encoder or FrozenTextEncoder.from_config()
+    if text_encoder is None:
+        return dict(_default_matched_sizes(preset, obs))
+    return _matched_sizes(preset, obs, text_encoder)
+
+
+@functools.cache
+def _default_matched_sizes(preset: str, obs: str) -> dict[str, tuple[int | None, int]]:
+    """:func:`matched_sizes` with the packaged text encoder (cached; callers copy it)."""
+    return _matched_sizes(preset, obs, FrozenTextEncoder.from_config())
+
+
+def _matched_sizes(
+    preset: str, obs: str, text: FrozenTextEncoder
+) -> dict[str, tuple[int | None, int]]:
     obs_config, action_dim = _obs(obs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -256,7 +256,7 @@ def test_grouped_cpu_preset_keeps_the_trainable_budget_of_cpu(text_encoder):
 
     assert PRESETS["cpu_g4"].hyper.rows_per_token == 4
     assert PRESETS["cpu_g4"].target == PRESETS["cpu"].target  # the same generated policy
-    cpu = matched_sizes("cpu", "metaworld_state", text_encoder)
+    cpu = matched_sizes("cpu", "metaworld_state")  # the packaged encoder: cached per process
     budget = policy_size("disc", None, "cpu_g4", text_encoder=text_encoder)
     assert abs(budget / cpu["disc"][1] - 1) < 0.01, (budget, cpu["disc"])
     for name, (width, _) in cpu.items():
@@ -268,6 +268,16 @@ def test_grouped_cpu_preset_keeps_the_trainable_budget_of_cpu(text_encoder):
             for w in (width - step, width, width + step)
         }
         assert min(miss, key=miss.get) == width, (name, miss)  # the same width is matched
+
+
+def test_matched_sizes_are_computed_once_and_handed_out_as_copies():
+    from disc_modules.policies import _default_matched_sizes, matched_sizes
+
+    first = matched_sizes("cpu", "metaworld_state")
+    first["film"] = (1, 1)  # a caller editing its dict
+    again = matched_sizes("cpu", "metaworld_state")
+    assert again is not first and again["film"] != (1, 1)
+    assert _default_matched_sizes.cache_info().currsize >= 1
 
 
 def test_a_record_names_its_resolved_preset_and_older_ones_meant_cpu_by_auto():

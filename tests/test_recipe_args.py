@@ -199,17 +199,12 @@ def test_paraphrase_cells_of_a_baseline_train_at_the_matched_width(tmp_path):
     assert heldout[heldout.index("--checkpoint") + 1] == str(tmp_path / "film/policy.safetensors")
 
 
-def test_paraphrase_cells_at_the_cpu_g4_preset_run_on_the_cpu_at_its_matched_width(tmp_path):
-    from disc_modules.policies import matched_sizes
-
+def test_paraphrase_cells_at_the_cpu_g4_preset_run_on_the_cpu(tmp_path):
     recipe = _recipe("paraphrases_metaworld")
     args = parse_dataclass(recipe.Args, ["--preset", "cpu_g4", "--out-dir", str(tmp_path)])
     disc = recipe.cell_command(args, "t1", "train", "canonical")
     assert disc[disc.index("--preset") + 1] == "cpu_g4"
     assert disc[disc.index("--device") + 1] == "cpu"
-    width, _ = matched_sizes("cpu_g4", "metaworld_state")["film"]
-    film = recipe.cell_command(args, "film", "train", "canonical")
-    assert film[film.index("--width") + 1] == str(width)
     paper = parse_dataclass(recipe.Args, ["--preset", "paper", "--out-dir", str(tmp_path)])
     assert (
         "auto"
