@@ -6,7 +6,9 @@
 
 Each ``FILE:INIT`` names a results file of ``recipes/fewshot_metaworld.py`` and one of
 its starting points (``generated``, ``random``, ``unrelated``, ``lora``). The two must
-share tasks, K, seeds, adaptation steps and evaluation configurations, and each cell
+share tasks, K, adaptation steps and evaluation configurations, and are paired on the
+adaptation seeds both have (a grid with a seed more than the other is compared on the
+shared ones; the record's ``seeds_left_out`` and the Markdown name the rest), and each cell
 (task, K, seed) must have adapted on the same demonstrations (their configuration
 seeds are compared): episode ``k`` of a cell is then the same configuration in both,
 which makes the difference paired. For every (K, step): both success rates and the
@@ -69,27 +71,65 @@ def _side(spec: str) -> tuple[str, dict, str]:
     return f"{record.get('policy', 'disc')} {init}", record, init
 
 
-def _paired(a: dict, b: dict) -> None:
-    """Raise unless the two grids share their axes and evaluation configurations."""
-    for key in ("tasks", "shots", "seeds", "steps_at"):
+def _shared_seeds(records: list[dict]) -> list[int]:
+    """The adaptation seeds every grid in ``records`` has, in the first grid's order."""
+    seeds = [
+        s for s in records[0]["grid"]["seeds"] if all(s in r["grid"]["seeds"] for r in records)
+    ]
+    if not seeds:
+        found = " against ".join(str(r["grid"]["seeds"]) for r in records)
+        raise UsageError(f"the grids share no adaptation seed ({found}): nothing to pair.")
+    return seeds
+
+
+def _paired(a: dict, b: dict) -> list[int]:
+    """The seeds both grids have; raise unless they share their other axes and evaluation
+    configurations."""
+    for key in ("tasks", "shots", "steps_at"):
         if a["grid"][key] != b["grid"][key]:
             raise UsageError(
                 f"the grids differ in {key}: {a['grid'][key]} against {b['grid'][key]}."
             )
     if a["seeds"]["eval_configurations"] != b["seeds"]["eval_configurations"]:
         raise UsageError("the grids were evaluated on different configurations: not paired.")
+    return _shared_seeds([a, b])
+
+
+def _left_out(sides: list[tuple[str, dict]], seeds: list[int]) -> dict[str, list[int]]:
+    """``{label: seeds}`` of each side's adaptation seeds that the comparison leaves out."""
+    out = {label: [s for s in r["grid"]["seeds"] if s not in seeds] for label, r in sides}
+    return {label: left for label, left in out.items() if left}
+
+
+def _left_out_text(left_out: dict[str, list[int]]) -> str:
+    """A sentence naming the seeds without a partner (empty when there are none)."""
+    if not left_out:
+        return ""
+    named = "; ".join(f"{label}: {seeds}" for label, seeds in left_out.items())
+    return f" Seeds without a partner in every grid are left out ({named})."
 
 
 def _outcomes(record: dict, init: str, task: str, shots: int, seed: int, step: int) -> list:
     return record["outcomes"][f"{task}_K{shots}_seed{seed}_{init}"]["steps"][str(step)]
 
 
-def compare(first: str, second: str) -> dict:
-    """Both grids' success and their paired difference per (K, step)."""
+def compare(first: str, second: str, seeds: list[int] | None = None) -> dict:
+    """Both grids' success and their paired difference per (K, step).
+
+    Args:
+        first, second: ``FILE:INIT`` of each side.
+        seeds: the adaptation seeds to pair on (default: every seed both grids have);
+            each must be in both.
+    """
     label_a, a, init_a = _side(first)
     label_b, b, init_b = _side(second)
-    _paired(a, b)
-    grid = a["grid"]
+    shared = _paired(a, b)
+    if seeds is not None:
+        missing = [s for s in seeds if s not in shared]
+        if missing:
+            raise UsageError(f"seeds {missing} are not in both grids (both have {shared}).")
+        shared = list(seeds)
+    grid = {**a["grid"], "seeds": shared}
     rows = []
     for shots in grid["shots"]:
         for task in grid["tasks"]:
@@ -122,6 +162,7 @@ def compare(first: str, second: str) -> dict:
         "first": {"label": label_a, "file": first.rpartition(":")[0], "init": init_a},
         "second": {"label": label_b, "file": second.rpartition(":")[0], "init": init_b},
         "grid": grid,
+        "seeds_left_out": _left_out([(label_a, a), (label_b, b)], shared),
         "eval_configurations": a["seeds"]["eval_configurations"],
         "rows": rows,
     }
@@ -158,7 +199,8 @@ def markdown(record: dict) -> str:
             "with more seeds."
             if len(grid["seeds"]) == 1
             else f"{len(grid['seeds'])} adaptation seeds per task."
-        ),
+        )
+        + _left_out_text(record.get("seeds_left_out", {})),
         "",
         f"| K | step | {a} | {b} | difference [95% CI] | episodes |",
         "|---|---|---|---|---|---|",
@@ -177,8 +219,10 @@ def overview(specs: list[str]) -> dict:
     """Every entry's success per (K, step), and each later entry paired against the first."""
     if len(specs) < 2:
         raise UsageError(f"--lines takes at least two FILE:INIT entries, got {len(specs)}.")
+    sides = [_side(spec) for spec in specs]
+    seeds = _shared_seeds([record for _, record, _ in sides])  # one seed set for every line
     # each later entry first, so the difference reads "entry minus reference"
-    pairs = [compare(spec, specs[0]) for spec in specs[1:]]  # each checks the pairing
+    pairs = [compare(spec, specs[0], seeds) for spec in specs[1:]]  # each checks the pairing
     first = pairs[0]
     entries = [dict(first["second"], rows=[r["second"] for r in first["rows"]])]
     for pair in pairs:
@@ -191,6 +235,7 @@ def overview(specs: list[str]) -> dict:
     ]
     return {
         "grid": first["grid"],
+        "seeds_left_out": _left_out([(label, record) for label, record, _ in sides], seeds),
         "eval_configurations": first["eval_configurations"],
         "keys": keys,
         "entries": entries,
@@ -224,7 +269,8 @@ def overview_markdown(record: dict, charts: list[Path]) -> str:
             "One adaptation seed per task: the intervals hold evaluation noise only."
             if seeds == 1
             else f"{seeds} adaptation seeds per task."
-        ),
+        )
+        + _left_out_text(record.get("seeds_left_out", {})),
         "",
     ]
     for chart in charts:

@@ -12,22 +12,31 @@ def _recipe():
     return load_recipe("fewshot_compare")
 
 
-def grid_record(init: str, wins_at: dict[int, int], policy: str, demos=(7,)) -> dict:
-    """Two tasks, K = 1, seed 0, steps 0 and 10, 10 episodes: ``wins_at[step]`` of each
-    task's episodes succeed (the first ones)."""
-    tasks, episodes = ["door-lock", "box-close"], 10
+def grid_record(
+    init: str, wins_at: dict[int, int], policy: str, demos=(7,), seeds=(0,), seed_wins=None
+) -> dict:
+    """Two tasks, K = 1, steps 0 and 10, 10 episodes: ``wins_at[step]`` of each task's
+    episodes succeed (the first ones), at every seed but those ``seed_wins`` overrides."""
+    tasks, episodes, seed_wins = ["door-lock", "box-close"], 10, seed_wins or {}
     return {
         "policy": policy,
-        "grid": {"tasks": tasks, "shots": [1], "seeds": [0], "inits": [init], "steps_at": [0, 10]},
+        "grid": {
+            "tasks": tasks, "shots": [1], "seeds": list(seeds), "inits": [init],
+            "steps_at": [0, 10],
+        },
         "seeds": {"eval_configurations": "config_seed(task, k, 'eval'), k in [0, 10)"},
         "outcomes": {
-            f"{t}_K1_seed0_{init}": {
-                "demo_configuration_seeds": list(demos),
-                "steps": {str(s): [k < w for k in range(episodes)] for s, w in wins_at.items()},
+            f"{t}_K1_seed{seed}_{init}": {
+                "demo_configuration_seeds": [d + seed for d in demos],
+                "steps": {
+                    str(s): [k < w for k in range(episodes)]
+                    for s, w in seed_wins.get(seed, wins_at).items()
+                },
             }
             for t in tasks
+            for seed in seeds
         },
-    }
+    }  # fmt: skip
 
 
 def write(path: Path, record: dict) -> str:
@@ -98,3 +107,39 @@ def test_lines_chart_every_entry_and_pair_each_against_the_first(tmp_path):
     other = write(tmp_path / "o.json", grid_record("lora", {0: 3, 10: 2}, "octo", (8,)))
     with pytest.raises(SystemExit, match="adapted on other demos"):
         recipe.main(["--lines", *specs, f"{other}:lora", "--results", str(tmp_path / "y.json")])
+
+
+def test_grids_with_a_seed_more_are_paired_on_the_seeds_both_have(tmp_path):
+    recipe = _recipe()
+    # DISC has seeds 0-2, seed 2 all failures: left out, it must not move any number
+    a = write(tmp_path / "a.json", grid_record(
+        "generated", {0: 3, 10: 9}, "disc", seeds=(0, 1, 2), seed_wins={2: {0: 0, 10: 0}}
+    ))  # fmt: skip
+    b = write(tmp_path / "b.json", grid_record("lora", {0: 3, 10: 2}, "film", seeds=(0, 1)))
+    record = recipe.main(
+        [
+            "--first",
+            f"{a}:generated",
+            "--second",
+            f"{b}:lora",
+            "--results",
+            str(tmp_path / "c.json"),
+        ]
+    )
+    assert record["grid"]["seeds"] == [0, 1]
+    assert record["seeds_left_out"] == {"disc generated": [2]}
+    at10 = record["rows"][1]
+    assert at10["first"]["mean"] == pytest.approx(0.9) and at10["episodes"] == 40
+    assert "left out (disc generated: [2])" in (tmp_path / "c.md").read_text()
+    # every line of an overview on the seeds all grids share
+    c = write(tmp_path / "h.json", grid_record("generated", {0: 1, 10: 9}, "hyperzero", seeds=(1,)))
+    lines = recipe.main(
+        ["--lines", f"{a}:generated", f"{b}:lora", f"{c}:generated",
+         "--results", str(tmp_path / "all.json")]
+    )  # fmt: skip
+    assert lines["grid"]["seeds"] == [1] and lines["keys"][1]["episodes"] == 20
+    assert lines["seeds_left_out"] == {"disc generated": [0, 2], "film lora": [0]}
+    none = write(tmp_path / "n.json", grid_record("lora", {0: 3, 10: 2}, "octo", seeds=(5,)))
+    with pytest.raises(SystemExit, match="share no adaptation seed"):
+        recipe.main(["--first", f"{a}:generated", "--second", f"{none}:lora",
+                     "--results", str(tmp_path / "d.json")])  # fmt: skip
