@@ -184,11 +184,14 @@ def _seeds_report(ns) -> None:
         )
     if diff is not None:
         lo, hi = diff["ci95"]
+        text = f"{100 * diff['difference']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+        supported = lo > 0 or hi < 0  # bold only where the interval excludes 0
         lines += [
             "",
             f"Paired difference ({labels[0]} - {labels[1]}) over {diff['episodes']} episodes: "
-            f"**{100 * diff['difference']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]**, "
-            f"P({labels[0]} better on a configuration) {diff['probability_of_improvement']:.2f}.",
+            + (f"**{text}**" if supported else f"{text} (the interval includes 0)")
+            + f", P({labels[0]} better on a configuration) "
+            f"{diff['probability_of_improvement']:.2f}.",
         ]
     lines += [
         "",

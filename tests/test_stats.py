@@ -96,7 +96,24 @@ def test_seeds_are_paired_run_by_run_and_pooled(tmp_path):
     record = json.loads(out.read_text())
     assert record["difference"]["difference"] == pytest.approx(0.5)
     assert record["sides"]["A"]["per_run"] == [1.0, 0.75] and "git_commit" in record
-    assert "+50.0 points" in out.with_suffix(".md").read_text()
+    text = out.with_suffix(".md").read_text()
+    assert "**+50.0 points [+12.5, +87.5]**" in text  # the interval excludes 0: bold
+    level = tmp_path / "a_vs_a.json"  # the same runs on both sides: +0.0, not bold
+    main(["--runs", *files[:2], "--against", *files[:2], "--labels", "A", "A2",
+          "--results", str(level)])  # fmt: skip
+    assert (
+        "+0.0 points [+0.0, +0.0] (the interval includes 0)" in level.with_suffix(".md").read_text()
+    )
+    strong = [_record({"reach": [1] * 40}), _record({"reach": [1] * 40})]
+    weak = [_record({"reach": [0] * 40}), _record({"reach": [0] * 40})]
+    assert paired_seeds_difference(strong, weak)["ci95"][0] > 0  # such a gap is bold:
+    for i, rec in enumerate(strong + weak):
+        (tmp_path / f"s{i}.json").write_text(json.dumps({**rec, "overall": float(i < 2)}))
+    clear = tmp_path / "clear.json"
+    main(["--runs", *[str(tmp_path / f"s{i}.json") for i in (0, 1)],
+          "--against", *[str(tmp_path / f"s{i}.json") for i in (2, 3)],
+          "--labels", "S", "W", "--results", str(clear)])  # fmt: skip
+    assert "**+100.0 points [+100.0, +100.0]**" in clear.with_suffix(".md").read_text()
     assert record["sides"]["A"]["train_minutes_mean"] == pytest.approx(1.5)
     assert record["sides"]["B"]["train_minutes_mean"] is None
     assert "| 1.5 |" in out.with_suffix(".md").read_text()
