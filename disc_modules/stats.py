@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 __all__ = [
+    "excludes_zero",
     "episode_outcomes",
     "success_interval",
     "pooled_interval",
@@ -31,6 +32,12 @@ __all__ = [
     "run_interval",
     "paired_run_difference",
 ]
+
+
+def excludes_zero(ci95) -> bool:
+    """Whether an interval ``[low, high]`` of a difference lies wholly on one side of 0:
+    the rule for bolding a difference in every table the library writes."""
+    return ci95[0] > 0 or ci95[1] < 0
 
 
 def episode_outcomes(record: dict) -> tuple[list[str], torch.Tensor]:
@@ -185,11 +192,14 @@ def _seeds_report(ns) -> None:
     if diff is not None:
         lo, hi = diff["ci95"]
         text = f"{100 * diff['difference']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]"
-        supported = lo > 0 or hi < 0  # bold only where the interval excludes 0
         lines += [
             "",
             f"Paired difference ({labels[0]} - {labels[1]}) over {diff['episodes']} episodes: "
-            + (f"**{text}**" if supported else f"{text} (the interval includes 0)")
+            + (
+                f"**{text}**"
+                if excludes_zero(diff["ci95"])
+                else f"{text} (the interval includes 0)"
+            )
             + f", P({labels[0]} better on a configuration) "
             f"{diff['probability_of_improvement']:.2f}.",
         ]

@@ -52,6 +52,7 @@ from disc_modules.policies import (  # noqa: E402
 )
 from disc_modules.presets import PRESETS, recorded_preset  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.stats import excludes_zero  # noqa: E402
 
 RECIPES = {
     "ml45": Path(__file__).resolve().parent / "bc_metaworld.py",
@@ -692,7 +693,7 @@ def heldout_table(rows: dict[str, dict]) -> list[str]:
 
     def paired(value: float, ci: list[float]) -> str:
         text = f"{100 * value:+.1f} {_interval(ci)}"
-        return f"**{text}**" if ci[0] > 0 or ci[1] < 0 else text
+        return f"**{text}**" if excludes_zero(ci) else text
 
     for name, r in rows.items():
         vs = r.get("vs_disc")
@@ -747,9 +748,8 @@ def table(
         gap = "-"
         if "vs_disc" in row and name != "disc":
             d = row["vs_disc"]
-            bold = d["ci95"][0] > 0 or d["ci95"][1] < 0  # the interval excludes 0
             text = f"{100 * d['difference']:+.1f} {_interval(d['ci95'])}"
-            gap = f"**{text}**" if bold else text
+            gap = f"**{text}**" if excludes_zero(d["ci95"]) else text
         lines.append(
             f"| {name} | {knob} | {n:,} | {n / disc_params:.2f} | "
             + " | ".join(per_cat)

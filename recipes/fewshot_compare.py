@@ -34,7 +34,7 @@ from disc_modules.cli import arg, parse_dataclass
 from disc_modules.guards import UsageError, check_results_path
 from disc_modules.provenance import provenance, provenance_line
 from disc_modules.report import success_curve_chart, write_json_and_markdown
-from disc_modules.stats import paired_run_difference, run_interval
+from disc_modules.stats import excludes_zero, paired_run_difference, run_interval
 
 
 @dataclass
@@ -113,16 +113,16 @@ def _outcomes(record: dict, init: str, task: str, shots: int, seed: int, step: i
     return record["outcomes"][f"{task}_K{shots}_seed{seed}_{init}"]["steps"][str(step)]
 
 
-def compare(first: str, second: str, seeds: list[int] | None = None) -> dict:
+def compare(first: str, second: str, seeds: list[int] | None = None, sides=None) -> dict:
     """Both grids' success and their paired difference per (K, step).
 
     Args:
         first, second: ``FILE:INIT`` of each side.
         seeds: the adaptation seeds to pair on (default: every seed both grids have);
             each must be in both.
+        sides: ``(_side(first), _side(second))`` when the caller has read them already.
     """
-    label_a, a, init_a = _side(first)
-    label_b, b, init_b = _side(second)
+    (label_a, a, init_a), (label_b, b, init_b) = sides or (_side(first), _side(second))
     shared = _paired(a, b)
     if seeds is not None:
         missing = [s for s in seeds if s not in shared]
@@ -178,7 +178,7 @@ def _difference_text(difference: float, ci95: list[float]) -> str:
     """A signed difference in points with its interval, bold where the interval excludes 0."""
     d, (lo, hi) = 100 * difference, (100 * v for v in ci95)
     text = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]"
-    return f"**{text}**" if lo > 0 or hi < 0 else text
+    return f"**{text}**" if excludes_zero(ci95) else text
 
 
 def markdown(record: dict) -> str:
@@ -200,7 +200,7 @@ def markdown(record: dict) -> str:
             if len(grid["seeds"]) == 1
             else f"{len(grid['seeds'])} adaptation seeds per task."
         )
-        + _left_out_text(record.get("seeds_left_out", {})),
+        + _left_out_text(record["seeds_left_out"]),
         "",
         f"| K | step | {a} | {b} | difference [95% CI] | episodes |",
         "|---|---|---|---|---|---|",
@@ -222,7 +222,10 @@ def overview(specs: list[str]) -> dict:
     sides = [_side(spec) for spec in specs]
     seeds = _shared_seeds([record for _, record, _ in sides])  # one seed set for every line
     # each later entry first, so the difference reads "entry minus reference"
-    pairs = [compare(spec, specs[0], seeds) for spec in specs[1:]]  # each checks the pairing
+    pairs = [  # each checks the pairing; every file is read once, above
+        compare(spec, specs[0], seeds, (side, sides[0]))
+        for spec, side in zip(specs[1:], sides[1:], strict=True)
+    ]
     first = pairs[0]
     entries = [dict(first["second"], rows=[r["second"] for r in first["rows"]])]
     for pair in pairs:
@@ -270,7 +273,7 @@ def overview_markdown(record: dict, charts: list[Path]) -> str:
             if seeds == 1
             else f"{seeds} adaptation seeds per task."
         )
-        + _left_out_text(record.get("seeds_left_out", {})),
+        + _left_out_text(record["seeds_left_out"]),
         "",
     ]
     for chart in charts:

@@ -137,7 +137,7 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
     out_dir = Path(args.out_dir) / (variant if trained == "train" else f"{variant}_canonical")
     cmd = [
         # the cpu presets run on the CPU, as in compare_metaworld.py
-        "--preset", args.preset, "--device", "cpu" if args.preset.startswith("cpu") else "auto",
+        "--preset", args.preset, "--device", "auto" if args.preset == "paper" else "cpu",
         "--eval-episodes", str(args.eval_episodes),
         "--no-progress",
         "--results", str(cell_path(args, variant, trained, evaluated)),

@@ -275,9 +275,10 @@ def test_matched_sizes_are_computed_once_and_handed_out_as_copies():
 
     first = matched_sizes("cpu", "metaworld_state")
     first["film"] = (1, 1)  # a caller editing its dict
+    hits = _default_matched_sizes.cache_info().hits
     again = matched_sizes("cpu", "metaworld_state")
+    assert _default_matched_sizes.cache_info().hits == hits + 1  # not computed again
     assert again is not first and again["film"] != (1, 1)
-    assert _default_matched_sizes.cache_info().currsize >= 1
 
 
 def test_a_record_names_its_resolved_preset_and_older_ones_meant_cpu_by_auto():

@@ -206,12 +206,8 @@ def test_paraphrase_cells_at_the_cpu_g4_preset_run_on_the_cpu(tmp_path):
     assert disc[disc.index("--preset") + 1] == "cpu_g4"
     assert disc[disc.index("--device") + 1] == "cpu"
     paper = parse_dataclass(recipe.Args, ["--preset", "paper", "--out-dir", str(tmp_path)])
-    assert (
-        "auto"
-        == (cmd := recipe.cell_command(paper, "t1", "train", "canonical"))[
-            cmd.index("--device") + 1
-        ]
-    )
+    cmd = recipe.cell_command(paper, "t1", "train", "canonical")
+    assert cmd[cmd.index("--device") + 1] == "auto"
 
 
 def test_paraphrase_heldout_cell_evaluates_the_reused_runs_policy_file(tmp_path):
