@@ -19,7 +19,7 @@ t3_separate   3    exp          own blocks per step
 
 A variant whose results file exists with the same settings is not rerun. The
 table gives success with a 95% bootstrap interval over the 900 episodes,
-paired differences against ``win_only`` on the shared configurations
+paired differences against ``--reference`` (``win_only``) on the shared configurations
 (``torchrl.collectors.paired_comparison``), the training time, and the
 refinement's last logged ``||delta theta|| / ||theta||`` per layer with the
 WIN's per-task spread (``disc_modules.hyper.diagnostics``).
@@ -43,7 +43,7 @@ from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.presets import PRESETS, recorded_preset  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import write_json_and_markdown  # noqa: E402
-from disc_modules.stats import paired_difference, success_interval  # noqa: E402
+from disc_modules.stats import excludes_zero, paired_difference, success_interval  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
 
@@ -62,6 +62,9 @@ class Args:
     """Train and evaluate DISC with and without refinement on ML45 (state); tabulate."""
 
     variants: list[str] = arg(lambda: list(VARIANTS), f"variants to run, from {list(VARIANTS)}")
+    reference: str = arg(
+        "win_only", "the variant the table's paired column compares each other variant with"
+    )
     steps: int = arg(10_000, "training steps (the main run's budget)")
     warmup_steps: int = arg(500, "linear warm-up steps")
     eval_episodes: int = arg(20, "evaluation configurations per task")
@@ -141,7 +144,20 @@ def _same_settings(record: dict, cmd: list[str], results_file: str | None = None
         if any(config.get(k) != wanted[k] for k in _TRAIN_SETTINGS):
             return False
         skip |= {"eval_only", "checkpoint", *_TRAIN_SETTINGS}
-    return same_recipe_settings(RECIPE, done, cmd, skip)
+    # `--device auto` and the device it picks are one setting (a run given `--device cpu`
+    # on a machine without CUDA computed what `auto` computes there)
+    if _resolved_device(done.get("device", "auto")) != _resolved_device(wanted["device"]):
+        return False
+    return same_recipe_settings(RECIPE, done, cmd, skip | {"device"})
+
+
+def _resolved_device(device: str) -> str:
+    """What a recipe's ``--device`` means on this machine (``auto``: CUDA when present)."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def run_variant(args: Args, name: str) -> dict | None:
@@ -290,7 +306,9 @@ def main(argv=None) -> dict:
     records = {n: r for n in args.variants if (r := run_variant(args, n)) is not None}
     if not records:
         raise SystemExit(f"No finished variant under {Path(args.results).with_suffix('')}/ yet.")
-    base = "win_only" if "win_only" in records else None
+    if args.reference not in VARIANTS:
+        raise SystemExit(f"Unknown --reference {args.reference!r}; choose from {list(VARIANTS)}.")
+    base = args.reference if args.reference in records else None
     rows, summary = [], {}
     for name, rec in records.items():
         entry = {
@@ -304,11 +322,13 @@ def main(argv=None) -> dict:
         }
         diff = ""
         if base and name != base:
-            paired = entry["vs_win_only"] = paired_difference(rec, records[base])
+            paired = entry[f"vs_{base}"] = paired_difference(rec, records[base])
             diff = (
                 f"{100 * paired['difference']:+.1f} "
                 f"[{100 * paired['ci95'][0]:+.1f}, {100 * paired['ci95'][1]:+.1f}]"
             )
+            if excludes_zero(paired["ci95"]):
+                diff = f"**{diff}**"
         ratios = [
             v for k, v in sorted(entry["diagnostics"].items()) if k.startswith("update_ratio")
         ]
@@ -337,12 +357,13 @@ def main(argv=None) -> dict:
         f"DISC `{args.preset}` preset, {args.steps} steps x 256, seed {args.seed}, 45 x 100 demos, "
         f"{args.eval_episodes} novel configurations per task, temporal ensembling. Success in % "
         "with a 95% bootstrap interval over episodes (one training seed: the interval covers "
-        "evaluation noise only). Paired difference against `win_only` on the same "
-        "configurations. Update ratio: last logged `||delta theta|| / ||theta||` of each "
+        f"evaluation noise only). Paired difference against `{args.reference}` on the same "
+        "configurations, bold where its interval excludes 0. Update ratio: last logged `||delta theta|| / ||theta||` of each "
         "refinement step, per layer (%); WIN spread: per-task distance of theta^(0) from the "
         "task mean, relative to the mean's norm, per layer (%).",
         "",
-        "| variant | success | vs win_only | train min | update ratio per layer | WIN spread per layer |",
+        f"| variant | success | vs {args.reference} | train min | update ratio per layer "
+        "| WIN spread per layer |",
         "|---|---|---|---|---|---|",
         *rows,
         "",

@@ -45,6 +45,36 @@ def test_ablation_variants_are_distinct_commands():
     assert settings["num_steps"] == 0
 
 
+def test_ablation_table_pairs_every_variant_with_the_chosen_reference(tmp_path):
+    ablation = _recipe("ablate_refinement")
+    flags = ["--results", str(tmp_path / "abl.json"), "--out-dir", str(tmp_path / "runs")]
+    args = parse_dataclass(ablation.Args, flags)
+    wins = {
+        "win_only": [0] * 30 + [1] * 10,
+        "t1_sigmoid": [1] * 40,
+        "t3_shared": [0] * 20 + [1] * 20,
+    }
+    for name, outcomes in wins.items():
+        cmd = ablation.variant_command(args, name)
+        record = {
+            "args": ablation.recipe_args(ablation.RECIPE, cmd), "preset": "cpu",
+            "per_task": {"reach": {"outcomes": outcomes}}, "overall": sum(outcomes) / 40,
+            "seeds": {"eval_configurations": list(range(40))}, "train_seconds": 60.0,
+            "command": "python recipes/bc_metaworld.py", "git_commit": "0" * 40,
+        }  # fmt: skip
+        path = ablation.result_path(args, name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record))
+    table = ["--table-only", "--variants", *wins, "--reference", "t1_sigmoid"]
+    record = ablation.main([*flags, *table])
+    assert set(record["variants"]["win_only"]) >= {"vs_t1_sigmoid"}
+    assert record["variants"]["win_only"]["vs_t1_sigmoid"]["difference"] == pytest.approx(-0.75)
+    md = (tmp_path / "abl.md").read_text()
+    assert "| vs t1_sigmoid |" in md and "**-75.0 [" in md  # clear of 0: bold
+    with pytest.raises(SystemExit, match="Unknown --reference 't9'"):
+        ablation.main([*flags, "--table-only", "--reference", "t9"])
+
+
 def test_a_bad_device_is_refused_by_name_before_any_work():
     from disc_modules.guards import UsageError
     from disc_modules.train.trainer import resolve_device
@@ -331,6 +361,11 @@ def test_a_run_or_result_of_auto_before_cpu_g4_is_not_taken_for_cpu_g4(tmp_path)
     record = {"args": {**wanted, "preset": "auto"}, "machine": {"cuda": None}}
     assert ablate._same_settings(record, cmd)  # an older default run was the cpu preset
     assert not ablate._same_settings({**record, "preset": "cpu_g4"}, cmd)
+    # a run given `--device cpu` is the run the ablation's `--device auto` makes on a CPU box
+    here = "cuda" if torch.cuda.is_available() else "cpu"
+    other = "cpu" if here == "cuda" else "cuda"
+    assert ablate._same_settings({**record, "args": {**record["args"], "device": here}}, cmd)
+    assert not ablate._same_settings({**record, "args": {**record["args"], "device": other}}, cmd)
 
 
 def test_runner_pairs_a_policy_with_disc_only_on_the_same_configurations():
