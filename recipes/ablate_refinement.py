@@ -65,7 +65,7 @@ class Args:
     reference: str = arg(
         "win_only", "the variant the table's paired column compares each other variant with"
     )
-    steps: int = arg(10_000, "training steps (the main run's budget)")
+    steps: int = arg(10_000, "training steps (the comparisons' budget; the ML45 default is 20,000)")
     warmup_steps: int = arg(500, "linear warm-up steps")
     eval_episodes: int = arg(20, "evaluation configurations per task")
     seed: int = arg(0, "training seed")

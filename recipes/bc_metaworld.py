@@ -1,6 +1,6 @@
 """Meta-World ML45 end to end: expert demos -> BC training -> evaluation -> results table.
 
-    python recipes/bc_metaworld.py                       # 45 tasks, state obs, CPU preset
+    python recipes/bc_metaworld.py                       # 45 tasks, state obs, CPU preset (~53 min)
     python recipes/bc_metaworld.py --preset paper --device cuda --obs pixels
     python recipes/bc_metaworld.py --eval-only --checkpoint results/metaworld_ml45_state.safetensors \
         --eval-seed-offset 20 --results results/reeval.json
@@ -126,7 +126,9 @@ class Args:
         "ones (episode k uses string k mod 10)",
         choices=["canonical", "train", "heldout"],
     )
-    steps: int = arg(10_000, "training steps")
+    #: 20,000 since seeds 0-2 at cpu_g4 pooled 96.1% against 93.8% at 10,000, and the whole
+    #: default run took 52.5 min on a quiet 2-core CPU (docs/metaworld.md)
+    steps: int = arg(20_000, "training steps")
     batch_size: int = arg(256, "transitions per step")
     lr: float = arg(
         5e-4,

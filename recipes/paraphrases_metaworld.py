@@ -73,7 +73,7 @@ class Args:
         "DISC size preset (baselines are matched to it); cpu_g4 is bc_metaworld.py's CPU default",
         choices=["cpu", "cpu_g4", "paper"],
     )
-    steps: int = arg(10_000, "training steps (the main run's budget)")
+    steps: int = arg(10_000, "training steps (the comparisons' budget; the ML45 default is 20,000)")
     warmup_steps: int = arg(500, "linear warm-up steps")
     eval_episodes: int = arg(20, "evaluation configurations per task")
     seed: int = arg(0, "training seed")
