@@ -273,7 +273,8 @@ def test_paraphrase_reuse_refuses_a_run_made_with_other_settings(tmp_path):
     recipe = _recipe("paraphrases_metaworld")
     width, _ = matched_sizes("cpu", "metaworld_state")["film"]
     done = tmp_path / "film.json"
-    run = {"policy": "film", "width": width, "preset": "auto", "device": "auto"}
+    # steps spelled out: the runner's 10,000 is no longer bc_metaworld.py's default (20,000)
+    run = {"policy": "film", "width": width, "preset": "auto", "device": "auto", "steps": 10_000}
     done.write_text(json.dumps({"args": run, "overall": 0.9, "machine": {"cuda": None}}))
     reuse = ["--results", str(tmp_path / "t.json"), "--reuse", f"film/canonical/canonical={done}"]
     args = parse_dataclass(recipe.Args, reuse)
