@@ -303,11 +303,11 @@ def main(argv=None) -> dict:
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"Unknown variants {unknown}; choose from {list(VARIANTS)}.")
+    if args.reference not in VARIANTS:
+        raise SystemExit(f"Unknown --reference {args.reference!r}; choose from {list(VARIANTS)}.")
     records = {n: r for n in args.variants if (r := run_variant(args, n)) is not None}
     if not records:
         raise SystemExit(f"No finished variant under {Path(args.results).with_suffix('')}/ yet.")
-    if args.reference not in VARIANTS:
-        raise SystemExit(f"Unknown --reference {args.reference!r}; choose from {list(VARIANTS)}.")
     base = args.reference if args.reference in records else None
     rows, summary = [], {}
     for name, rec in records.items():
