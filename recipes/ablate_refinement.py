@@ -152,12 +152,12 @@ def _same_settings(record: dict, cmd: list[str], results_file: str | None = None
 
 
 def _resolved_device(device: str) -> str:
-    """What a recipe's ``--device`` means on this machine (``auto``: CUDA when present)."""
-    if device != "auto":
-        return device
-    import torch
+    """The device type a recipe's ``--device`` means on this machine (``auto`` as the
+    trainer resolves it; any other name as written, so a recorded ``cuda`` compares as
+    different on a CPU machine instead of raising)."""
+    from disc_modules.train.trainer import resolve_device
 
-    return "cuda" if torch.cuda.is_available() else "cpu"
+    return resolve_device("auto").type if device == "auto" else device.split(":")[0]
 
 
 def run_variant(args: Args, name: str) -> dict | None:
