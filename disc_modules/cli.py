@@ -7,7 +7,7 @@ import dataclasses
 import typing
 from collections.abc import Sequence
 
-__all__ = ["parse_dataclass", "arg", "recipe_args", "same_recipe_settings"]
+__all__ = ["parse_dataclass", "arg", "recipe_args", "same_recipe_settings", "device_type"]
 
 
 def arg(default, help: str, **kwargs):  # noqa: A002 - mirrors argparse
@@ -113,4 +113,23 @@ def same_recipe_settings(recipe_path, done: dict, argv: Sequence[str], skip=()) 
     """
     wanted = recipe_args(recipe_path, argv)
     defaults = recipe_args(recipe_path, [])
-    return all(done.get(k, defaults[k]) == v for k, v in wanted.items() if k not in skip)
+
+    def same(key: str, recorded, now) -> bool:
+        # `--device auto` and the device it picks are one setting: a run given `--device cpu`
+        # on a machine without CUDA computed what `auto` computes there
+        if key == "device":
+            return device_type(recorded) == device_type(now)
+        return recorded == now
+
+    return all(same(k, done.get(k, defaults[k]), v) for k, v in wanted.items() if k not in skip)
+
+
+def device_type(device: str) -> str:
+    """The device type a recipe's ``--device`` means on this machine: ``auto`` as the
+    trainer resolves it, any other name as written (``cuda:1`` -> ``cuda``), so a record
+    made on CUDA compares as different on a CPU machine instead of raising."""
+    if device != "auto":
+        return str(device).split(":")[0]
+    from disc_modules.train.trainer import resolve_device  # torch: only when asked
+
+    return resolve_device("auto").type

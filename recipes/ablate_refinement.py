@@ -144,20 +144,8 @@ def _same_settings(record: dict, cmd: list[str], results_file: str | None = None
         if any(config.get(k) != wanted[k] for k in _TRAIN_SETTINGS):
             return False
         skip |= {"eval_only", "checkpoint", *_TRAIN_SETTINGS}
-    # `--device auto` and the device it picks are one setting (a run given `--device cpu`
-    # on a machine without CUDA computed what `auto` computes there)
-    if _resolved_device(done.get("device", "auto")) != _resolved_device(wanted["device"]):
-        return False
-    return same_recipe_settings(RECIPE, done, cmd, skip | {"device"})
-
-
-def _resolved_device(device: str) -> str:
-    """The device type a recipe's ``--device`` means on this machine (``auto`` as the
-    trainer resolves it; any other name as written, so a recorded ``cuda`` compares as
-    different on a CPU machine instead of raising)."""
-    from disc_modules.train.trainer import resolve_device
-
-    return resolve_device("auto").type if device == "auto" else device.split(":")[0]
+    # `--device auto` matches the device it resolves to (same_recipe_settings' rule)
+    return same_recipe_settings(RECIPE, done, cmd, skip)
 
 
 def run_variant(args: Args, name: str) -> dict | None:

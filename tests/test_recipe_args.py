@@ -369,6 +369,30 @@ def test_a_run_or_result_of_auto_before_cpu_g4_is_not_taken_for_cpu_g4(tmp_path)
     assert not ablate._same_settings({**record, "args": {**record["args"], "device": other}}, cmd)
 
 
+def test_every_runner_reads_device_auto_as_the_device_it_resolves_to():
+    """One rule for all runners: a record made with `--device cpu` on a CPU box is the run
+    `--device auto` makes there (and a CUDA record is not), while other settings still count."""
+    from disc_modules.cli import device_type, recipe_args, same_recipe_settings
+
+    recipe = ROOT / "recipes" / "bc_metaworld.py"
+    here = "cuda" if torch.cuda.is_available() else "cpu"
+    other = "cpu" if here == "cuda" else "cuda"
+    assert device_type("auto") == here and device_type("cuda:1") == "cuda"
+    cmd = ["--device", "auto", "--steps", "500"]
+    done = recipe_args(recipe, cmd)
+    assert same_recipe_settings(recipe, {**done, "device": here}, cmd)
+    assert not same_recipe_settings(recipe, {**done, "device": other}, cmd)
+    assert not same_recipe_settings(recipe, {**done, "device": here, "steps": 400}, cmd)
+    assert same_recipe_settings(recipe, {**done, "device": other}, cmd, skip={"device"})
+    # the comparison runner goes through the same rule
+    compare = _recipe("compare_metaworld")
+    cargs = parse_dataclass(compare.Args, [])
+    full = ["python", "recipes/bc_metaworld.py", *cmd]
+    record = {"args": {**done, "device": here}, "comparison_command": cmd}
+    assert compare._same_run(cargs, record, full)
+    assert not compare._same_run(cargs, {**record, "args": {**done, "device": other}}, full)
+
+
 def test_runner_pairs_a_policy_with_disc_only_on_the_same_configurations():
     compare = _recipe("compare_metaworld")
 
