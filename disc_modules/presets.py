@@ -17,6 +17,7 @@ __all__ = [
     "PRESETS",
     "resolve_preset",
     "recorded_preset",
+    "runner_device",
     "build_disc_policy",
     "libero_obs_config",
     "metaworld_obs_config",
@@ -82,6 +83,20 @@ def resolve_preset(preset: str, on_cuda: bool, cpu_default: str = "cpu_g4") -> s
     if preset not in PRESETS:
         raise ValueError(f"Unknown preset {preset!r}; choose auto or one of {list(PRESETS)}.")
     return preset
+
+
+def runner_device(preset: str) -> str:
+    """The ``--device`` a runner (comparison, paraphrase grid, ablation) gives each recipe
+    run of ``preset``: ``auto`` for ``paper`` (CUDA where there is one), ``cpu`` for the CPU
+    presets, so a CPU-preset run computes the same on a GPU machine as on the laptop CPU it
+    is sized for, and its records stay comparable with the committed ones.
+
+    Raises:
+        ValueError: ``preset`` is not a key of :data:`PRESETS`.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}.")
+    return "auto" if preset == "paper" else "cpu"
 
 
 def recorded_preset(record: dict) -> str:

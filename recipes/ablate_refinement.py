@@ -40,7 +40,7 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 from disc_modules.cli import arg, parse_dataclass, recipe_args, same_recipe_settings  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
-from disc_modules.presets import PRESETS, recorded_preset  # noqa: E402
+from disc_modules.presets import PRESETS, recorded_preset, runner_device  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import write_json_and_markdown  # noqa: E402
 from disc_modules.stats import excludes_zero, paired_difference, success_interval  # noqa: E402
@@ -100,6 +100,7 @@ def variant_command(args: Args, name: str) -> list[str]:
         "--eval-episodes", str(args.eval_episodes),
         "--seed", str(args.seed),
         "--preset", args.preset,
+        "--device", runner_device(args.preset),
         "--no-progress",
         "--out-dir", str(Path(args.out_dir) / name),
         "--results", str(result_path(args, name)),

@@ -50,7 +50,7 @@ from disc_modules.policies import (  # noqa: E402
     policy_revision,
     policy_size,
 )
-from disc_modules.presets import PRESETS, recorded_preset  # noqa: E402
+from disc_modules.presets import PRESETS, recorded_preset, runner_device  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.stats import excludes_zero  # noqa: E402
 
@@ -271,7 +271,7 @@ def policy_command(
         "--eval-episodes", str(args.eval_episodes),
         "--chunk-mode", args.chunk_mode,
         "--seed", str(seed),
-        "--device", "auto" if args.preset == "paper" else "cpu",
+        "--device", runner_device(args.preset),
         "--out-dir", str(Path(args.out_dir) / run_name(name, seed)),
         "--results", str(result),
         "--demos", str(args.demos),

@@ -47,7 +47,7 @@ from disc_modules.cli import arg, parse_dataclass, same_recipe_settings  # noqa:
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
-from disc_modules.presets import recorded_preset  # noqa: E402
+from disc_modules.presets import recorded_preset, runner_device  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.stats import paired_difference, success_interval  # noqa: E402
 
@@ -136,8 +136,7 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
     """The ``bc_metaworld.py`` arguments of one cell."""
     out_dir = Path(args.out_dir) / (variant if trained == "train" else f"{variant}_canonical")
     cmd = [
-        # the cpu presets run on the CPU, as in compare_metaworld.py
-        "--preset", args.preset, "--device", "auto" if args.preset == "paper" else "cpu",
+        "--preset", args.preset, "--device", runner_device(args.preset),
         "--eval-episodes", str(args.eval_episodes),
         "--no-progress",
         "--results", str(cell_path(args, variant, trained, evaluated)),

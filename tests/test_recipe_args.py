@@ -391,6 +391,18 @@ def test_every_runner_reads_device_auto_as_the_device_it_resolves_to():
     record = {"args": {**done, "device": here}, "comparison_command": cmd}
     assert compare._same_run(cargs, record, full)
     assert not compare._same_run(cargs, {**record, "args": {**done, "device": other}}, full)
+    # the three runners pin a CPU preset to the CPU and let `paper` pick CUDA, and the
+    # ablation's records from before it passed --device (`auto`) stay reusable on a CPU box
+    ablate = _recipe("ablate_refinement")
+    for preset, device in (("cpu", "cpu"), ("cpu_g4", "cpu"), ("paper", "auto")):
+        acmd = ablate.variant_command(
+            parse_dataclass(ablate.Args, ["--preset", preset]), "win_only"
+        )
+        assert acmd[acmd.index("--device") + 1] == device
+    acmd = ablate.variant_command(parse_dataclass(ablate.Args, ["--preset", "cpu_g4"]), "win_only")
+    older = {"args": {**ablate.recipe_args(ablate.RECIPE, acmd), "device": "auto"}}
+    older["preset"] = "cpu_g4"
+    assert ablate._same_settings(older, acmd) == (here == "cpu")
 
 
 def test_runner_pairs_a_policy_with_disc_only_on_the_same_configurations():
