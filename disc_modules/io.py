@@ -249,10 +249,18 @@ def _check_text_encoder(build: dict, text_encoder: FrozenTextEncoder, path) -> N
 def _check_shapes(skeleton, path) -> None:
     from safetensors import safe_open
 
-    expected = {k: tuple(v.shape) for k, v in skeleton.state_dict().items()}
+    state = skeleton.state_dict(keep_vars=True)
+    expected = {k: tuple(v.shape) for k, v in state.items()}
     with safe_open(str(path), "pt") as f:
         stored = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
-    missing = sorted(set(expected) - set(stored))
+    # save_model stores a tensor tied across modules (refinement steps sharing one set of
+    # blocks, --share-steps) once, under one of its names: any of them counts
+    names_of: dict[int, set[str]] = {}
+    for k, v in state.items():
+        names_of.setdefault(id(v), set()).add(k)
+    missing = sorted(
+        k for k in set(expected) - set(stored) if not names_of[id(state[k])] & set(stored)
+    )
     extra = sorted(set(stored) - set(expected))
     wrong = sorted(k for k in set(expected) & set(stored) if expected[k] != stored[k])
     if missing or extra or wrong:

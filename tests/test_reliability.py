@@ -175,6 +175,21 @@ def test_policy_file_round_trip_is_exact(text_encoder, tmp_path):
         assert torch.equal(again.state_dict()[key], value), key
 
 
+def test_a_policy_whose_refinement_steps_share_blocks_round_trips(text_encoder, tmp_path):
+    """`--share-steps` ties every step's blocks to step 0's: the file stores each tied tensor
+    once, and loading it must neither call the others missing nor untie them."""
+    shared = {**_SMALL, "num_steps": 3, "share_steps": True, "step_gate": "exp"}
+    policy = build_disc_policy("cpu", text_encoder, metaworld_obs_config(), 4, 2, **shared)
+    path = save_policy(
+        policy, tmp_path / "shared.safetensors", {**_BUILD, "hyper_overrides": shared}
+    )
+    again = load_policy(path, text_encoder)
+    for key, value in policy.state_dict().items():
+        assert torch.equal(again.state_dict()[key], value), key
+    steps = again.hyper.steps
+    assert steps[2].forward_sim is steps[0].forward_sim  # still one set of blocks
+
+
 def test_crafted_sizes_are_refused_before_anything_is_allocated(
     text_encoder, tmp_path, monkeypatch
 ):
