@@ -25,6 +25,7 @@ import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 __all__ = [
@@ -143,7 +144,12 @@ def check_pickle_free(root: str | Path) -> None:
             )
 
 
-def check_run_settings(out_dir: str | Path, settings: dict, defaults: dict | None = None) -> None:
+def check_run_settings(
+    out_dir: str | Path,
+    settings: dict,
+    defaults: dict | None = None,
+    recorded_as: Callable[[dict], dict] | None = None,
+) -> None:
     """Resume ``out_dir`` only with the settings it was started with; record them if new.
 
     Args:
@@ -151,6 +157,8 @@ def check_run_settings(out_dir: str | Path, settings: dict, defaults: dict | Non
         settings: everything that changes what the run computes (JSON values).
         defaults: values of settings added after a run was started (absent from its
             record): such a run is resumed when the setting is at this default.
+        recorded_as: reads an older record in today's terms before comparing (e.g. a
+            recorded ``--device auto`` as the device type it resolves to here).
 
     Raises:
         UsageError: ``out_dir`` holds a run with other settings; lists each difference.
@@ -160,6 +168,8 @@ def check_run_settings(out_dir: str | Path, settings: dict, defaults: dict | Non
     settings = json.loads(json.dumps(settings))  # tuples -> lists, as they read back
     if path.exists():
         recorded = json.loads(path.read_text())
+        if recorded_as is not None:
+            recorded = recorded_as(recorded)
         fill = json.loads(json.dumps(defaults or {}))
         before = {**{k: v for k, v in fill.items() if k in settings}, **recorded}
         changed = sorted(set(before) | set(settings))

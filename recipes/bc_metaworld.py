@@ -28,7 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from disc_modules.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.cli import arg, device_type, parse_dataclass  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.data.chunks import add_action_chunks  # noqa: E402
 from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
@@ -412,6 +412,14 @@ RUN_INDEPENDENT = (
 )  # fmt: skip
 
 
+def _device_as_type(recorded: dict) -> dict:
+    """A run directory's recorded settings with ``device`` as a device type (records
+    before it was one hold the flag as given, e.g. ``auto``)."""
+    if "device" not in recorded:
+        return recorded
+    return {**recorded, "device": device_type(recorded["device"])}
+
+
 def _given(flag: str, argv) -> bool:
     """Whether ``--flag`` was passed explicitly (not left at its default)."""
     argv = sys.argv[1:] if argv is None else argv
@@ -562,9 +570,12 @@ def main(argv=None, args_class: type = Args) -> dict:
             # (a shared-scene run directory from while `auto` was cpu_g4 there too is refused;
             # `--preset cpu_g4` resumes it)
             settings["preset"] = run_preset(args, device)
+            # the device type, not the word: `--device auto` and the device it picks are one
+            # setting (as for the runners' reuse, cli.same_recipe_settings)
+            settings["device"] = device.type
             defaults = asdict(args_class())  # values of settings newer than a run's record
             defaults["policy_revision"] = 1
-            check_run_settings(args.out_dir, settings, defaults)
+            check_run_settings(args.out_dir, settings, defaults, recorded_as=_device_as_type)
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
     if args.videos or args.video_tasks:

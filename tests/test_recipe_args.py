@@ -329,6 +329,31 @@ def test_a_run_or_result_of_an_earlier_policy_definition_is_not_resumed_or_reuse
     assert compare.reused_record(cargs, "film", 0, tmp_path / "film.json")["policy"] == "film"
 
 
+def test_a_run_directory_started_with_device_auto_resumes_with_the_device_it_picked(tmp_path):
+    """A run directory records the device type; one recorded as `auto` (before it did) is
+    the run `--device cpu` makes on a CPU box, so only real differences are refused."""
+    from dataclasses import asdict
+
+    recipe = _recipe("bc_metaworld")
+    here = "cuda" if torch.cuda.is_available() else "cpu"
+    out = tmp_path / "run"
+    argv = ["--tasks", "reach", "--device", here, "--out-dir", str(out),
+            "--results", str(tmp_path / "r.json")]  # fmt: skip
+    args = parse_dataclass(recipe.Args, argv)
+    old = {k: v for k, v in asdict(args).items() if k not in recipe.RUN_INDEPENDENT}
+    old.update(
+        device="auto", seed=1, policy_revision=1, preset="cpu_g4" if here == "cpu" else "paper"
+    )
+    out.mkdir()
+    (out / "run_settings.json").write_text(json.dumps(old))
+    with pytest.raises(SystemExit, match=r"other settings \(seed: 1 -> 0\)"):
+        recipe.main(argv)  # the seed differs; `auto` is not called a difference
+    old["device"] = "cpu" if here == "cuda" else "cuda:1"
+    (out / "run_settings.json").write_text(json.dumps(old))
+    with pytest.raises(SystemExit, match="device: '(cpu|cuda)' -> '(cpu|cuda)'; seed"):
+        recipe.main(argv)
+
+
 def test_a_run_or_result_of_auto_before_cpu_g4_is_not_taken_for_cpu_g4(tmp_path):
     """`--preset auto` named `cpu` on a CPU before `cpu_g4`: a run directory or a results
     file from then is resumed or reused for the sizes it had, not for the word."""
