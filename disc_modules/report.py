@@ -7,7 +7,13 @@ from pathlib import Path
 
 from disc_modules.guards import atomic_write_text, check_results_path
 
-__all__ = ["write_report", "write_json_and_markdown", "markdown_table", "success_curve_chart"]
+__all__ = [
+    "write_report",
+    "write_json_and_markdown",
+    "markdown_table",
+    "success_curve_chart",
+    "train_minutes",
+]
 
 
 def markdown_table(record: dict, category_order: tuple[str, ...], category_of) -> str:
@@ -132,3 +138,29 @@ def success_curve_chart(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def train_minutes(record: dict) -> float | None:
+    """Training time of a run: the trainer's own total, else summed from its training log.
+
+    Runs recorded since the trainer checkpoints its loop time carry
+    ``train_loop_seconds`` (every process of a resumed run). For older ones the
+    recipe's ``train_seconds`` covers only the last process, so the CSV log's
+    windows (``step``, samples/s) are summed: ``sum(steps x batch / rate)`` spans
+    all segments (the one window cut by a resume is counted as full: at most one
+    window off). Falls back to ``train_seconds`` without a CSV log, and is ``None``
+    when the record has no training time at all (an ``--eval-only`` results file).
+    """
+    if record.get("train_loop_seconds") and record.get("train_loop_complete"):
+        return record["train_loop_seconds"] / 60
+    run = record.get("args", {})
+    log = Path(run.get("out_dir", "")) / "train" / "scalars" / "samples_per_s.csv"
+    if run.get("out_dir") and log.exists():
+        seconds, previous = 0.0, 0
+        for line in log.read_text().split():
+            step, rate = (float(v) for v in line.split(","))
+            seconds += (step - previous) * run.get("batch_size", 256) / max(rate, 1e-9)
+            previous = step
+        return seconds / 60
+    seconds = record.get("train_seconds")
+    return None if seconds is None else seconds / 60

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import torch
 
+from disc_modules.report import train_minutes
+
 __all__ = [
     "excludes_zero",
     "episode_outcomes",
@@ -173,9 +175,10 @@ def _seeds_report(ns) -> None:
     for label, runs in sides.items():
         pooled = pooled_interval([r for _, r in runs])
         train_seeds = [r.get("seeds", {}).get("train_seed") for _, r in runs]
-        # training time only where every run trained (an --eval-only record has none)
-        train_s = [r.get("train_seconds") for _, r in runs]
-        train_min = sum(train_s) / len(train_s) / 60 if None not in train_s else None
+        # training time only where every run trained (an --eval-only record has none),
+        # the whole run's for a resumed one
+        minutes = [train_minutes(r) for _, r in runs]
+        train_min = sum(minutes) / len(minutes) if None not in minutes else None
         record["sides"][label] = {
             "files": [p for p, _ in runs],
             "per_run": [r["overall"] for _, r in runs],

@@ -42,7 +42,7 @@ from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.presets import PRESETS, recorded_preset, runner_device  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
+from disc_modules.report import train_minutes, write_json_and_markdown  # noqa: E402
 from disc_modules.stats import excludes_zero, paired_difference, success_interval  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
@@ -184,7 +184,9 @@ def diagnostics(record: dict, results_file: str) -> dict:
 
     A result evaluated apart from its training (``--eval-only``) has none of its own;
     the training run's ``train_stats.json`` is then read from beside the results file
-    (``<stem>_train_stats.json``) or from the run's out-dir.
+    (``<stem>_train_stats.json``) or from the run's out-dir. A run resumed at its last
+    step by a trainer from before the diagnostics were checkpointed has an empty list:
+    then the last row of each of the run's CSV logs is read.
     """
     history = record.get("train_diagnostics")
     if not history:
@@ -196,7 +198,22 @@ def diagnostics(record: dict, results_file: str) -> dict:
             if stats.exists():
                 history = json.loads(stats.read_text()).get("diagnostics")
                 break
-    return (history or [{}])[-1]
+    if not history:
+        return _last_logged(Path(record["args"]["out_dir"]) / "train" / "scalars")
+    return history[-1]
+
+
+def _last_logged(scalars: Path) -> dict[str, float]:
+    """``{name: last value}`` of a run's refinement/WIN CSV logs (``update_ratio/step0/layer0``)."""
+    last = {}
+    for group in ("update_ratio", "win_spread"):
+        for csv_file in sorted((scalars / group).rglob("*.csv")):
+            rows = csv_file.read_text().split()
+            if rows:
+                last[csv_file.relative_to(scalars).with_suffix("").as_posix()] = float(
+                    rows[-1].split(",")[1]
+                )
+    return last
 
 
 def _scalars(run_dir: Path, name: str) -> dict[int, float]:
@@ -272,15 +289,10 @@ def training_curves(args: Args, started: dict) -> dict:
     return record
 
 
-def _minutes(seconds: float | None, results_file: str) -> str:
-    """Training minutes; ``-`` for a result evaluated apart from its training run, and
-    a mark when the run resumed from a checkpoint (the time is of the last session only,
-    as ``<stem>_train_stats.json`` beside the results file records)."""
-    if seconds is None:
-        return "-"
-    stats = Path(results_file).with_name(Path(results_file).stem + "_train_stats.json")
-    resumed = stats.exists() and json.loads(stats.read_text()).get("resumed")
-    return f"{seconds / 60:.0f}" + (" (resumed: last session only)" if resumed else "")
+def _minutes(minutes: float | None) -> str:
+    """Training minutes (:func:`~disc_modules.report.train_minutes`: the whole run's, over
+    resumes); ``-`` for a result evaluated apart from its training run."""
+    return "-" if minutes is None else f"{minutes:.0f}"
 
 
 def main(argv=None) -> dict:
@@ -303,7 +315,7 @@ def main(argv=None) -> dict:
         entry = {
             "overall": rec["overall"],
             "ci95": success_interval(rec)["ci95"],
-            "train_seconds": rec["train_seconds"],
+            "train_seconds": None if (minutes := train_minutes(rec)) is None else 60 * minutes,
             "command": rec["command"],
             "results_file": rec.get("reused_from", str(result_path(args, name))),
             "git_commit": rec["git_commit"],
@@ -324,7 +336,7 @@ def main(argv=None) -> dict:
         spread = [v for k, v in sorted(entry["diagnostics"].items()) if k.startswith("win_spread")]
         rows.append(
             f"| {name} | {100 * rec['overall']:.1f} [{100 * entry['ci95'][0]:.1f}, "
-            f"{100 * entry['ci95'][1]:.1f}] | {diff or '-'} | {_minutes(rec.get('train_seconds'), entry['results_file'])} | "
+            f"{100 * entry['ci95'][1]:.1f}] | {diff or '-'} | {_minutes(minutes)} | "
             + (" ".join(f"{100 * r:.1f}" for r in ratios) or "-")
             + " | "
             + (" ".join(f"{100 * s:.0f}" for s in spread) or "-")

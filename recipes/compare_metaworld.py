@@ -52,6 +52,7 @@ from disc_modules.policies import (  # noqa: E402
 )
 from disc_modules.presets import PRESETS, recorded_preset, runner_device  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import train_minutes  # noqa: E402
 from disc_modules.stats import excludes_zero  # noqa: E402
 
 RECIPES = {
@@ -516,32 +517,6 @@ def run_heldout(args: Args, name: str, seed: int, record: dict) -> Path:
             f"see {log}."
         )
     return path
-
-
-def train_minutes(record: dict) -> float | None:
-    """Training time of a run: the trainer's own total, else summed from its training log.
-
-    Runs recorded since the trainer checkpoints its loop time carry
-    ``train_loop_seconds`` (every process of a resumed run). For older ones the
-    recipe's ``train_seconds`` covers only the last process, so the CSV log's
-    windows (``step``, samples/s) are summed: ``sum(steps x batch / rate)`` spans
-    all segments (the one window cut by a resume is counted as full: at most one
-    window off). Falls back to ``train_seconds`` without a CSV log, and is ``None``
-    when the record has no training time at all (an ``--eval-only`` results file).
-    """
-    if record.get("train_loop_seconds") and record.get("train_loop_complete"):
-        return record["train_loop_seconds"] / 60
-    run = record.get("args", {})
-    log = Path(run.get("out_dir", "")) / "train" / "scalars" / "samples_per_s.csv"
-    if run.get("out_dir") and log.exists():
-        seconds, previous = 0.0, 0
-        for line in log.read_text().split():
-            step, rate = (float(v) for v in line.split(","))
-            seconds += (step - previous) * run.get("batch_size", 256) / max(rate, 1e-9)
-            previous = step
-        return seconds / 60
-    seconds = record.get("train_seconds")
-    return None if seconds is None else seconds / 60
 
 
 def _mean_known(values: list[float | None]) -> float | None:

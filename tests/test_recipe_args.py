@@ -75,6 +75,32 @@ def test_ablation_table_pairs_every_variant_with_the_chosen_reference(tmp_path):
         ablation.main([*flags, "--table-only", "--reference", "t9"])
 
 
+def test_ablation_reads_a_resumed_runs_last_diagnostics_from_its_logs(tmp_path):
+    """A run resumed at its last step by an older trainer recorded no diagnostics of its
+    own; the table then takes the last row of each of the run's CSV logs."""
+    ablate = _recipe("ablate_refinement")
+    scalars = tmp_path / "run" / "train" / "scalars"
+    for name, rows in {
+        "update_ratio/step0/layer0": "100,0.5\n200,0.25\n",
+        "update_ratio/step1/layer0": "100,0.125\n",
+        "win_spread/layer0": "100,0.3\n200,0.4\n",
+        "loss_bc": "100,9.0\n",
+    }.items():
+        (scalars / name).parent.mkdir(parents=True, exist_ok=True)
+        (scalars / f"{name}.csv").write_text(rows)
+    record = {"train_diagnostics": [], "args": {"out_dir": str(tmp_path / "run")}}
+    assert ablate.diagnostics(record, str(tmp_path / "r.json")) == {
+        "update_ratio/step0/layer0": 0.25,
+        "update_ratio/step1/layer0": 0.125,
+        "win_spread/layer0": 0.4,
+    }
+    logged = {**record, "train_diagnostics": [{"step": 200, "win_spread/layer0": 0.9}]}
+    assert ablate.diagnostics(logged, str(tmp_path / "r.json")) == {
+        "step": 200,
+        "win_spread/layer0": 0.9,
+    }
+
+
 def test_a_bad_device_is_refused_by_name_before_any_work():
     from disc_modules.guards import UsageError
     from disc_modules.train.trainer import resolve_device

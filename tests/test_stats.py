@@ -86,6 +86,8 @@ def test_seeds_are_paired_run_by_run_and_pooled(tmp_path):
     for i, rec in enumerate(a + b):
         path = tmp_path / f"r{i}.json"
         timed = {"train_seconds": 60.0 * (i + 1)} if i < 2 else {}  # side B: eval-only runs
+        if i == 1:  # resumed at its last step: its own process trained 5 s of the 120
+            timed = {"train_seconds": 5.0, "train_loop_seconds": 120.0, "train_loop_complete": True}
         path.write_text(
             json.dumps({**rec, **timed, "overall": sum(rec["per_task"]["reach"]["outcomes"]) / 4})
         )

@@ -87,6 +87,37 @@ def test_exact_resume_from_checkpoint(text_encoder, tmp_path):
         torch.testing.assert_close(value, reference[key], rtol=0, atol=0, msg=key)
 
 
+def test_diagnostics_and_training_time_carry_over_a_resume(text_encoder, tmp_path):
+    """The update-ratio windows logged before a Ctrl-C, and the loop time, are part of the
+    checkpoint: a resumed run reports the whole run's, also one resumed at its last step."""
+    straight = make_trainer(text_encoder, tmp_path / "a", steps=12)
+    straight.train()
+    assert [d["step"] for d in straight.diagnostics] == [5, 10]
+
+    interrupted = make_trainer(text_encoder, tmp_path / "b", steps=12)
+    real_step = interrupted.train_step
+
+    def ctrl_c_after_seven(batch):
+        if interrupted.progress.step == 7:
+            raise KeyboardInterrupt
+        return real_step(batch)
+
+    interrupted.train_step = ctrl_c_after_seven
+    with pytest.raises(KeyboardInterrupt):
+        interrupted.train()  # the step-5 window is logged, then the checkpoint at step 7
+    seconds_before = interrupted.progress.seconds
+    resumed = make_trainer(text_encoder, tmp_path / "b", steps=12)
+    resumed.train()
+    assert [d["step"] for d in resumed.diagnostics] == [5, 10]
+    for mine, theirs in zip(resumed.diagnostics, straight.diagnostics, strict=True):
+        assert mine == pytest.approx(theirs)
+    assert resumed.progress.seconds > seconds_before > 0
+    finished = make_trainer(text_encoder, tmp_path / "b", steps=12)
+    finished.train()  # resumed at its last step: no step runs, nothing is forgotten
+    assert finished.diagnostics == resumed.diagnostics
+    assert finished.progress.seconds == pytest.approx(resumed.progress.seconds)
+
+
 def test_training_updates_the_policy_module_itself(text_encoder, tmp_path):
     trainer = make_trainer(text_encoder, tmp_path, steps=2)
     before = trainer.policy.hyper.win.base[0].detach().clone()

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -186,26 +187,36 @@ def make_replay_buffer(
 
 
 class _Progress:
-    """Step counter and training time, checkpointed beside the model.
+    """Step counter, training time and hypernetwork diagnostics, checkpointed beside the model.
 
     ``seconds`` is the time spent in the step loop over every process of a run
     (resumes included), so a resumed run's reported training time is the whole
     run's; ``complete`` is ``False`` when a checkpoint from before this field
-    was resumed (its earlier seconds are unknown).
+    was resumed (its earlier seconds are unknown). ``diagnostics`` (one dict of
+    floats per logging window) carries over resumes the same way, as JSON text: a run
+    that resumes at its last step still reports its last window's update ratios.
     """
 
     def __init__(self) -> None:
         self.step = 0
         self.seconds = 0.0
         self.complete = True
+        self.diagnostics: list[dict] = []
 
     def state_dict(self) -> dict:
-        return {"step": self.step, "seconds": self.seconds, "complete": self.complete}
+        return {
+            "step": self.step,
+            "seconds": self.seconds,
+            "complete": self.complete,
+            "diagnostics": json.dumps(self.diagnostics),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.step = int(state["step"])
         self.seconds = float(state.get("seconds", 0.0))
         self.complete = bool(state.get("complete", self.step == 0))
+        # a checkpoint from before diagnostics were kept: its windows are unknown
+        self.diagnostics = json.loads(state.get("diagnostics", "[]"))
 
 
 class _StepRNG(GlobalRNGState):
@@ -328,8 +339,11 @@ class BCTrainer:
             from disc_modules.hyper.diagnostics import UpdateMonitor
 
             self.monitor = UpdateMonitor(policy.hyper)
-        #: diagnostics of the hypernetwork, one dict per logging window
-        self.diagnostics: list[dict] = []
+
+    @property
+    def diagnostics(self) -> list[dict]:
+        """Diagnostics of the hypernetwork, one dict per logging window (resumes included)."""
+        return self.progress.diagnostics
 
     # ----------------------------------------------------------- schedule
     def _lr_factor(self, step: int) -> float:
