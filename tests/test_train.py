@@ -55,6 +55,21 @@ def make_trainer(text_encoder, out_dir, steps, **kw):
     return BCTrainer(policy, buffer, ["open the drawer", "push the puck"], cfg, out_dir)
 
 
+def interrupted_at(trainer, step: int) -> float:
+    """Train until a Ctrl-C at ``step`` (which writes checkpoints/last); the loop seconds."""
+    real_step = trainer.train_step
+
+    def ctrl_c(batch):
+        if trainer.progress.step == step:
+            raise KeyboardInterrupt
+        return real_step(batch)
+
+    trainer.train_step = ctrl_c
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train()
+    return trainer.progress.seconds
+
+
 @pytest.mark.parametrize("sampling", ["grouped", "uniform"])
 def test_loss_decreases(text_encoder, tmp_path, sampling):
     trainer = make_trainer(text_encoder, tmp_path, steps=120, sampling=sampling)
@@ -68,17 +83,7 @@ def test_exact_resume_from_checkpoint(text_encoder, tmp_path):
     straight.train()
     reference = {k: v.clone() for k, v in straight.policy.state_dict().items()}
 
-    interrupted = make_trainer(text_encoder, tmp_path / "b", steps=8)
-    real_step = interrupted.train_step
-
-    def ctrl_c_after_four(batch):
-        if interrupted.progress.step == 4:
-            raise KeyboardInterrupt
-        return real_step(batch)
-
-    interrupted.train_step = ctrl_c_after_four
-    with pytest.raises(KeyboardInterrupt):
-        interrupted.train()  # Ctrl-C writes checkpoints/last at step 4
+    interrupted_at(make_trainer(text_encoder, tmp_path / "b", steps=8), 4)
     resumed = make_trainer(text_encoder, tmp_path / "b", steps=8)
     torch.manual_seed(123)  # unrelated RNG use before resuming must not matter
     stats = resumed.train()
@@ -94,18 +99,8 @@ def test_diagnostics_and_training_time_carry_over_a_resume(text_encoder, tmp_pat
     straight.train()
     assert [d["step"] for d in straight.diagnostics] == [5, 10]
 
-    interrupted = make_trainer(text_encoder, tmp_path / "b", steps=12)
-    real_step = interrupted.train_step
-
-    def ctrl_c_after_seven(batch):
-        if interrupted.progress.step == 7:
-            raise KeyboardInterrupt
-        return real_step(batch)
-
-    interrupted.train_step = ctrl_c_after_seven
-    with pytest.raises(KeyboardInterrupt):
-        interrupted.train()  # the step-5 window is logged, then the checkpoint at step 7
-    seconds_before = interrupted.progress.seconds
+    # the step-5 window is logged, then the checkpoint at step 7
+    seconds_before = interrupted_at(make_trainer(text_encoder, tmp_path / "b", steps=12), 7)
     resumed = make_trainer(text_encoder, tmp_path / "b", steps=12)
     resumed.train()
     assert [d["step"] for d in resumed.diagnostics] == [5, 10]
