@@ -83,38 +83,60 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
     return path
 
 
-def recorded_policy_file(record: dict, results_file: str | Path, missing_ok: bool = False) -> Path:
+def recorded_policy_file(
+    record: dict,
+    results_file: str | Path,
+    missing_ok: bool = False,
+    committed: str | Path = "results",
+) -> Path:
     """The policy file a results record was evaluated with, checked to be that same file.
 
     A recipe's results file records ``checkpoint`` (the policy file's path) and
     ``checkpoint_sha256``; a later run that evaluates or adapts "the policy of that
     result" must get the same bytes, not a file retrained or replaced since.
 
+    Run directories (``runs/``) are not committed, so on a fresh clone the recorded path
+    is usually gone while the repository keeps a copy of the policy under ``results/``.
+    A missing file is then looked up there by its recorded SHA-256: the same bytes, so
+    the same policy, under another name (a warning names both paths).
+
     Args:
         record: the parsed results file.
         results_file: where ``record`` was read from (named in the errors).
         missing_ok: return the recorded path of a file that no longer exists instead of
             raising (a changed file is still an error).
+        committed: where copies of policy files are kept (``*.safetensors`` below it,
+            relative to the repository root like the recorded paths).
 
     Returns:
-        The policy file's path. A record without a hash (older runs) is returned unchecked,
-        with a warning.
+        The policy file's path: the recorded one, or a committed copy with the recorded
+        SHA-256. A record without a hash (older runs) is returned unchecked, with a
+        warning.
 
     Raises:
-        PolicyFileError: no ``checkpoint`` recorded, the file is missing, or its SHA-256
-            differs from the recorded one.
+        PolicyFileError: no ``checkpoint`` recorded, the file is missing (and no copy has
+            its hash), or its SHA-256 differs from the recorded one.
     """
     if "checkpoint" not in record:
         raise PolicyFileError(f"{results_file} records no policy file ('checkpoint').")
     path = Path(record["checkpoint"])
     if not path.is_file() and missing_ok:
         return path  # nothing to check; the caller only names it (e.g. rebuilding a table)
-    if not path.is_file():
-        raise PolicyFileError(
-            f"the policy file {path} recorded in {results_file} is missing (paths are relative "
-            "to the repository root)."
-        )
     expected = record.get("checkpoint_sha256")
+    if not path.is_file():
+        copy = _copy_with_hash(Path(committed), expected) if expected else None
+        if copy is None:
+            raise PolicyFileError(
+                f"the policy file {path} recorded in {results_file} is missing (paths are "
+                f"relative to the repository root), and no file under {committed}/ has its "
+                "SHA-256."
+            )
+        warnings.warn(
+            f"the policy file {path} recorded in {results_file} is missing; using {copy}, "
+            "which has the recorded SHA-256 (the same bytes).",
+            stacklevel=2,
+        )
+        return copy
     if not expected:
         warnings.warn(
             f"{results_file} records no SHA-256 of {path}; its identity is not checked.",
@@ -126,6 +148,17 @@ def recorded_policy_file(record: dict, results_file: str | Path, missing_ok: boo
             "it was retrained or replaced since."
         )
     return path
+
+
+def _copy_with_hash(root: Path, sha256: str) -> Path | None:
+    """The first ``*.safetensors`` file below ``root`` (sorted by path) whose SHA-256 is
+    ``sha256``; ``None`` if there is none or ``root`` does not exist."""
+    if not root.is_dir():
+        return None
+    for candidate in sorted(root.rglob("*.safetensors")):
+        if candidate.is_file() and file_sha256(candidate) == sha256:
+            return candidate
+    return None
 
 
 def _check_ints(value, where: str, path) -> None:

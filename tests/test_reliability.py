@@ -247,7 +247,26 @@ def test_a_results_record_gives_back_only_the_policy_file_it_was_evaluated_with(
         recorded_policy_file(record, "run.json")
     policy.unlink()
     with pytest.raises(PolicyFileError, match="is missing"):
-        recorded_policy_file(record, "run.json")
+        recorded_policy_file(record, "run.json", committed=tmp_path / "results")
+
+
+def test_a_missing_policy_file_is_found_by_its_hash_among_the_committed_ones(tmp_path):
+    """A fresh clone has no runs/: the recorded file's committed copy (same bytes) is used,
+    with a warning; a committed file with other bytes is not."""
+    committed = tmp_path / "results"
+    (committed / "sub").mkdir(parents=True)
+    (committed / "other.safetensors").write_bytes(b"another policy")
+    copy = committed / "sub" / "policy_seed0.safetensors"
+    copy.write_bytes(b"trained weights")
+    gone = tmp_path / "runs" / "train" / "policy.safetensors"
+    record = {"checkpoint": str(gone), "checkpoint_sha256": file_sha256(copy)}
+    with pytest.warns(UserWarning, match="recorded SHA-256"):
+        assert recorded_policy_file(record, "run.json", committed=committed) == copy
+    # only the recorded name while rebuilding a table (missing_ok): nothing is looked up
+    assert recorded_policy_file(record, "run.json", missing_ok=True, committed=committed) == gone
+    copy.write_bytes(b"retrained since")
+    with pytest.raises(PolicyFileError, match="no file under .* has its SHA-256"):
+        recorded_policy_file(record, "run.json", committed=committed)
 
 
 def test_atomic_write_keeps_the_old_file_when_writing_fails(tmp_path, monkeypatch):
