@@ -169,6 +169,12 @@ REUSE_SKIP = (
 )  # fmt: skip
 
 
+#: settings a held-out cell (``--eval-only`` of a policy file) does not use: how that file
+#: was trained. Its record still holds their defaults of the day (``steps`` was 10,000
+#: before bc_metaworld.py's default became 20,000), which must not refuse the cell
+EVAL_ONLY_SKIP = ("steps", "warmup_steps", "batch_size", "lr", "tasks_per_batch", "seed")
+
+
 def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | None:
     """A cell's results record: reused, existing, or run now (``None``: not run, table only)."""
     name = f"{variant}/{trained}/{evaluated}"
@@ -184,7 +190,8 @@ def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | N
             )
         cmd = cell_command(args, variant, trained, evaluated)
         run = {**run, "preset": recorded_preset(record)}
-        if not same_recipe_settings(RECIPE, run, cmd, REUSE_SKIP):
+        skip = REUSE_SKIP + (EVAL_ONLY_SKIP if evaluated == "heldout" else ())
+        if not same_recipe_settings(RECIPE, run, cmd, skip):
             raise SystemExit(
                 f"--reuse {name}={reuse[name]} was run with other settings than this cell "
                 f"(policy, width, steps, seed, ...): compare its 'args' with "

@@ -310,6 +310,22 @@ def test_paraphrase_reuse_refuses_a_run_made_with_other_settings(tmp_path):
         recipe.run_cell(args, "film", "canonical", "canonical")
 
 
+def test_a_reused_heldout_cell_is_not_compared_on_how_its_policy_was_trained(tmp_path):
+    recipe = _recipe("paraphrases_metaworld")
+    done = tmp_path / "heldout.json"
+    # an --eval-only run recorded while bc_metaworld.py's default was 10,000 steps
+    run = {"preset": "auto", "device": "auto", "steps": 10_000, "eval_only": True}
+    run["instructions"] = "heldout"
+    done.write_text(json.dumps({"args": run, "overall": 0.7, "machine": {"cuda": None}}))
+    given = ["--results", str(tmp_path / "t.json"), "--out-dir", str(tmp_path)]
+    args = parse_dataclass(recipe.Args, [*given, "--reuse", f"t1/canonical/heldout={done}"])
+    assert recipe.run_cell(args, "t1", "canonical", "heldout")["overall"] == 0.7
+    other = {"args": {**run, "eval_episodes": 5}, "machine": {"cuda": None}}
+    done.write_text(json.dumps(other))  # evaluated on other configurations: not that cell
+    with pytest.raises(SystemExit, match="other settings"):
+        recipe.run_cell(args, "t1", "canonical", "heldout")
+
+
 def test_runner_passes_post_success_steps_to_every_run_and_reads_older_runs_as_none(tmp_path):
     runner = _recipe("compare_metaworld")
     args = runner.fill_defaults(parse_dataclass(runner.Args, ["--post-success-steps", "10"]))
