@@ -37,7 +37,13 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-from disc_modules.cli import arg, parse_dataclass, recipe_args, same_recipe_settings  # noqa: E402
+from disc_modules.cli import (  # noqa: E402
+    TRAINING_SETTINGS,
+    arg,
+    parse_dataclass,
+    recipe_args,
+    same_recipe_settings,
+)
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.presets import PRESETS, recorded_preset, runner_device  # noqa: E402
@@ -122,10 +128,6 @@ _NOT_SETTINGS = (
 )  # fmt: skip
 
 
-#: training settings checked in an eval-only result's ``<stem>_train_stats.json``
-_TRAIN_SETTINGS = ("steps", "batch_size", "lr", "warmup_steps", "tasks_per_batch", "seed")
-
-
 def _same_settings(record: dict, cmd: list[str], results_file: str | None = None) -> bool:
     """Whether ``record`` came from ``cmd``'s settings.
 
@@ -142,9 +144,9 @@ def _same_settings(record: dict, cmd: list[str], results_file: str | None = None
         if not stats.exists():
             return False
         config = json.loads(stats.read_text())["config"]
-        if any(config.get(k) != wanted[k] for k in _TRAIN_SETTINGS):
+        if any(config.get(k) != wanted[k] for k in TRAINING_SETTINGS):
             return False
-        skip |= {"eval_only", "checkpoint", *_TRAIN_SETTINGS}
+        skip |= {"eval_only", "checkpoint", *TRAINING_SETTINGS}
     # `--device auto` matches the device it resolves to (same_recipe_settings' rule)
     return same_recipe_settings(RECIPE, done, cmd, skip)
 

@@ -455,15 +455,20 @@ def heldout_path(args: Args, name: str, seed: int) -> Path:
     return results.with_name(results.stem + "_heldout") / f"{run_name(name, seed)}.json"
 
 
-def heldout_command(args: Args, name: str, seed: int, record: dict) -> list[str]:
+def heldout_command(
+    args: Args, name: str, seed: int, record: dict, policy: str | Path | None = None
+) -> list[str]:
     """The ``--eval-only`` command that evaluates a finished run's policy file on the
-    held-out wording, on the run's own configurations (``--eval-episodes``)."""
+    held-out wording, on the run's own configurations (``--eval-episodes``).
+
+    ``policy``: the file to evaluate when it is not the recorded path (a committed copy
+    with the recorded SHA-256, :func:`disc_modules.io.recorded_policy_file`)."""
     run = run_name(name, seed)
     cmd = [
         sys.executable,
         str(RECIPES[args.benchmark]),
         "--eval-only",
-        "--checkpoint", record["checkpoint"],
+        "--checkpoint", str(policy or record["checkpoint"]),
         "--instructions", "heldout",
         "--eval-episodes", str(record["episodes_per_task"]),
         "--chunk-mode", args.chunk_mode,
@@ -482,8 +487,9 @@ def run_heldout(args: Args, name: str, seed: int, record: dict) -> Path:
     file there already evaluated that very file).
 
     Raises:
-        SystemExit: the run's policy file is gone, a results file there evaluated another
-            file (without ``--overwrite``), or the evaluation failed.
+        SystemExit: the run's policy file is gone (and no committed copy has its SHA-256)
+            or was changed since the run, a results file there evaluated another file
+            (without ``--overwrite``), or the evaluation failed.
     """
     path = heldout_path(args, name, seed)
     if path.exists():
@@ -496,13 +502,14 @@ def run_heldout(args: Args, name: str, seed: int, record: dict) -> Path:
                 f"{path} evaluated another policy file than {name} seed {seed}'s run; pass "
                 "--overwrite to evaluate this one and replace it, or --results elsewhere."
             )
-    if not Path(record.get("checkpoint", "")).is_file():
+    try:  # the bytes the run evaluated, or a committed copy of them: never another policy
+        policy = recorded_policy_file(record, result_path(args, name, seed))
+    except PolicyFileError as err:
         raise SystemExit(
-            f"{name} seed {seed}: its policy file {record.get('checkpoint')!r} is gone, so its "
-            "held-out wording cannot be evaluated; rerun the run (--overwrite) or drop "
-            "--heldout-wording."
-        )
-    cmd = heldout_command(args, name, seed, record)
+            f"{name} seed {seed}: {err} Its held-out wording cannot be evaluated; rerun the "
+            "run (--overwrite) or drop --heldout-wording."
+        ) from None
+    cmd = heldout_command(args, name, seed, record, policy)
     if path.exists():
         cmd.append("--overwrite")
     log = Path(args.out_dir) / f"{run_name(name, seed)}_heldout.log"

@@ -43,7 +43,12 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-from disc_modules.cli import arg, parse_dataclass, same_recipe_settings  # noqa: E402
+from disc_modules.cli import (  # noqa: E402
+    TRAINING_SETTINGS,
+    arg,
+    parse_dataclass,
+    same_recipe_settings,
+)
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
@@ -169,12 +174,6 @@ REUSE_SKIP = (
 )  # fmt: skip
 
 
-#: settings a held-out cell (``--eval-only`` of a policy file) does not use: how that file
-#: was trained. Its record still holds their defaults of the day (``steps`` was 10,000
-#: before bc_metaworld.py's default became 20,000), which must not refuse the cell
-EVAL_ONLY_SKIP = ("steps", "warmup_steps", "batch_size", "lr", "tasks_per_batch", "seed")
-
-
 def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | None:
     """A cell's results record: reused, existing, or run now (``None``: not run, table only)."""
     name = f"{variant}/{trained}/{evaluated}"
@@ -190,7 +189,9 @@ def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | N
             )
         cmd = cell_command(args, variant, trained, evaluated)
         run = {**run, "preset": recorded_preset(record)}
-        skip = REUSE_SKIP + (EVAL_ONLY_SKIP if evaluated == "heldout" else ())
+        # a held-out cell is an --eval-only of a policy file: how that file was trained is not its
+        # setting
+        skip = REUSE_SKIP + (TRAINING_SETTINGS if evaluated == "heldout" else ())
         if not same_recipe_settings(RECIPE, run, cmd, skip):
             raise SystemExit(
                 f"--reuse {name}={reuse[name]} was run with other settings than this cell "

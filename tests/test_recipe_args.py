@@ -1,5 +1,6 @@
 """Recipe flags reach the model they build (no simulator, no training)."""
 
+import hashlib
 import importlib.util
 import json
 import subprocess
@@ -199,7 +200,8 @@ def test_heldout_wording_pass_evaluates_the_runs_policy_file_once(tmp_path, monk
     checkpoint = tmp_path / "run" / "policy.safetensors"
     checkpoint.parent.mkdir()
     checkpoint.write_bytes(b"weights")
-    record = {"checkpoint": str(checkpoint), "checkpoint_sha256": "aaa", "episodes_per_task": 7}
+    aaa = hashlib.sha256(b"weights").hexdigest()
+    record = {"checkpoint": str(checkpoint), "checkpoint_sha256": aaa, "episodes_per_task": 7}
     argv = ["--benchmark", "shared_scene", "--results", str(tmp_path / "cmp.json")]
     args = compare.fill_defaults(
         compare.parse_dataclass(compare.Args, [*argv, "--out-dir", str(tmp_path / "runs")])
@@ -210,7 +212,7 @@ def test_heldout_wording_pass_evaluates_the_runs_policy_file_once(tmp_path, monk
         calls.append(cmd)
         out = Path(cmd[cmd.index("--results") + 1])
         out.parent.mkdir(parents=True, exist_ok=True)
-        sha = "bbb" if "--overwrite" in cmd else "aaa"
+        sha = hashlib.sha256(Path(cmd[cmd.index("--checkpoint") + 1]).read_bytes()).hexdigest()
         out.write_text(json.dumps({"checkpoint_sha256": sha}))
         return subprocess.CompletedProcess(cmd, 0)
 
@@ -227,15 +229,59 @@ def test_heldout_wording_pass_evaluates_the_runs_policy_file_once(tmp_path, monk
     assert "--eval-only" in cmd and cmd[cmd.index("--confusion-episodes") + 1] == "0"
     compare.run_heldout(args, "film", 1, record)  # the same policy file: kept, not rerun
     assert len(calls) == 1
-    other = dict(record, checkpoint_sha256="bbb")
+    retrained = tmp_path / "run" / "retrained.safetensors"
+    retrained.write_bytes(b"other weights")
+    other = {**record, "checkpoint": str(retrained)}
+    other["checkpoint_sha256"] = hashlib.sha256(b"other weights").hexdigest()
     with pytest.raises(SystemExit, match="evaluated another policy file"):
         compare.run_heldout(args, "film", 1, other)
     args.overwrite = True
     compare.run_heldout(args, "film", 1, other)
     assert len(calls) == 2 and "--overwrite" in calls[-1]
-    checkpoint.unlink()
-    with pytest.raises(SystemExit, match="is gone"):
+    # a policy file changed since its run is not evaluated as that run's policy
+    checkpoint.write_bytes(b"weights, retrained")
+    with pytest.raises(SystemExit, match="SHA-256 differs"):
         compare.run_heldout(args, "film", 2, record)
+    assert len(calls) == 2
+    checkpoint.unlink()
+    with pytest.raises(SystemExit, match="is missing"):
+        compare.run_heldout(args, "film", 2, record)
+
+
+def test_heldout_wording_pass_evaluates_a_committed_copy_of_a_gone_policy_file(
+    tmp_path, monkeypatch
+):
+    """Run directories do not outlive a machine; the copy under results/ with the run's
+    recorded SHA-256 is the same policy, so the held-out pass evaluates it."""
+    compare = _recipe("compare_metaworld")
+    monkeypatch.chdir(tmp_path)  # recorded paths are relative to the repository root
+    copy = Path("results") / "shared_scene" / "film_seed1.safetensors"
+    copy.parent.mkdir(parents=True)
+    copy.write_bytes(b"weights")
+    record = {
+        "checkpoint": "runs/compare/film_seed1/policy.safetensors",  # gone
+        "checkpoint_sha256": hashlib.sha256(b"weights").hexdigest(),
+        "episodes_per_task": 7,
+    }
+    args = compare.fill_defaults(
+        compare.parse_dataclass(
+            compare.Args, ["--benchmark", "shared_scene", "--results", "results/cmp.json"]
+        )
+    )
+    calls = []
+
+    def fake_run(cmd, **kw):
+        calls.append(cmd)
+        out = Path(cmd[cmd.index("--results") + 1])
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"checkpoint_sha256": record["checkpoint_sha256"]}))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(compare.subprocess, "run", fake_run)
+    with pytest.warns(UserWarning, match="using results"):
+        compare.run_heldout(args, "film", 1, record)
+    (cmd,) = calls
+    assert cmd[cmd.index("--checkpoint") + 1] == str(copy)
 
 
 def test_paraphrase_cells_of_a_baseline_train_at_the_matched_width(tmp_path):
