@@ -8,6 +8,13 @@ sub-env, and a sub-env's ``k``-th reset uses its ``k``-th configuration seed,
 so episode ``k`` of task ``t`` always starts from the same configuration. The
 policy is called once per step on the stacked observations of all sub-envs
 (for Diffusion Policy: one batched denoising loop for every task).
+
+With ``EvalConfig.envs_per_task = E > 1`` each task gets E sub-envs, copy ``j``
+running the task's configurations ``j, j + E, j + 2E, ...``
+(:func:`configurations_of` builds their seed and instruction lists), so a step
+stacks E times more envs and a task's episodes take E times fewer rounds. Where the
+policy's per-call cost dominates (Diffusion Policy's denoising loop at a few envs per
+call), that divides the evaluation time; outcomes come back in configuration order.
 Action chunks are executed by temporal ensembling (as the authors) or by
 taking each chunk's first action.
 """
@@ -18,7 +25,7 @@ import contextlib
 import functools
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -37,6 +44,7 @@ __all__ = [
     "TemporalEnsemble",
     "EvalConfig",
     "make_task_env",
+    "configurations_of",
     "BuiltOnceSerialEnv",
     "keep_thread_count",
     "evaluate_tasks",
@@ -146,6 +154,13 @@ class EvalConfig:
             divides the tasks among them (fewer processes only where they give
             no worker more tasks, e.g. 4 tasks, N = 3: 2 workers of 2; see
             :func:`make_task_env`).
+        envs_per_task: E sub-envs per task stepped together, each running every E-th
+            of the task's configurations (``env_fns`` then holds E factories per task,
+            task-major, built with :func:`configurations_of`). ``1``: one env per task.
+            The configurations and their order are the same for any E; a deterministic
+            policy's outcomes are too, up to floating-point sums over another batch
+            size, and a stochastic one (Diffusion Policy's initial noise) draws other
+            samples from the same distribution.
     """
 
     episodes_per_task: int = 20
@@ -153,6 +168,37 @@ class EvalConfig:
     chunk_mode: str = "ensemble"
     ensemble_decay: float = 0.01
     num_workers: int = 1
+    envs_per_task: int = 1
+
+
+def configurations_of(items: Sequence, episodes: int, envs_per_task: int, copy: int) -> list:
+    """What copy ``copy`` of a task's ``envs_per_task`` sub-envs runs, reset by reset.
+
+    Episode ``k`` of a task (``0 <= k < episodes``) is run by copy ``k % E`` as its
+    ``k // E``-th episode; ``items`` (configuration seeds, or instructions) are cycled
+    over the episodes as a single env cycles them, episode ``k`` taking
+    ``items[k % len(items)]``.
+
+    Args:
+        items: per-episode values of the task, cycled.
+        episodes: the task's evaluation episodes.
+        envs_per_task: E, the copies sharing them.
+        copy: j in ``[0, E)``.
+
+    Returns:
+        ``[items[k % len(items)] for k in (j, j + E, j + 2E, ...) if k < episodes]``.
+
+    Raises:
+        ValueError: no items, or ``copy`` outside ``[0, min(E, episodes))``.
+    """
+    if not items:
+        raise ValueError("configurations_of needs at least one item to cycle.")
+    if not 0 <= copy < min(envs_per_task, episodes):
+        raise ValueError(
+            f"copy must be in [0, {min(envs_per_task, episodes)}) for {envs_per_task} envs "
+            f"per task and {episodes} episodes, got {copy}."
+        )
+    return [items[k % len(items)] for k in range(copy, episodes, envs_per_task)]
 
 
 class _TaskWorkers(ParallelEnv):
@@ -335,8 +381,9 @@ def evaluate_tasks(
 
     Args:
         policy: a TensorDict actor writing ``("vla_action","chunk")`` and ``"action"``.
-        env_fns: one factory per task; each env must end an episode at its
-            first success (``terminated``) and cycle through its own seeds.
+        env_fns: one factory per task (``config.envs_per_task`` per task, task-major:
+            task ``t``'s copy ``j`` at ``t * E + j``); each env must end an episode at
+            its first success (``terminated``) and cycle through its own seeds.
         tasks: task names, aligned with ``env_fns``.
         config: :class:`EvalConfig`.
         progress: a progress bar (else a log line every 10% of the rounds).
@@ -348,8 +395,9 @@ def evaluate_tasks(
             their seeds, so with one seed each every call starts from the same states.
 
     Raises:
-        ValueError: an unknown ``chunk_mode``, or an ``env`` with fewer sub-envs
-            than ``env_fns``.
+        ValueError: an unknown ``chunk_mode``, ``envs_per_task`` outside
+            ``[1, episodes_per_task]``, ``env_fns`` not ``envs_per_task`` per task, or an
+            ``env`` with fewer sub-envs than ``env_fns``.
 
     Returns:
         ``{"per_task": {task: {"success", "episodes", "mean_length", "outcomes"}}, "seconds"}``
@@ -360,6 +408,19 @@ def evaluate_tasks(
 
     if config.chunk_mode not in ("ensemble", "first"):
         raise ValueError(f"chunk_mode must be 'ensemble' or 'first', got {config.chunk_mode!r}.")
+    copies = config.envs_per_task
+    if not 1 <= copies <= config.episodes_per_task:
+        raise ValueError(
+            f"envs_per_task must be in [1, episodes_per_task = {config.episodes_per_task}], "
+            f"got {copies}."
+        )
+    if len(env_fns) != copies * len(tasks):
+        raise ValueError(
+            f"{len(env_fns)} env factories for {len(tasks)} tasks at envs_per_task = {copies}; "
+            f"pass {copies} per task, task-major (configurations_of gives each copy its "
+            "configurations)."
+        )
+    rounds = math.ceil(config.episodes_per_task / copies)  # the last may run a few extra
     owns_env = env is None
     if env is None:
         env = make_task_env(env_fns, config.num_workers)
@@ -373,8 +434,7 @@ def evaluate_tasks(
         TemporalEnsemble(policy, config.ensemble_decay) if config.chunk_mode == "ensemble" else None
     )
     bar = tqdm(
-        total=config.episodes_per_task * len(env_fns), desc="eval", unit="episode",
-        disable=not progress,
+        total=rounds * len(env_fns), desc="eval", unit="episode", disable=not progress,
     )  # fmt: skip
     actor = _EpisodeTicker(ensemble or policy, len(env_fns), bar)
     policy.eval()
@@ -382,7 +442,7 @@ def evaluate_tasks(
     lengths: list[torch.Tensor] = []
     successes: list[torch.Tensor] = []
     # without a bar (a runner's log file): a line every 10% of the rounds
-    lines = StageLines(config.episodes_per_task, "eval round", enabled=not progress)
+    lines = StageLines(rounds, "eval round", enabled=not progress)
     evaluator = Evaluator(
         env,
         actor,
@@ -395,12 +455,12 @@ def evaluate_tasks(
     )
     try:
         with torch.inference_mode():
-            for _ in range(config.episodes_per_task):
+            for _ in range(rounds):
                 if ensemble is not None:
                     ensemble.reset_history()
                 episodes = evaluator.evaluate_episodes()
                 actor.end_round()
-                # flat sub-env index = task index; padding sub-envs (index >= T) dropped
+                # flat sub-env index = t * E + j (task t's copy j); padding sub-envs dropped
                 order = torch.argsort(episodes["env_index"])[: len(env_fns)]
                 length = episodes["episode_length"][order]
                 # envs terminate at the first success; anything else runs to the limit (truncated)
@@ -412,8 +472,16 @@ def evaluate_tasks(
         evaluator.shutdown()
         if owns_env:
             env.close()  # changes the thread count: keep_thread_count restores it
-    success = torch.stack(successes).float()  # (episodes, tasks)
-    length = torch.stack(lengths).float()
+    # round r of copy j ran episode k = r * E + j: (R, T * E) -> (R * E, T) in episode
+    # order, without the extra episodes of the last round (k >= episodes_per_task)
+    success, length = (
+        torch.stack(x)
+        .float()
+        .view(rounds, len(tasks), copies)
+        .permute(0, 2, 1)
+        .reshape(rounds * copies, len(tasks))[: config.episodes_per_task]
+        for x in (successes, lengths)
+    )  # (episodes, tasks)
     per_task = {
         task: {
             "success": float(success[:, i].mean()),

@@ -42,7 +42,12 @@ from disc_modules.envs.metaworld import (  # noqa: E402
     task_category,
 )
 from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
-from disc_modules.evaluate import EvalConfig, evaluate_tasks, summarize  # noqa: E402
+from disc_modules.evaluate import (  # noqa: E402
+    EvalConfig,
+    configurations_of,
+    evaluate_tasks,
+    summarize,
+)
 from disc_modules.guards import (  # noqa: E402
     UsageError,
     check_results_path,
@@ -162,6 +167,13 @@ class Args:
     )
     eval_workers: int = arg(
         1, "evaluation processes: 1 = all envs in this process; N = N workers, tasks divided"
+    )
+    eval_envs_per_task: int = arg(
+        1,
+        "E envs per task stepped together, copy j on configurations j, j + E, ...: E times "
+        "fewer rounds of E times bigger policy calls (pays where the policy's per-call cost "
+        "dominates, e.g. Diffusion Policy's denoising loop); the same configurations, "
+        "DP draws other noise",
     )
     confusion_episodes: int = arg(
         0,
@@ -408,6 +420,7 @@ RUN_INDEPENDENT = (
     "threads", "progress", "out_dir", "results", "overwrite", "logger", "videos", "video_tasks",
     "eval_only", "checkpoint", "checkpoint_every", "chunk_mode", "ensemble_decay",
     "dp_inference_steps", "eval_episodes", "eval_seed_offset", "eval_workers", "compile",
+    "eval_envs_per_task",
     "instructions", "confusion_episodes",
 )  # fmt: skip
 
@@ -462,6 +475,11 @@ def check_args(args: Args, argv=None) -> None:
         raise UsageError(f"--post-success-steps must be >= 0, got {args.post_success_steps}.")
     if args.checkpoint_every < 1 or args.eval_workers < 1:
         raise UsageError("--checkpoint-every and --eval-workers must be >= 1.")
+    if not 1 <= args.eval_envs_per_task <= args.eval_episodes:
+        raise UsageError(
+            f"--eval-envs-per-task must be in [1, --eval-episodes = {args.eval_episodes}], got "
+            f"{args.eval_envs_per_task}."
+        )
     bad_video = [t for t in args.video_tasks if t not in args.tasks]
     if bad_video:
         raise UsageError(f"--video-tasks {bad_video} are not among --tasks.")
@@ -548,6 +566,32 @@ def record_videos(args: Args, policy, env_config: MetaWorldConfig, device) -> li
     return videos
 
 
+def eval_env_fns(args: Args, env_config: MetaWorldConfig, device) -> list:
+    """The evaluation's env factories: ``--eval-envs-per-task`` (E) per task, task-major.
+
+    Task ``t``'s copy ``j`` runs its configurations ``j, j + E, ...`` of
+    ``[--eval-seed-offset, --eval-seed-offset + --eval-episodes)``, each with the
+    instruction a single env would give that episode (``--instructions``: string
+    ``k mod n`` for episode ``k``), so the episodes are the same for any E.
+    """
+    seeds = range(args.eval_seed_offset, args.eval_seed_offset + args.eval_episodes)
+    copies, episodes = args.eval_envs_per_task, args.eval_episodes
+    return [
+        lambda t=t, j=j: make_torchrl_env(
+            t,
+            configurations_of([config_seed(t, k, "eval") for k in seeds], episodes, copies, j),
+            env_config,
+            args.instruction_style,
+            device=device,
+            instructions=None
+            if args.instructions == "canonical"
+            else configurations_of(instruction_set(t, args.instructions), episodes, copies, j),
+        )
+        for t in args.tasks
+        for j in range(copies)
+    ]
+
+
 def main(argv=None, args_class: type = Args) -> dict:
     """Run the recipe; ``args_class``: the options dataclass (bc_shared_scene.py passes its own)."""
     plain_logs()  # no ANSI colour codes in log files
@@ -599,20 +643,7 @@ def main(argv=None, args_class: type = Args) -> dict:
         raise SystemExit(f"error: {err}") from None
     if args.dp_inference_steps is not None:
         policy.config.inference_steps = args.dp_inference_steps
-    seeds = range(args.eval_seed_offset, args.eval_seed_offset + args.eval_episodes)
-    env_fns = [
-        lambda t=t: make_torchrl_env(
-            t,
-            [config_seed(t, k, "eval") for k in seeds],
-            env_config,
-            args.instruction_style,
-            device=device,
-            instructions=None
-            if args.instructions == "canonical"
-            else instruction_set(t, args.instructions),
-        )
-        for t in args.tasks
-    ]
+    env_fns = eval_env_fns(args, env_config, device)
     result = evaluate_tasks(
         policy,
         env_fns,
@@ -623,6 +654,7 @@ def main(argv=None, args_class: type = Args) -> dict:
             chunk_mode=args.chunk_mode,
             ensemble_decay=args.ensemble_decay,
             num_workers=args.eval_workers,
+            envs_per_task=args.eval_envs_per_task,
         ),
         progress=args.progress,
     )

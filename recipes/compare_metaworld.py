@@ -96,6 +96,11 @@ class Args:
     dp_inference_steps: int | None = arg(
         10, "DDIM steps when evaluating dp (none = the model's 100; 10 keeps a CPU run in hours)"
     )
+    eval_envs_per_task: int = arg(
+        1,
+        "envs per task stepped together in each evaluation (the recipe's "
+        "--eval-envs-per-task; 10 cuts a shared-scene DP evaluation several times)",
+    )
     seeds: list[int] = arg(lambda: [0], "training seeds, the same for every policy")
     confusion_episodes: int | None = arg(
         None, "shared scene: scenes of each run's language-swap matrix (default: the recipe's, 20)"
@@ -238,10 +243,13 @@ def _task_flags(args: Args) -> list[str]:
 
 
 def _sampler_and_thread_flags(args: Args, name: str) -> list[str]:
-    """DP's DDIM step count (DP runs only) and ``--threads``."""
+    """DP's DDIM step count (DP runs only), the evaluation's envs per task (when not 1,
+    so the commands of earlier runs stay as they were) and ``--threads``."""
     cmd = []
     if name == "dp" and args.dp_inference_steps is not None:
         cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
+    if args.eval_envs_per_task != 1:
+        cmd += ["--eval-envs-per-task", str(args.eval_envs_per_task)]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     return cmd

@@ -252,3 +252,33 @@ def test_env_reuse_times_fresh_and_reused_envs_and_refuses_differing_outcomes():
 
     with pytest.raises(SystemExit, match="other outcomes"):
         env_reuse.time_repeats(PidRecorder(), [functools.partial(FirstEpisodeOnly, 2)], 2, cfg)
+
+
+def test_eval_batch_times_each_envs_per_task_and_refuses_differing_outcomes(tmp_path, monkeypatch):
+    """A deterministic policy gives the same episodes at E = 1 and E = 2 (the benchmark
+    says so and records both timings); outcomes that differ stop it with an error."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "_eval_batch", ROOT / "benchmarks" / "eval_batch.py"
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    tasks = ["red-block-in-yellow-bowl", "green-block-in-white-bowl"]
+    argv = ["--policy", "film", "--tasks", *tasks, "--episodes", "3", "--max-steps", "4",
+            "--envs-per-task", "1", "2", "--repeats", "1", "--threads", "1"]  # fmt: skip
+    record = bench.main([*argv, "--results", str(tmp_path / "b.json")])
+    assert record["outcomes_equal"] and set(record["median_seconds"]) == {"1", "2"}
+    assert json.loads((tmp_path / "b.json").read_text())["episodes_per_task"] == 3
+    assert "speed-up over E = 1" in (tmp_path / "b.md").read_text()
+    real = bench.evaluate_tasks
+
+    def other_at_two(policy, fns, names, config, **kw):
+        out = real(policy, fns, names, config, **kw)
+        if config.envs_per_task == 2:
+            out["per_task"][names[0]]["outcomes"][0] ^= 1
+        return out
+
+    monkeypatch.setattr(bench, "evaluate_tasks", other_at_two)
+    with pytest.raises(SystemExit, match="other outcomes at another E"):
+        bench.main([*argv, "--results", str(tmp_path / "c.json")])

@@ -1,5 +1,6 @@
 import functools
 import json
+import math
 import os
 import subprocess
 import sys
@@ -240,6 +241,76 @@ def test_evaluation_on_a_caller_built_env_reuses_it_and_leaves_it_open():
         env.close()
     with pytest.raises(ValueError, match="2 sub-envs for 3 tasks"):
         evaluate_tasks(PidRecorder(), fns, "abc", cfg, progress=False, env=make_task_env(fns[:2]))
+
+
+class ScheduledEnv(CountdownEnv):
+    """A :class:`CountdownEnv` whose ``k``-th episode lasts ``lengths[k % len(lengths)]``
+    steps (``None``: never succeeds): a task whose configurations differ."""
+
+    def __init__(self, lengths: list[int | None]):
+        super().__init__(lengths[0])
+        self.lengths, self.episode = list(lengths), 0
+
+    def _reset(self, tensordict=None):
+        self.length = self.lengths[self.episode % len(self.lengths)]
+        self.episode += 1
+        return super()._reset(tensordict)
+
+
+@pytest.mark.parametrize("copies, workers", [(3, 1), (2, 2), (7, 1)])
+def test_envs_per_task_return_each_configurations_outcome_in_order(copies, workers):
+    """E envs per task, copy j on configurations j, j + E, ...: the same per-episode
+    outcomes and lengths as one env per task, from E times fewer rounds of E times
+    bigger policy calls; the last round's extra episodes (7 is no multiple of 2 or 3)
+    are dropped."""
+    from disc_modules.evaluate import configurations_of
+
+    schedules = {  # per task: episode k's length (None: a failure, to the step limit)
+        "a": [2, None, 3, 1, None, 4, 2],
+        "b": [None, None, 5, 1, 1, 2, None],
+    }
+    episodes = 7
+    cfg = EvalConfig(episodes_per_task=episodes, max_steps=6, chunk_mode="first")
+    single = PidRecorder()
+    one = evaluate_tasks(
+        single,
+        [functools.partial(ScheduledEnv, s) for s in schedules.values()],
+        list(schedules),
+        cfg,
+        progress=False,
+    )
+    cfg.envs_per_task, cfg.num_workers = copies, workers
+    batched = PidRecorder()
+    fns = [
+        functools.partial(ScheduledEnv, configurations_of(s, episodes, copies, j))
+        for s in schedules.values()
+        for j in range(copies)
+    ]
+    many = evaluate_tasks(batched, fns, list(schedules), cfg, progress=False)
+    assert many["per_task"] == one["per_task"]
+    for task, schedule in schedules.items():
+        assert one["per_task"][task]["outcomes"] == [int(n is not None) for n in schedule]
+        assert one["per_task"][task]["episodes"] == episodes
+    assert single.batches == {(2,)}
+    assert {math.prod(b) for b in batched.batches} == {
+        2 * copies + (-(2 * copies) % workers if workers > 1 else 0)
+    }  # every sub-env in one call (with workers: the padding env too)
+
+
+def test_envs_per_task_refuse_a_factory_count_that_does_not_match():
+    from disc_modules.evaluate import configurations_of
+
+    fns = [functools.partial(CountdownEnv, 2)] * 4
+    cfg = EvalConfig(episodes_per_task=3, max_steps=4, chunk_mode="first", envs_per_task=3)
+    with pytest.raises(ValueError, match="4 env factories for 2 tasks at envs_per_task = 3"):
+        evaluate_tasks(PidRecorder(), fns, ["a", "b"], cfg, progress=False)
+    cfg.envs_per_task = 4
+    with pytest.raises(ValueError, match=r"envs_per_task must be in \[1, episodes_per_task = 3\]"):
+        evaluate_tasks(PidRecorder(), fns, ["a"], cfg, progress=False)
+    assert configurations_of(["s0", "s1"], 5, 2, 0) == ["s0", "s0", "s0"]  # k = 0, 2, 4
+    assert configurations_of(["s0", "s1", "s2"], 5, 2, 1) == ["s1", "s0"]  # k = 1, 3
+    with pytest.raises(ValueError, match="copy must be in"):
+        configurations_of(["s0"], 2, 3, 2)  # 2 episodes: copy 2 would run none
 
 
 @pytest.mark.parametrize("workers", [1, 2])  # 2: a ParallelEnv [2, 2] with one padding env

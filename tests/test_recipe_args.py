@@ -389,6 +389,48 @@ def test_runner_passes_post_success_steps_to_every_run_and_reads_older_runs_as_n
         runner.reused_record(args, "film", 0, old)
 
 
+def test_eval_envs_per_task_split_each_tasks_configurations_and_wording_among_its_copies(
+    monkeypatch,
+):
+    """E copies of a task run, between them, episode k's configuration seed and held-out
+    string exactly once each, as one env per task would; bad values are refused."""
+    from disc_modules.guards import UsageError
+
+    recipe = _recipe("bc_metaworld")
+    monkeypatch.setattr(
+        recipe, "make_torchrl_env", lambda task, seeds, *a, instructions=None, **kw: (
+            task, seeds, instructions
+        ),
+    )  # fmt: skip
+
+    def episodes(argv):
+        args = parse_dataclass(recipe.Args, ["--tasks", "reach", "door-lock", *argv])
+        recipe.check_args(args)
+        built = [make() for make in recipe.eval_env_fns(args, None, "cpu")]
+        copies = args.eval_envs_per_task
+        assert len(built) == 2 * copies and [b[0] for b in built[::copies]] == args.tasks
+        per_task = {}
+        for i, (task, seeds, wording) in enumerate(built):  # copy j: episodes j, j + E, ...
+            for r, pair in enumerate(zip(seeds, wording)):
+                per_task.setdefault(task, {})[r * copies + i % copies] = pair
+        return {t: [e[k] for k in sorted(e)] for t, e in per_task.items()}
+
+    flags = ["--eval-episodes", "7", "--instructions", "heldout", "--eval-seed-offset", "20"]
+    one = episodes(flags)
+    assert one == episodes([*flags, "--eval-envs-per-task", "3"])
+    assert one == episodes([*flags, "--eval-envs-per-task", "7"])
+    assert len(one["reach"]) == 7 and len({w for _, w in one["reach"]}) == 7
+    for bad in ("0", "8"):
+        with pytest.raises(UsageError, match=r"--eval-envs-per-task must be in \[1, "):
+            episodes([*flags, "--eval-envs-per-task", bad])
+    runner = _recipe("compare_metaworld")
+    args = runner.fill_defaults(parse_dataclass(runner.Args, ["--eval-envs-per-task", "10"]))
+    cmd = runner.policy_command(args, "dp", 28, Path("dp.json"), 0)
+    assert cmd[cmd.index("--eval-envs-per-task") + 1] == "10"
+    plain = runner.fill_defaults(parse_dataclass(runner.Args, []))
+    assert "--eval-envs-per-task" not in runner.policy_command(plain, "dp", 28, Path("dp.json"))
+
+
 def test_a_run_or_result_of_an_earlier_policy_definition_is_not_resumed_or_reused(tmp_path):
     """policies.POLICY_REVISIONS: Octo-style's block attention (revision 2) does not resume
     a run directory, or reuse a results file, of the full-attention variant (revision 1)."""

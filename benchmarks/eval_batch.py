@@ -1,0 +1,190 @@
+"""What stepping several configurations of each task together saves an evaluation.
+
+    python benchmarks/eval_batch.py [--policy dp] [--episodes 10] [--max-steps 100]
+        [--envs-per-task 1 10] [--repeats 2]
+
+One process, the shared-scene tasks (9, one scene), ``--episodes`` held-out
+configurations per task, every episode to ``--max-steps`` or its first success.
+Each ``--envs-per-task`` value E is one evaluation through
+:func:`disc_modules.evaluate.evaluate_tasks` (E envs per task, copy j on
+configurations j, j + E, ...: bc_metaworld.py's ``--eval-envs-per-task``); the values
+are interleaved ``--repeats`` times and the medians compared with E = 1.
+
+The policy is built at its matched size (``python -m disc_modules.policies``) and left
+untrained unless ``--checkpoint`` names a policy file: the per-step cost of a policy
+does not depend on its weights, and an untrained policy runs every episode to the step
+limit, as Diffusion Policy's 0% shared-scene runs do. For a deterministic policy
+(anything but ``dp``) every E must give the same outcomes; the benchmark stops with an
+error if not.
+
+Writes JSON + Markdown (command, commit, machine). Ratios, not seconds, carry over:
+the machine is shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from disc_modules.envs.metaworld import MetaWorldConfig, config_seed, metaworld_tasks  # noqa: E402
+from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
+from disc_modules.evaluate import (  # noqa: E402
+    EvalConfig,
+    configurations_of,
+    evaluate_tasks,
+    keep_thread_count,
+)
+from disc_modules.guards import UsageError, check_results_path  # noqa: E402
+from disc_modules.policies import POLICIES  # noqa: E402
+from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.report import write_json_and_markdown  # noqa: E402
+
+
+def env_fns(tasks: list[str], episodes: int, copies: int, max_steps: int) -> list:
+    """``copies`` state envs per task, task-major, on configurations ``0..episodes-1``."""
+    config = MetaWorldConfig(max_steps=max_steps)
+    return [
+        lambda t=t, j=j: make_torchrl_env(
+            t,
+            configurations_of(
+                [config_seed(t, k, "eval") for k in range(episodes)], episodes, copies, j
+            ),
+            config,
+        )  # fmt: skip
+        for t in tasks
+        for j in range(copies)
+    ]
+
+
+def build(policy: str, checkpoint: str | None, dp_steps: int):
+    """The policy evaluated: a policy file, or ``policy`` untrained at its matched width."""
+    from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
+
+    text = FrozenTextEncoder.from_config(TextEncoderConfig())
+    if checkpoint:
+        from disc_modules.io import load_policy
+
+        model = load_policy(checkpoint, text)
+    else:
+        from disc_modules.envs.shared_scene import STATE_DIM
+        from disc_modules.policies import build_policy, matched_sizes
+        from disc_modules.presets import metaworld_obs_config
+
+        width = matched_sizes("cpu", "shared_scene_state")[policy][0]
+        torch.manual_seed(0)
+        model = build_policy(
+            policy, text, metaworld_obs_config(state_dim=STATE_DIM), 4, 8, "cpu", width
+        )
+    if hasattr(model, "config") and hasattr(model.config, "inference_steps"):
+        model.config.inference_steps = dp_steps  # Diffusion Policy: the runners' 10
+    return model.eval()
+
+
+@keep_thread_count()
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--policy", default="dp", choices=POLICIES, help="policy family (default: dp)"
+    )
+    parser.add_argument("--checkpoint", default=None, help="a policy file instead (optional)")
+    parser.add_argument("--episodes", type=int, default=10, help="configurations per task")
+    parser.add_argument("--max-steps", type=int, default=100, help="episode step limit")
+    parser.add_argument(
+        "--envs-per-task", type=int, nargs="+", default=[1, 10], help="E values (1 first)"
+    )
+    parser.add_argument("--repeats", type=int, default=2, help="evaluations per E")
+    parser.add_argument("--dp-inference-steps", type=int, default=10, help="DDIM steps (dp)")
+    parser.add_argument("--tasks", nargs="+", default=None, help="default: the 9 shared-scene")
+    parser.add_argument("--results", default="results/eval_batch_cpu.json", help="results JSON")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --results")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.repeats < 1 or args.max_steps < 1:
+        parser.error("--episodes, --repeats and --max-steps must be >= 1")
+    if args.envs_per_task[0] != 1 or not all(1 <= e <= args.episodes for e in args.envs_per_task):
+        parser.error(f"--envs-per-task: 1 first, each in [1, --episodes = {args.episodes}]")
+    try:
+        check_results_path(args.results, args.overwrite)
+    except UsageError as err:
+        parser.error(str(err))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    tasks = args.tasks or metaworld_tasks("shared_scene")
+    started = provenance()
+    policy = build(args.policy, args.checkpoint, args.dp_inference_steps)
+    seconds = {e: [] for e in args.envs_per_task}
+    outcomes = {e: None for e in args.envs_per_task}
+    for _ in range(args.repeats):
+        for e in args.envs_per_task:
+            config = EvalConfig(
+                episodes_per_task=args.episodes, max_steps=args.max_steps, envs_per_task=e
+            )
+            t0 = time.perf_counter()
+            out = evaluate_tasks(
+                policy, env_fns(tasks, args.episodes, e, args.max_steps), tasks, config,
+                progress=False,
+            )  # fmt: skip
+            seconds[e].append(time.perf_counter() - t0)
+            outcomes[e] = {t: r["outcomes"] for t, r in out["per_task"].items()}
+    stochastic = "Diffusion" in type(policy).__name__  # DP: initial noise per batch
+    if not stochastic and any(o != outcomes[1] for o in outcomes.values()):
+        raise SystemExit("error: a deterministic policy gave other outcomes at another E.")
+    median = {e: statistics.median(s) for e, s in seconds.items()}
+    record = {
+        **started,
+        "policy": args.policy,
+        "checkpoint": args.checkpoint,
+        "tasks": tasks,
+        "episodes_per_task": args.episodes,
+        "max_steps": args.max_steps,
+        "dp_inference_steps": args.dp_inference_steps,
+        "repeats": args.repeats,
+        "threads": torch.get_num_threads(),
+        "seconds": {str(e): s for e, s in seconds.items()},
+        "median_seconds": {str(e): m for e, m in median.items()},
+        "speedup_over_one": {str(e): median[1] / m for e, m in median.items()},
+        "successes": {str(e): sum(map(sum, o.values())) for e, o in outcomes.items()},
+        "outcomes_equal": all(o == outcomes[1] for o in outcomes.values()),
+    }
+    rows = [
+        f"| {e} | {median[e]:.1f} | {median[1] / median[e]:.2f}x | {record['successes'][str(e)]} |"
+        for e in args.envs_per_task
+    ]
+    name = args.checkpoint or f"{args.policy} (untrained, matched width)"
+    md = "\n".join(
+        [
+            f"# Envs per task in one evaluation ({name}, {len(tasks)} tasks x "
+            f"{args.episodes} configurations, {args.max_steps}-step limit)",
+            "",
+            provenance_line(record),
+            "",
+            f"Medians of {args.repeats} interleaved evaluations; {record['threads']} torch "
+            "thread(s)"
+            + (f"; {args.dp_inference_steps} DDIM steps" if args.policy == "dp" else "")
+            + ". E envs per task, copy j on configurations j, j + E, ... (the same episodes "
+            "for every E); outcomes "
+            + ("equal for every E." if record["outcomes_equal"] else "differ (other noise).")
+            + "",
+            "",
+            "| envs per task (E) | seconds | speed-up over E = 1 | successes |",
+            "|---|---|---|---|",
+            *rows,
+            "",
+        ]
+    )
+    write_json_and_markdown(args.results, record, md)
+    print(md)
+    return record
+
+
+if __name__ == "__main__":
+    main()
