@@ -33,6 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from disc_modules.baselines.diffusion import DiffusionPolicy  # noqa: E402
 from disc_modules.envs.metaworld import MetaWorldConfig, config_seed, metaworld_tasks  # noqa: E402
 from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
 from disc_modules.evaluate import (  # noqa: E402
@@ -135,7 +136,7 @@ def main(argv=None) -> dict:
             )  # fmt: skip
             seconds[e].append(time.perf_counter() - t0)
             outcomes[e] = {t: r["outcomes"] for t, r in out["per_task"].items()}
-    stochastic = "Diffusion" in type(policy).__name__  # DP: initial noise per batch
+    stochastic = isinstance(policy, DiffusionPolicy)  # its initial noise is drawn per batch
     if not stochastic and any(o != outcomes[1] for o in outcomes.values()):
         raise SystemExit("error: a deterministic policy gave other outcomes at another E.")
     median = {e: statistics.median(s) for e, s in seconds.items()}

@@ -99,7 +99,8 @@ class Args:
     eval_envs_per_task: int = arg(
         1,
         "envs per task stepped together in each evaluation (the recipe's "
-        "--eval-envs-per-task; 10 cuts a shared-scene DP evaluation several times)",
+        "--eval-envs-per-task; 10 made a shared-scene DP evaluation 1.79x faster, "
+        "results/eval_batch_cpu.md)",
     )
     seeds: list[int] = arg(lambda: [0], "training seeds, the same for every policy")
     confusion_episodes: int | None = arg(

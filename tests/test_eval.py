@@ -292,9 +292,8 @@ def test_envs_per_task_return_each_configurations_outcome_in_order(copies, worke
         assert one["per_task"][task]["outcomes"] == [int(n is not None) for n in schedule]
         assert one["per_task"][task]["episodes"] == episodes
     assert single.batches == {(2,)}
-    assert {math.prod(b) for b in batched.batches} == {
-        2 * copies + (-(2 * copies) % workers if workers > 1 else 0)
-    }  # every sub-env in one call (with workers: the padding env too)
+    # every sub-env in one call (2 * E divides among the workers here: no padding env)
+    assert {math.prod(b) for b in batched.batches} == {2 * copies}
 
 
 def test_envs_per_task_refuse_a_factory_count_that_does_not_match():
