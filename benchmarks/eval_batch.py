@@ -34,11 +34,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from disc_modules.baselines.diffusion import DiffusionPolicy  # noqa: E402
-from disc_modules.envs.metaworld import MetaWorldConfig, config_seed, metaworld_tasks  # noqa: E402
-from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
+from disc_modules.envs.metaworld import MetaWorldConfig, metaworld_tasks  # noqa: E402
+from disc_modules.envs.torchrl_metaworld import evaluation_env_fns  # noqa: E402
 from disc_modules.evaluate import (  # noqa: E402
     EvalConfig,
-    configurations_of,
     evaluate_tasks,
     keep_thread_count,
 )
@@ -46,22 +45,6 @@ from disc_modules.guards import UsageError, check_results_path  # noqa: E402
 from disc_modules.policies import POLICIES  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import write_json_and_markdown  # noqa: E402
-
-
-def env_fns(tasks: list[str], episodes: int, copies: int, max_steps: int) -> list:
-    """``copies`` state envs per task, task-major, on configurations ``0..episodes-1``."""
-    config = MetaWorldConfig(max_steps=max_steps)
-    return [
-        lambda t=t, j=j: make_torchrl_env(
-            t,
-            configurations_of(
-                [config_seed(t, k, "eval") for k in range(episodes)], episodes, copies, j
-            ),
-            config,
-        )  # fmt: skip
-        for t in tasks
-        for j in range(copies)
-    ]
 
 
 def build(policy: str, checkpoint: str | None, dp_steps: int):
@@ -131,7 +114,13 @@ def main(argv=None) -> dict:
             )
             t0 = time.perf_counter()
             out = evaluate_tasks(
-                policy, env_fns(tasks, args.episodes, e, args.max_steps), tasks, config,
+                policy,
+                evaluation_env_fns(
+                    tasks, args.episodes, MetaWorldConfig(max_steps=args.max_steps),
+                    envs_per_task=e,
+                ),
+                tasks,
+                config,
                 progress=False,
             )  # fmt: skip
             seconds[e].append(time.perf_counter() - t0)

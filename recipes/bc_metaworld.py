@@ -41,10 +41,9 @@ from disc_modules.envs.metaworld import (  # noqa: E402
     suite_of,
     task_category,
 )
-from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
+from disc_modules.envs.torchrl_metaworld import evaluation_env_fns, make_torchrl_env  # noqa: E402
 from disc_modules.evaluate import (  # noqa: E402
     EvalConfig,
-    configurations_of,
     evaluate_tasks,
     summarize,
 )
@@ -570,26 +569,20 @@ def eval_env_fns(args: Args, env_config: MetaWorldConfig, device) -> list:
     """The evaluation's env factories: ``--eval-envs-per-task`` (E) per task, task-major.
 
     Task ``t``'s copy ``j`` runs its configurations ``j, j + E, ...`` of
-    ``[--eval-seed-offset, --eval-seed-offset + --eval-episodes)``, each with the
-    instruction a single env would give that episode (``--instructions``: string
-    ``k mod n`` for episode ``k``), so the episodes are the same for any E.
+    ``[--eval-seed-offset, --eval-seed-offset + --eval-episodes)`` with the
+    ``--instructions`` set (see :func:`evaluation_env_fns`), so the episodes are the
+    same for any E.
     """
-    seeds = range(args.eval_seed_offset, args.eval_seed_offset + args.eval_episodes)
-    copies, episodes = args.eval_envs_per_task, args.eval_episodes
-    return [
-        lambda t=t, j=j: make_torchrl_env(
-            t,
-            configurations_of([config_seed(t, k, "eval") for k in seeds], episodes, copies, j),
-            env_config,
-            args.instruction_style,
-            device=device,
-            instructions=None
-            if args.instructions == "canonical"
-            else configurations_of(instruction_set(t, args.instructions), episodes, copies, j),
-        )
-        for t in args.tasks
-        for j in range(copies)
-    ]
+    return evaluation_env_fns(
+        args.tasks,
+        args.eval_episodes,
+        env_config,
+        args.instruction_style,
+        envs_per_task=args.eval_envs_per_task,
+        seed_offset=args.eval_seed_offset,
+        instructions=args.instructions,
+        device=device,
+    )
 
 
 def main(argv=None, args_class: type = Args) -> dict:

@@ -312,6 +312,41 @@ def test_envs_per_task_refuse_a_factory_count_that_does_not_match():
         configurations_of(["s0"], 2, 3, 2)  # 2 episodes: copy 2 would run none
 
 
+def test_evaluation_env_fns_keep_each_episodes_scene_and_wording_for_any_copy_count():
+    """The library's factories (bc_metaworld.py's --eval-envs-per-task): the canonical set
+    leaves the instruction to the env (its style), a paraphrase set is split like the
+    seeds, and bad copy counts or set names are refused before any env is built."""
+    from disc_modules.data.paraphrases import instruction_set
+    from disc_modules.envs.torchrl_metaworld import evaluation_env_fns
+
+    def episodes(copies, instructions):
+        fns = evaluation_env_fns(
+            ["reach", "door-lock"], 5, None, "name", envs_per_task=copies, seed_offset=3,
+            instructions=instructions,
+        )  # fmt: skip
+        assert len(fns) == 2 * copies
+        assert all(f.args[3] == "name" for f in fns)
+        per_task: dict = {}
+        for i, f in enumerate(fns):
+            wording = f.keywords["instructions"]
+            for r, seed in enumerate(f.args[1]):
+                pair = (seed, None if wording is None else wording[r])
+                per_task.setdefault(f.args[0], {})[r * copies + i % copies] = pair
+        return {t: [e[k] for k in sorted(e)] for t, e in per_task.items()}
+
+    canonical = episodes(1, "canonical")
+    assert canonical["reach"] == [(config_seed("reach", k, "eval"), None) for k in range(3, 8)]
+    assert episodes(2, "canonical") == canonical
+    heldout = episodes(1, "heldout")
+    assert [w for _, w in heldout["door-lock"]] == instruction_set("door-lock", "heldout")[:5]
+    assert episodes(4, "heldout") == heldout == episodes(5, "heldout")
+    for bad in (0, 6):
+        with pytest.raises(ValueError, match=r"1 <= envs_per_task <= episodes"):
+            evaluation_env_fns(["reach"], 5, envs_per_task=bad)
+    with pytest.raises(ValueError, match="Unknown instruction set 'test'"):
+        evaluation_env_fns(["reach"], 5, instructions="test")
+
+
 @pytest.mark.parametrize("workers", [1, 2])  # 2: a ParallelEnv [2, 2] with one padding env
 def test_eval_progress_advances_per_finished_episode(monkeypatch, workers):
     """Three tasks ending at steps 2, 4 and never: the bar moves as each one ends."""

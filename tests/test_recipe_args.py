@@ -394,11 +394,12 @@ def test_eval_envs_per_task_split_each_tasks_configurations_and_wording_among_it
 ):
     """E copies of a task run, between them, episode k's configuration seed and held-out
     string exactly once each, as one env per task would; bad values are refused."""
+    import disc_modules.envs.torchrl_metaworld as tmw
     from disc_modules.guards import UsageError
 
     recipe = _recipe("bc_metaworld")
     monkeypatch.setattr(
-        recipe, "make_torchrl_env", lambda task, seeds, *a, instructions=None, **kw: (
+        tmw, "make_torchrl_env", lambda task, seeds, *a, instructions=None, **kw: (
             task, seeds, instructions
         ),
     )  # fmt: skip

@@ -21,6 +21,7 @@ from disc_modules.envs.metaworld import (
     task_instruction,
 )
 from disc_modules.envs.transforms import InstructionTransform
+from disc_modules.evaluate import configurations_of
 from disc_modules.keys import EXPERT_STATE_KEY, IMAGE_KEY, STATE_KEY
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "make_torchrl_env",
     "make_expert_env",
     "heldout_configuration_env_fns",
+    "evaluation_env_fns",
 ]
 
 
@@ -300,4 +302,72 @@ def heldout_configuration_env_fns(
             instruction_style,
         )
         for k in range(episodes)
+    ]
+
+
+def evaluation_env_fns(
+    tasks: list[str],
+    episodes: int,
+    config: MetaWorldConfig | None = None,
+    instruction_style: str = "natural",
+    *,
+    envs_per_task: int = 1,
+    seed_offset: int = 0,
+    instructions: str = "canonical",
+    device: str | torch.device = "cpu",
+) -> list[functools.partial]:
+    """The env factories of a multi-task evaluation: ``envs_per_task`` (E) per task, task-major.
+
+    Task ``t``'s copy ``j`` runs its configurations ``j, j + E, ...`` of
+    ``config_seed(t, k, "eval")`` for ``k`` in ``[seed_offset, seed_offset + episodes)``,
+    each episode with the instruction a single env would give it (string ``k mod n`` of
+    the set), so :func:`disc_modules.evaluate.evaluate_tasks` with
+    ``EvalConfig(episodes_per_task=ceil(episodes / E), envs_per_task=E)`` runs the same
+    episodes for any E; more copies only batch more envs into each policy call.
+
+    Args:
+        tasks: task names (Meta-World or shared scene).
+        episodes: evaluation episodes per task.
+        config: observation settings (default: ``MetaWorldConfig()``).
+        instruction_style: ``"natural"`` or ``"name"`` (for ``"canonical"``).
+        envs_per_task: E, the copies of each task stepped together.
+        seed_offset: the first configuration index ``k``.
+        instructions: one of :data:`disc_modules.data.paraphrases.INSTRUCTION_SETS`:
+            ``"canonical"`` (the task's own, in ``instruction_style``), ``"train"`` or
+            ``"heldout"`` paraphrases, cycled over the episodes.
+        device: device of the envs' tensors.
+
+    Returns:
+        ``len(tasks) * E`` factories, task ``t``'s copies at ``[t * E, (t + 1) * E)``.
+
+    Raises:
+        ValueError: ``envs_per_task`` outside ``[1, episodes]``, or an unknown set name.
+    """
+    from disc_modules.data.paraphrases import instruction_set
+
+    if not 1 <= envs_per_task <= episodes:
+        raise ValueError(
+            f"evaluation_env_fns needs 1 <= envs_per_task <= episodes (a copy with no "
+            f"episode would run none), got {envs_per_task} envs per task for {episodes} "
+            f"episodes."
+        )
+    copies = envs_per_task
+    wordings = {  # an unknown set name or task fails here, before any env is built
+        t: None if instructions == "canonical" else instruction_set(t, instructions) for t in tasks
+    }
+    seeds = range(seed_offset, seed_offset + episodes)
+    return [
+        functools.partial(
+            make_torchrl_env,
+            t,
+            configurations_of([config_seed(t, k, "eval") for k in seeds], episodes, copies, j),
+            config or MetaWorldConfig(),
+            instruction_style,
+            device=device,
+            instructions=None
+            if wordings[t] is None
+            else configurations_of(wordings[t], episodes, copies, j),
+        )
+        for t in tasks
+        for j in range(copies)
     ]
