@@ -244,7 +244,11 @@ class _PlainNonTensorSpecs(Transform):
 
     def transform_observation_spec(self, observation_spec: TensorSpec) -> Composite:
         out = Composite(shape=observation_spec.shape, device=observation_spec.device)
-        for key, spec in observation_spec.items(True, True):
+        # keys sorted: a stack of equal specs (a worker running one task's copies) and
+        # a stack of differing ones list them in other orders, and a ParallelEnv refuses
+        # workers whose schemas differ
+        leaves = sorted(observation_spec.items(True, True), key=lambda kv: str(kv[0]))
+        for key, spec in leaves:
             out[key] = (
                 NonTensor(shape=spec.shape, device=spec.device)
                 if _is_non_tensor(spec)
@@ -293,15 +297,39 @@ class BuiltOnceSerialEnv(SerialEnv):
         self._set_metadata(meta[0] if self._single_task else meta)
 
 
-def _serial_env(env_fns: list[Callable[[], EnvBase]]) -> EnvBase:
+def _can_batch(env_fns: list[Callable[[], EnvBase]]) -> bool:
+    """Whether the factories offer one env for all of them: a ``batchable`` static method
+    saying so and a ``batched_env`` building it, as
+    :class:`~disc_modules.envs.torchrl_metaworld.MetaWorldEnvFactory` has."""
+    check = getattr(env_fns[0], "batchable", None)
+    return callable(check) and callable(getattr(env_fns[0], "batched_env", None)) and check(env_fns)
+
+
+def _one_process_env(env_fns: list[Callable[[], EnvBase]], batched: bool) -> EnvBase:
+    """The factories' envs stepped in this process: one env ``[T]``.
+
+    ``batched`` (checked by the caller with :func:`_can_batch`): the factories' own
+    batched env; else a ``SerialEnv``.
+    """
+    if batched:
+        return env_fns[0].batched_env(env_fns)
+    return BuiltOnceSerialEnv(len(env_fns), env_fns)
+
+
+def _serial_env(env_fns: list[Callable[[], EnvBase]], batched: bool = False) -> EnvBase:
     """One worker's share of the tasks, stepped in turn (module level: picklable)."""
-    return TransformedEnv(BuiltOnceSerialEnv(len(env_fns), env_fns), _PlainNonTensorSpecs())
+    return TransformedEnv(_one_process_env(env_fns, batched), _PlainNonTensorSpecs())
 
 
-def make_task_env(env_fns: list[Callable[[], EnvBase]], num_workers: int = 1) -> EnvBase:
+def make_task_env(
+    env_fns: list[Callable[[], EnvBase]], num_workers: int = 1, batched: bool = True
+) -> EnvBase:
     """One batched env over the tasks' envs, in ``env_fns`` order.
 
-    ``num_workers = N <= 1``: a ``SerialEnv`` ``[T]`` in this process.
+    ``num_workers = N <= 1``: one env ``[T]`` in this process: the factories'
+    own batched env where they offer one and ``batched`` (Meta-World's
+    :class:`~disc_modules.envs.metaworld_batch.MetaWorldBatchEnv`: the same
+    episodes, without TorchRL's per-sub-env wrapping), else a ``SerialEnv``.
     Otherwise a ``ParallelEnv`` ``[W, S]`` of ``W`` worker processes, each
     running a ``SerialEnv`` over ``S = ceil(T / N)`` consecutive tasks, with
     ``W = ceil(T / S) <= N`` (4 tasks over ``N = 3``: 2 workers of 2, as fast
@@ -315,6 +343,8 @@ def make_task_env(env_fns: list[Callable[[], EnvBase]], num_workers: int = 1) ->
     Args:
         env_fns: T env factories, one per task.
         num_workers: the number of worker processes asked for.
+        batched: let the factories batch their envs (``False``: a ``SerialEnv``
+            per process, as before; benchmarks compare the two).
 
     Returns:
         The batched env; a ``ParallelEnv``'s workers start at once (they build
@@ -322,15 +352,16 @@ def make_task_env(env_fns: list[Callable[[], EnvBase]], num_workers: int = 1) ->
     """
     if not env_fns:
         raise ValueError("make_task_env needs at least one env factory.")
+    batched = batched and _can_batch(list(env_fns))  # all workers alike: one schema
     if num_workers <= 1:
-        return BuiltOnceSerialEnv(len(env_fns), env_fns)
+        return _one_process_env(list(env_fns), batched)
     share = math.ceil(len(env_fns) / num_workers)
     workers = math.ceil(len(env_fns) / share)
     padded = list(env_fns) + [env_fns[-1]] * (workers * share - len(env_fns))
     return _TaskWorkers(
         workers,
         [
-            functools.partial(_serial_env, padded[w * share : (w + 1) * share])
+            functools.partial(_serial_env, padded[w * share : (w + 1) * share], batched)
             for w in range(workers)
         ],
         # each worker builds its own envs and reports their specs: no shadow copy

@@ -370,12 +370,16 @@ def test_recipe_evaluates_all_configurations_of_a_cell_in_one_batched_round(tmp_
     recipe = _recipe()
     started = []
 
-    def fake_env(task, seeds, config, style):
+    def fake_env(task, seeds, config, style, **_):
         (seed,) = seeds  # one configuration per env
         started.append(seed)
         return CountdownEnv(3 if seed % 2 == 0 else None)  # even seeds succeed
 
     monkeypatch.setattr("disc_modules.envs.torchrl_metaworld.make_torchrl_env", fake_env)
+    # the fakes are TorchRL envs, stepped in a SerialEnv (no MetaWorldBatchEnv of them)
+    from disc_modules.envs.torchrl_metaworld import MetaWorldEnvFactory
+
+    monkeypatch.setattr(MetaWorldEnvFactory, "batchable", staticmethod(lambda factories: False))
     from disc_modules.cli import parse_dataclass
 
     args = parse_dataclass(

@@ -282,3 +282,32 @@ def test_eval_batch_times_each_envs_per_task_and_refuses_differing_outcomes(tmp_
     monkeypatch.setattr(bench, "evaluate_tasks", other_at_two)
     with pytest.raises(SystemExit, match="other outcomes at another E"):
         bench.main([*argv, "--results", str(tmp_path / "c.json")])
+
+
+def test_env_batch_times_both_envs_and_refuses_differing_outcomes(tmp_path, monkeypatch):
+    """The committed DISC policy gives the same episodes on the SerialEnv and the batch
+    env (the benchmark records both timings); outcomes that differ stop it."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "_env_batch", ROOT / "benchmarks" / "env_batch.py"
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    argv = ["--tasks", "reach", "door-lock", "--episodes", "2", "--max-steps", "30",
+            "--repeats", "1", "--threads", "1"]  # fmt: skip
+    record = bench.main([*argv, "--results", str(tmp_path / "b.json")])
+    assert set(record["median_seconds"]) == {"serial", "batch"} and record["ratio"] > 0
+    assert record["env_steps"] > 0 and set(record["outcomes"]) == {"reach", "door-lock"}
+    assert "`MetaWorldBatchEnv` (default)" in (tmp_path / "b.md").read_text()
+    real = bench.evaluate_tasks
+
+    def other_on_the_batch_env(policy, fns, names, config, env=None, **kw):
+        out = real(policy, fns, names, config, env=env, **kw)
+        if type(env).__name__ == "MetaWorldBatchEnv":
+            out["per_task"][names[0]]["outcomes"][0] ^= 1
+        return out
+
+    monkeypatch.setattr(bench, "evaluate_tasks", other_on_the_batch_env)
+    with pytest.raises(SystemExit, match="the batch env gave other outcomes"):
+        bench.main([*argv, "--results", str(tmp_path / "c.json")])

@@ -325,13 +325,13 @@ def test_evaluation_env_fns_keep_each_episodes_scene_and_wording_for_any_copy_co
             instructions=instructions,
         )  # fmt: skip
         assert len(fns) == 2 * copies
-        assert all(f.args[3] == "name" for f in fns)
+        assert all(f.instruction_style == "name" for f in fns)
         per_task: dict = {}
         for i, f in enumerate(fns):
-            wording = f.keywords["instructions"]
-            for r, seed in enumerate(f.args[1]):
+            wording = f.instructions
+            for r, seed in enumerate(f.seeds):
                 pair = (seed, None if wording is None else wording[r])
-                per_task.setdefault(f.args[0], {})[r * copies + i % copies] = pair
+                per_task.setdefault(f.task, {})[r * copies + i % copies] = pair
         return {t: [e[k] for k in sorted(e)] for t, e in per_task.items()}
 
     canonical = episodes(1, "canonical")

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-import functools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
@@ -29,6 +30,7 @@ __all__ = [
     "MetaWorldTorchRLEnv",
     "make_torchrl_env",
     "make_expert_env",
+    "MetaWorldEnvFactory",
     "heldout_configuration_env_fns",
     "evaluation_env_fns",
 ]
@@ -283,9 +285,80 @@ def make_torchrl_env(
     )
 
 
+@dataclass(frozen=True, eq=False)  # hashed by identity, as the functools.partial it replaces
+class MetaWorldEnvFactory:
+    """A picklable evaluation-env factory: calling it is ``make_torchrl_env`` with these.
+
+    :func:`disc_modules.evaluate.make_task_env` asks a list of them for one
+    :class:`~disc_modules.envs.metaworld_batch.MetaWorldBatchEnv` (:meth:`batched_env`):
+    the same envs and outputs as a ``SerialEnv`` of the calls, without TorchRL's
+    per-sub-env wrapping (``python benchmarks/env_batch.py``).
+
+    Attributes:
+        task: Meta-World (or shared-scene) task name.
+        seeds: configuration seeds for successive resets (cycled).
+        config: observation settings.
+        instruction_style: ``"natural"`` or ``"name"`` (used without ``instructions``).
+        device: device of the env's tensors.
+        instructions: cycled over the episodes instead of the task's one instruction.
+    """
+
+    task: str
+    seeds: tuple[int, ...]
+    config: MetaWorldConfig = field(default_factory=MetaWorldConfig)
+    instruction_style: str = "natural"
+    device: str | torch.device = "cpu"
+    instructions: tuple[str, ...] | None = None
+
+    def __call__(self) -> TransformedEnv:
+        return make_torchrl_env(
+            self.task,
+            list(self.seeds),
+            self.config,
+            self.instruction_style,
+            device=self.device,
+            instructions=None if self.instructions is None else list(self.instructions),
+        )
+
+    def episode_instructions(self) -> list[str]:
+        """The instructions the env's episodes cycle through."""
+        return list(self.instructions or [task_instruction(self.task, self.instruction_style)])
+
+    @staticmethod
+    def batchable(factories: Sequence) -> bool:
+        """Whether one ``MetaWorldBatchEnv`` can hold ``factories``' envs: all of this
+        class, state observations, one device and one suite."""
+        return (
+            bool(factories)
+            and all(isinstance(f, MetaWorldEnvFactory) for f in factories)
+            and all(f.config.obs_mode == "state" for f in factories)
+            and len({str(f.device) for f in factories}) == 1
+            and len({id(suite_of(f.task)) for f in factories}) == 1
+        )
+
+    @staticmethod
+    def batched_env(factories: Sequence[MetaWorldEnvFactory]):
+        """One ``MetaWorldBatchEnv`` over ``factories``' envs, in order.
+
+        Raises:
+            ValueError: factories it cannot hold (see :meth:`batchable`).
+        """
+        from disc_modules.envs.metaworld_batch import MetaWorldBatchEnv
+
+        if not MetaWorldEnvFactory.batchable(factories):
+            raise ValueError(
+                "MetaWorldBatchEnv holds state-observation MetaWorldEnvFactory envs of one "
+                "suite on one device; step other factories in a SerialEnv."
+            )
+        gym_envs = [SeededMetaWorld(f.task, list(f.seeds), f.config) for f in factories]
+        return MetaWorldBatchEnv(
+            gym_envs, [f.episode_instructions() for f in factories], device=factories[0].device
+        )
+
+
 def heldout_configuration_env_fns(
     task: str, episodes: int, instruction_style: str = "natural"
-) -> list[functools.partial]:
+) -> list[MetaWorldEnvFactory]:
     """One state-observation env factory per held-out configuration of ``task``.
 
     Factory ``k`` builds an env that always starts from ``config_seed(task, k, "eval")``,
@@ -294,13 +367,12 @@ def heldout_configuration_env_fns(
     built from them can be reused for another policy on the same configurations.
     """
     return [
-        functools.partial(
-            make_torchrl_env,
+        MetaWorldEnvFactory(
             task,
-            [config_seed(task, k, "eval")],
+            (config_seed(task, k, "eval"),),
             MetaWorldConfig(obs_mode="state"),
             instruction_style,
-        )
+        )  # fmt: skip
         for k in range(episodes)
     ]
 
@@ -315,7 +387,7 @@ def evaluation_env_fns(
     seed_offset: int = 0,
     instructions: str = "canonical",
     device: str | torch.device = "cpu",
-) -> list[functools.partial]:
+) -> list[MetaWorldEnvFactory]:
     """The env factories of a multi-task evaluation: ``envs_per_task`` (E) per task, task-major.
 
     Task ``t``'s copy ``j`` runs its configurations ``j, j + E, ...`` of
@@ -357,16 +429,17 @@ def evaluation_env_fns(
     }
     seeds = range(seed_offset, seed_offset + episodes)
     return [
-        functools.partial(
-            make_torchrl_env,
+        MetaWorldEnvFactory(
             t,
-            configurations_of([config_seed(t, k, "eval") for k in seeds], episodes, copies, j),
+            tuple(
+                configurations_of([config_seed(t, k, "eval") for k in seeds], episodes, copies, j)
+            ),
             config or MetaWorldConfig(),
             instruction_style,
             device=device,
             instructions=None
             if wordings[t] is None
-            else configurations_of(wordings[t], episodes, copies, j),
+            else tuple(configurations_of(wordings[t], episodes, copies, j)),
         )
         for t in tasks
         for j in range(copies)
