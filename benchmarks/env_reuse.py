@@ -11,7 +11,9 @@ evaluates):
   against :class:`disc_modules.evaluate.BuiltOnceSerialEnv` (each sub-env built once).
 - **repeat**: ``--repeats`` evaluations of one policy, interleaved: each with a fresh
   env (``evaluate_tasks`` builds and closes it) against one env built beforehand and
-  passed as ``env=`` (the few-shot recipe's 21 evaluations per task and seed). The
+  passed as ``env=`` (the few-shot recipe's 21 evaluations per task and seed), both
+  on what ``make_task_env`` builds (a ``MetaWorldBatchEnv`` since it exists;
+  ``results/env_reuse_cpu.md`` was measured on the ``SerialEnv`` before it). The
   outcomes must be the same; the benchmark stops with an error if they are not.
 
 Writes JSON + Markdown (command, commit, machine). Ratios, not seconds, carry over:
