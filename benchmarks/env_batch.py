@@ -31,6 +31,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks._cli import add_run_options, apply_run_options  # noqa: E402
 from disc_modules.envs.metaworld import MetaWorldConfig, check_tasks  # noqa: E402
 from disc_modules.envs.torchrl_metaworld import evaluation_env_fns  # noqa: E402
 from disc_modules.evaluate import (  # noqa: E402
@@ -39,7 +40,6 @@ from disc_modules.evaluate import (  # noqa: E402
     keep_thread_count,
     make_task_env,
 )
-from disc_modules.guards import UsageError, check_results_path  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import write_json_and_markdown  # noqa: E402
 
@@ -76,25 +76,15 @@ def main(argv=None) -> dict:
     parser.add_argument("--tasks", nargs="+", default=["bin-picking"], help="Meta-World tasks")
     parser.add_argument("--episodes", type=int, default=20, help="configurations (envs) per task")
     parser.add_argument("--max-steps", type=int, default=500, help="episode step limit")
-    parser.add_argument("--repeats", type=int, default=3, help="evaluations per variant")
-    parser.add_argument(
-        "--checkpoint",
-        default="results/metaworld_ml45_state.safetensors",
-        help="policy evaluated (default: the committed ML45 DISC checkpoint)",
-    )
-    parser.add_argument("--results", default="results/env_batch_cpu.json", help="results JSON")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --results")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_run_options(parser, results="results/env_batch_cpu.json", repeats=3)
     args = parser.parse_args(argv)
-    if args.episodes < 1 or args.repeats < 1 or args.max_steps < 1:
-        parser.error("--episodes, --repeats and --max-steps must be >= 1")
+    if args.episodes < 1 or args.max_steps < 1:
+        parser.error("--episodes and --max-steps must be >= 1")
     try:
         check_tasks(args.tasks)
-        check_results_path(args.results, args.overwrite)
-    except (UsageError, ValueError) as err:
+    except ValueError as err:
         parser.error(str(err))
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    apply_run_options(parser, args)
     from disc_modules.io import load_policy
 
     started = provenance()

@@ -32,6 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks._cli import add_run_options, apply_run_options  # noqa: E402
 from disc_modules.envs.metaworld import task_instruction  # noqa: E402
 from disc_modules.envs.torchrl_metaworld import heldout_configuration_env_fns  # noqa: E402
 from disc_modules.evaluate import (  # noqa: E402
@@ -41,7 +42,6 @@ from disc_modules.evaluate import (  # noqa: E402
     keep_thread_count,
     make_task_env,
 )
-from disc_modules.guards import UsageError, check_results_path  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import write_json_and_markdown  # noqa: E402
 
@@ -83,24 +83,11 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--task", default="door-lock", help="Meta-World task (default: door-lock)")
     parser.add_argument("--episodes", type=int, default=20, help="configurations (envs)")
-    parser.add_argument("--repeats", type=int, default=3, help="evaluations per variant")
-    parser.add_argument(
-        "--checkpoint",
-        default="results/metaworld_ml45_state.safetensors",
-        help="policy evaluated (default: the committed ML45 DISC checkpoint)",
-    )
-    parser.add_argument("--results", default="results/env_reuse_cpu.json", help="results JSON")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --results")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_run_options(parser, results="results/env_reuse_cpu.json", repeats=3)
     args = parser.parse_args(argv)
-    if args.episodes < 1 or args.repeats < 1:
-        parser.error("--episodes and --repeats must be >= 1")
-    try:
-        check_results_path(args.results, args.overwrite)
-    except UsageError as err:
-        parser.error(str(err))
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
+    apply_run_options(parser, args)
     from torchrl.envs import SerialEnv
 
     from disc_modules.io import load_policy

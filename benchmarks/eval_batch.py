@@ -33,6 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks._cli import add_run_options, apply_run_options  # noqa: E402
 from disc_modules.baselines.diffusion import DiffusionPolicy  # noqa: E402
 from disc_modules.envs.metaworld import MetaWorldConfig, metaworld_tasks  # noqa: E402
 from disc_modules.envs.torchrl_metaworld import evaluation_env_fns  # noqa: E402
@@ -41,7 +42,6 @@ from disc_modules.evaluate import (  # noqa: E402
     evaluate_tasks,
     keep_thread_count,
 )
-from disc_modules.guards import UsageError, check_results_path  # noqa: E402
 from disc_modules.policies import POLICIES  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.report import write_json_and_markdown  # noqa: E402
@@ -79,29 +79,26 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--policy", default="dp", choices=POLICIES, help="policy family (default: dp)"
     )
-    parser.add_argument("--checkpoint", default=None, help="a policy file instead (optional)")
     parser.add_argument("--episodes", type=int, default=10, help="configurations per task")
     parser.add_argument("--max-steps", type=int, default=100, help="episode step limit")
     parser.add_argument(
         "--envs-per-task", type=int, nargs="+", default=[1, 10], help="E values (1 first)"
     )
-    parser.add_argument("--repeats", type=int, default=2, help="evaluations per E")
     parser.add_argument("--dp-inference-steps", type=int, default=10, help="DDIM steps (dp)")
     parser.add_argument("--tasks", nargs="+", default=None, help="default: the 9 shared-scene")
-    parser.add_argument("--results", default="results/eval_batch_cpu.json", help="results JSON")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --results")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_run_options(
+        parser,
+        results="results/eval_batch_cpu.json",
+        repeats=2,
+        checkpoint=None,
+        checkpoint_help="a policy file instead of --policy's (optional)",
+    )
     args = parser.parse_args(argv)
-    if args.episodes < 1 or args.repeats < 1 or args.max_steps < 1:
-        parser.error("--episodes, --repeats and --max-steps must be >= 1")
+    if args.episodes < 1 or args.max_steps < 1:
+        parser.error("--episodes and --max-steps must be >= 1")
     if args.envs_per_task[0] != 1 or not all(1 <= e <= args.episodes for e in args.envs_per_task):
         parser.error(f"--envs-per-task: 1 first, each in [1, --episodes = {args.episodes}]")
-    try:
-        check_results_path(args.results, args.overwrite)
-    except UsageError as err:
-        parser.error(str(err))
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    apply_run_options(parser, args)
     tasks = args.tasks or metaworld_tasks("shared_scene")
     started = provenance()
     policy = build(args.policy, args.checkpoint, args.dp_inference_steps)

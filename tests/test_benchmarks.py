@@ -311,3 +311,30 @@ def test_env_batch_times_both_envs_and_refuses_differing_outcomes(tmp_path, monk
     monkeypatch.setattr(bench, "evaluate_tasks", other_on_the_batch_env)
     with pytest.raises(SystemExit, match="the batch env gave other outcomes"):
         bench.main([*argv, "--results", str(tmp_path / "c.json")])
+
+
+def test_shared_run_options_refuse_bad_values_before_any_work(tmp_path):
+    import argparse
+
+    import torch
+
+    sys.path.insert(0, str(ROOT))
+    from benchmarks._cli import add_run_options, apply_run_options
+
+    existing = tmp_path / "done.json"
+    existing.write_text("{}")
+    parser = argparse.ArgumentParser()
+    add_run_options(parser, results=str(existing), repeats=3)
+    with pytest.raises(SystemExit) as stop:
+        apply_run_options(parser, parser.parse_args([]))  # a result exists, no --overwrite
+    assert stop.value.code == 2
+    with pytest.raises(SystemExit):
+        apply_run_options(parser, parser.parse_args(["--overwrite", "--repeats", "0"]))
+    threads = torch.get_num_threads()
+    try:
+        args = parser.parse_args(["--overwrite", "--threads", "1"])
+        apply_run_options(parser, args)
+        assert torch.get_num_threads() == 1 and args.checkpoint.endswith(".safetensors")
+    finally:
+        torch.set_num_threads(threads)
+    assert existing.read_text() == "{}"

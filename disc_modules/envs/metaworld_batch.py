@@ -84,8 +84,14 @@ class MetaWorldBatchEnv(EnvBase):
         self.info_keys = INFO_KEYS[achieved.pop()]
         self._episodes = [0] * n  # resets so far, per env: the instruction index
         self._current = [self.instructions[i][0] for i in range(n)]
-        self._last: dict[str, np.ndarray] = {}
-        self._make_specs(n, dims.pop())
+        state_dim = dims.pop()
+        self._make_specs(n, state_dim)
+        # the latest per-env values, updated in place by resets and steps
+        self._last: dict[str, np.ndarray] = {
+            "state": np.zeros((n, state_dim), np.float32),
+            **{k: torch.zeros(n, dtype=_INFO_DTYPES[k]).numpy() for k in self.info_keys},
+            **{k: np.zeros(n, bool) for k in (*_DONE_KEYS, "is_init")},
+        }
 
     def _make_specs(self, n: int, state_dim: int) -> None:
         observation = Composite(
@@ -106,7 +112,8 @@ class MetaWorldBatchEnv(EnvBase):
 
     def _output(self, extra: dict[str, np.ndarray]) -> TensorDictBase:
         """The TensorDict of the current per-env values (``self._last``) plus ``extra``."""
-        # copies: self._last is updated in place by later steps
+        # copies: self._last is updated in place by later steps (a few small arrays,
+        # cheap next to the simulation)
         values = {k: v.copy() for k, v in {**self._last, **extra}.items()}
         out = TensorDict(
             {
@@ -131,15 +138,6 @@ class MetaWorldBatchEnv(EnvBase):
         n = self.batch_size[0]
         mask = None if tensordict is None else tensordict.get("_reset", None)
         which = range(n) if mask is None else mask.reshape(n).nonzero().flatten().tolist()
-        if not self._last:
-            dim = self.observation_spec[STATE_KEY].shape[-1]
-            self._last = {
-                "state": np.zeros((n, dim), np.float32),
-                **{k: np.zeros(n, np.float32 if k == "success" else np.int64)
-                   for k in self.info_keys},
-                **{k: np.zeros(n, bool) for k in _DONE_KEYS},
-                "is_init": np.zeros(n, bool),
-            }  # fmt: skip
         self._last["is_init"][:] = False
         for i in which:
             obs, info = self.gym_envs[i].reset()

@@ -423,7 +423,6 @@ def evaluation_env_fns(
             f"episode would run none), got {envs_per_task} envs per task for {episodes} "
             f"episodes."
         )
-    copies = envs_per_task
     wordings = {  # an unknown set name or task fails here, before any env is built
         t: None if instructions == "canonical" else instruction_set(t, instructions) for t in tasks
     }
@@ -432,15 +431,17 @@ def evaluation_env_fns(
         MetaWorldEnvFactory(
             t,
             tuple(
-                configurations_of([config_seed(t, k, "eval") for k in seeds], episodes, copies, j)
+                configurations_of(
+                    [config_seed(t, k, "eval") for k in seeds], episodes, envs_per_task, j
+                )
             ),
             config or MetaWorldConfig(),
             instruction_style,
             device=device,
             instructions=None
             if wordings[t] is None
-            else tuple(configurations_of(wordings[t], episodes, copies, j)),
+            else tuple(configurations_of(wordings[t], episodes, envs_per_task, j)),
         )
         for t in tasks
-        for j in range(copies)
+        for j in range(envs_per_task)
     ]
