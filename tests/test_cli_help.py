@@ -11,7 +11,11 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 RECIPES = sorted((ROOT / "recipes").glob("*.py"))
 ENTRY_POINTS = [
-    *(["python", str(p.relative_to(ROOT))] for p in sorted((ROOT / "benchmarks").glob("*.py"))),
+    *(  # a leading underscore marks a helper module the benchmarks import, not a command
+        ["python", str(p.relative_to(ROOT))]
+        for p in sorted((ROOT / "benchmarks").glob("*.py"))
+        if not p.name.startswith("_")
+    ),
     *(
         ["python", "-m", f"disc_modules.{m}"]
         for m in (
