@@ -127,6 +127,11 @@ class Args:
         "DISC at the checkpoint's preset, e.g. 150,048 for cpu)",
     )
     eval_episodes: int = arg(20, "held-out evaluation configurations per task and step")
+    dp_inference_steps: int | None = arg(
+        None,
+        "DDIM steps at evaluation for a Diffusion Policy checkpoint (default: the model's, 100 "
+        "as the paper; the main ML45 comparison sampled with 10)",
+    )
     demos_pool: int = arg(20, "expert demos collected per test task, the pool K is drawn from")
     data_dir: str | None = arg(
         None, "demo directory (default: data/metaworld/state_test_d<demos-pool>)"
@@ -212,6 +217,11 @@ def check_args(args: Args) -> dict:
         raise UsageError(
             f"--lora-budget {args.lora_budget}: give a positive count, and only with an "
             "entangled baseline's checkpoint (a hypernetwork policy adapts its generated target)."
+        )
+    if args.dp_inference_steps is not None and (policy != "dp" or args.dp_inference_steps < 1):
+        raise UsageError(
+            f"--dp-inference-steps {args.dp_inference_steps}: give a positive count, and only "
+            f"with a Diffusion Policy checkpoint (this one is {policy!r})."
         )
     if min(args.shots) < 1:
         raise UsageError(f"--shots must be >= 1, got {args.shots}.")
@@ -501,7 +511,12 @@ def markdown(args: Args, record: dict, charts: list[Path]) -> str:
         + f"; {len(args.tasks)} tasks, K demos drawn from "
         f"{args.demos_pool} per task, seeds {args.seeds}; Adam lr {args.lr}, batches of at most "
         f"{args.batch_size}; {args.eval_episodes} held-out configurations per task and step, "
-        f"chunks: {args.chunk_mode} (decay {args.ensemble_decay}).",
+        f"chunks: {args.chunk_mode} (decay {args.ensemble_decay})"
+        + (
+            f"; Diffusion Policy sampled with {args.dp_inference_steps} DDIM steps."
+            if args.dp_inference_steps is not None
+            else "."
+        ),
         f"Success in % over {len(args.tasks) * len(args.seeds) * args.eval_episodes} episodes "
         "per entry, with a 95% two-stage bootstrap interval: adaptation runs (seeds) "
         "resampled within each task, then episodes within each run; the tasks are fixed. "
@@ -587,7 +602,10 @@ def main(argv=None) -> dict:
         build = check_args(args)
         sha = file_sha256(Path(args.checkpoint))
         settings = run_settings(args, sha)
-        check_run_settings(args.out_dir, settings, {"lora_budget": None})  # newer than some runs
+        # settings newer than some runs, at the values those runs computed with
+        check_run_settings(
+            args.out_dir, settings, {"lora_budget": None, "dp_inference_steps": None}
+        )
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
     style = build.get("instruction_style", "natural")
@@ -596,6 +614,8 @@ def main(argv=None) -> dict:
         policy = load_policy(args.checkpoint, text).eval()
     except PolicyFileError as err:
         raise SystemExit(f"error: {err}") from None
+    if args.dp_inference_steps is not None:
+        policy.config.inference_steps = args.dp_inference_steps
     if LORA_INIT in args.inits and args.lora_budget is None:
         args.lora_budget = disc_target_size(build, policy, text)
         print(f"[fewshot] LoRA budget {args.lora_budget:,} (DISC's generated target)", flush=True)

@@ -274,6 +274,16 @@ def test_recipe_refuses_before_any_work(text_encoder, tmp_path):
         check("--checkpoint", str(disc), "--shots", "1", "5", "--demos-pool", "2")
     with pytest.raises(UsageError, match="--inits"):
         check("--checkpoint", str(disc), "--inits", "generated", "zeros")
+    with pytest.raises(UsageError, match=r"--dp-inference-steps 10: .*Diffusion Policy"):
+        check("--checkpoint", str(film), "--dp-inference-steps", "10")
+    dp = _checkpoint(text_encoder, tmp_path / "dp.safetensors", "dp")
+    with pytest.raises(UsageError, match=r"--dp-inference-steps 0: give a positive count"):
+        check("--checkpoint", str(dp), "--dp-inference-steps", "0")
+    args = parse_dataclass(
+        recipe.Args, ["--checkpoint", str(dp), "--dp-inference-steps", "10", *out]
+    )
+    recipe.check_args(args)  # the count changes what a cell computes: an out-dir records it
+    assert recipe.run_settings(args, "sha")["dp_inference_steps"] == 10
     (tmp_path / "out").mkdir(exist_ok=True)
     (tmp_path / "out" / "results.json").write_text("{}")
     with pytest.raises(UsageError, match="already exists"):
