@@ -32,6 +32,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+from torch.nn.utils import parametrize
 from torchrl.data import Composite, NonTensor, Stacked, TensorSpec
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.common import EnvMetaData
@@ -485,7 +486,12 @@ def evaluate_tasks(
         dump_video=False,
     )
     try:
-        with torch.inference_mode():
+        # parametrize.cached(): a parametrized weight (a LoRA-adapted baseline's W + BA) is
+        # computed once per call, not at every forward; Diffusion Policy runs its U-Net at
+        # every DDIM step, and the recomputation cost a third of its step time
+        # (benchmarks/lora_eval.py). The weights are fixed during a rollout, so the actions
+        # are the same.
+        with torch.inference_mode(), parametrize.cached():
             for _ in range(rounds):
                 if ensemble is not None:
                     ensemble.reset_history()

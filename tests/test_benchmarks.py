@@ -313,12 +313,12 @@ def test_env_batch_times_both_envs_and_refuses_differing_outcomes(tmp_path, monk
         bench.main([*argv, "--results", str(tmp_path / "c.json")])
 
 
-def test_shared_run_options_refuse_bad_values_before_any_work(tmp_path):
+def test_shared_run_options_refuse_bad_values_before_any_work(tmp_path, monkeypatch):
     import argparse
 
     import torch
 
-    sys.path.insert(0, str(ROOT))
+    monkeypatch.syspath_prepend(str(ROOT))  # undone after the test
     from benchmarks._cli import add_run_options, apply_run_options
 
     existing = tmp_path / "done.json"
@@ -338,3 +338,29 @@ def test_shared_run_options_refuse_bad_values_before_any_work(tmp_path):
     finally:
         torch.set_num_threads(threads)
     assert existing.read_text() == "{}"
+
+
+def test_lora_eval_times_the_three_variants_and_refuses_differing_actions(tmp_path, monkeypatch):
+    """On the committed Diffusion Policy: the adapters change the actions, caching them
+    does not (the benchmark checks both); cached actions that differ stop it."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "_lora_eval", ROOT / "benchmarks" / "lora_eval.py"
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    argv = ["--batch", "2", "--inference-steps", "2", "--repeats", "1", "--threads", "1"]
+    record = bench.main([*argv, "--results", str(tmp_path / "b.json")])
+    assert set(record["median_ms"]) == set(bench.VARIANTS) and record["lora_rank"] >= 1
+    assert record["policy"] == "DiffusionPolicy" and record["inference_steps"] == 2
+    assert "same actions" in (tmp_path / "b.md").read_text()
+    real = bench.act
+
+    def off_when_cached(policy, td, cached):
+        chunk = real(policy, td, cached)
+        return chunk + 1 if cached else chunk
+
+    monkeypatch.setattr(bench, "act", off_when_cached)
+    with pytest.raises(SystemExit, match="cached LoRA weights gave other actions"):
+        bench.main([*argv, "--results", str(tmp_path / "c.json")])

@@ -243,6 +243,51 @@ def test_evaluation_on_a_caller_built_env_reuses_it_and_leaves_it_open():
         evaluate_tasks(PidRecorder(), fns, "abc", cfg, progress=False, env=make_task_env(fns[:2]))
 
 
+class CountedUpdate(torch.nn.Module):
+    """A weight parametrization that counts its evaluations (a stand-in for LoRA's)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def forward(self, weight):
+        self.calls += 1
+        return weight + 1.0
+
+
+class ParametrizedActor(TensorDictModuleBase):
+    """Zero 1-step chunks, reading a parametrized weight at every call, ``reads`` times."""
+
+    def __init__(self, reads: int):
+        super().__init__()
+        self.in_keys, self.out_keys = ["pid"], [ACTION_CHUNK_KEY, ACTION_KEY]
+        self.layer, self.reads, self.steps = torch.nn.Linear(1, 1), reads, 0
+        self.update = CountedUpdate()
+        torch.nn.utils.parametrize.register_parametrization(self.layer, "weight", self.update)
+
+    def forward(self, td):
+        self.steps += 1
+        for _ in range(self.reads):  # as Diffusion Policy reads its weights per DDIM step
+            _ = self.layer.weight
+        chunk = torch.zeros(*td.batch_size, 1, 4)
+        td.set(ACTION_CHUNK_KEY, chunk)
+        td.set(ACTION_KEY, chunk[..., 0, :])
+        return td
+
+
+def test_a_parametrized_weight_is_computed_once_per_evaluation_not_per_read():
+    """LoRA-adapted baselines: ``W + BA`` is cached for the rollouts of one call."""
+    actor = ParametrizedActor(reads=3)
+    fns = [functools.partial(CountdownEnv, n) for n in (4, None)]
+    cfg = EvalConfig(episodes_per_task=2, max_steps=6, chunk_mode="first")
+    before = actor.update.calls  # registering the parametrization evaluates it once
+    evaluate_tasks(actor, fns, ["a", "b"], cfg, progress=False)
+    assert actor.steps >= 12  # two rounds of up to 6 steps
+    assert actor.update.calls - before == 1, actor.update.calls - before
+    _ = actor.layer.weight  # outside an evaluation the weight is computed at every read
+    assert actor.update.calls - before == 2
+
+
 class ScheduledEnv(CountdownEnv):
     """A :class:`CountdownEnv` whose ``k``-th episode lasts ``lengths[k % len(lengths)]``
     steps (``None``: never succeeds): a task whose configurations differ."""
