@@ -488,8 +488,8 @@ def evaluate_tasks(
     try:
         # parametrize.cached(): a parametrized weight (a LoRA-adapted baseline's W + BA) is
         # computed once per call, not at every forward; Diffusion Policy runs its U-Net at
-        # every DDIM step, and the recomputation cost a third of its step time
-        # (benchmarks/lora_eval.py). The weights are fixed during a rollout, so the actions
+        # every DDIM step: uncached, its LoRA step took 1.37x as long (results/lora_eval_cpu.md,
+        # by benchmarks/lora_eval.py). The weights are fixed during a rollout, so the actions
         # are the same.
         with torch.inference_mode(), parametrize.cached():
             for _ in range(rounds):
