@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import statistics
 import sys
 import time
@@ -39,7 +38,7 @@ from torch.nn.utils import parametrize
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._cli import add_run_options, apply_run_options  # noqa: E402
-from disc_modules.baselines.lora import LoRAConfig, add_lora  # noqa: E402
+from disc_modules.baselines.lora import LoRAConfig  # noqa: E402
 from disc_modules.envs.metaworld import task_instruction  # noqa: E402
 from disc_modules.keys import ACTION_CHUNK_KEY, INSTRUCTION_KEY, STATE_KEY  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
@@ -94,15 +93,16 @@ def main(argv=None) -> dict:
     if args.batch < 1 or args.inference_steps < 1 or args.lora_budget < 1:
         parser.error("--batch, --inference-steps and --lora-budget must be >= 1")
     apply_run_options(parser, args)
-    from disc_modules.adapt_lora import check_lora_adaptable
+    from disc_modules.adapt_lora import check_lora_adaptable, lora_copy
     from disc_modules.io import load_policy
 
     started = provenance()
     trained = check_lora_adaptable(load_policy(args.checkpoint).eval())
-    if hasattr(trained.config, "inference_steps"):
+    diffusion = hasattr(trained.config, "inference_steps")
+    if diffusion:
         trained.config.inference_steps = args.inference_steps
-    adapted = copy.deepcopy(trained, memo={id(trained.text_encoder): trained.text_encoder})
-    report = add_lora(adapted, LoRAConfig(budget=args.lora_budget))
+    adapted = lora_copy(trained, LoRAConfig(budget=args.lora_budget))
+    report = adapted.lora_report
     generator = torch.Generator().manual_seed(1)
     with torch.no_grad():
         for name, p in adapted.named_parameters():
@@ -128,7 +128,7 @@ def main(argv=None) -> dict:
         "policy": type(trained).__name__,
         "task": args.task,
         "batch": args.batch,
-        "inference_steps": getattr(trained.config, "inference_steps", None),
+        "inference_steps": args.inference_steps if diffusion else None,
         "lora_rank": report.rank,
         "lora_trainable": report.trainable,
         "repeats": args.repeats,
@@ -138,14 +138,15 @@ def main(argv=None) -> dict:
         "uncached_over_cached": median["lora"] / median["lora_cached"],
         "cached_over_trained": median["lora_cached"] / median["trained"],
     }
+    denoising = f", {args.inference_steps} DDIM steps" if diffusion else ""
     md = "\n".join(
         [
             f"# LoRA adapters at evaluation: one action step of {record['policy']}",
             "",
             provenance_line(record),
             "",
-            f"Batch {args.batch}, {record['inference_steps']} DDIM steps (if diffusion), LoRA "
-            f"rank {report.rank} ({report.trainable:,} values); medians of {args.repeats}, "
+            f"Batch {args.batch}{denoising}, LoRA rank {report.rank} "
+            f"({report.trainable:,} values); medians of {args.repeats}, "
             f"{torch.get_num_threads()} torch thread(s).",
             "",
             "| variant | ms per step | ratio to cached |",

@@ -37,7 +37,7 @@ from disc_modules.baselines.common import EntangledPolicy
 from disc_modules.baselines.lora import LoRAConfig, LoRAReport, add_lora
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY
 
-__all__ = ["LORA_INIT", "adapt_lora", "check_lora_adaptable", "lora_bc_loss"]
+__all__ = ["LORA_INIT", "adapt_lora", "check_lora_adaptable", "lora_bc_loss", "lora_copy"]
 
 #: The name of the one starting point of a LoRA adaptation: the trained policy with
 #: zero-initialised adapters (``B = 0``, so step 0 is the trained policy itself).
@@ -58,6 +58,33 @@ def check_lora_adaptable(policy: nn.Module) -> EntangledPolicy:
             "HyperZero, HyPoGen) adapts its generated parameters: disc_modules.adapt.adapt."
         )
     return policy
+
+
+def lora_copy(policy: nn.Module, lora: LoRAConfig | None = None) -> EntangledPolicy:
+    """A copy of an entangled baseline with LoRA adapters added; ``policy`` is untouched.
+
+    The frozen text encoder lives outside the module tree, so the copy shares it
+    instead of duplicating it. The adapters start at ``B = 0``: the copy acts as
+    ``policy`` until they are trained. Their initialisation of ``A`` draws from the
+    global torch generator (seed it, or fork it, for a reproducible copy).
+
+    Args:
+        policy: an entangled baseline (:func:`check_lora_adaptable`).
+        lora: the adapters' budget or rank (default: rank 8).
+
+    Returns:
+        The copy, with the adapters as parametrizations and ``copy.lora_report``
+        (:class:`~disc_modules.baselines.lora.LoRAReport`).
+
+    Raises:
+        TypeError: ``policy`` is not an entangled baseline.
+    """
+    check_lora_adaptable(policy)
+    text_encoder = policy.text_encoder
+    adapted = copy.deepcopy(policy, memo={id(text_encoder): text_encoder})
+    report: LoRAReport = add_lora(adapted, lora or LoRAConfig(rank=8))
+    adapted.lora_report = report
+    return adapted
 
 
 def _batch_data(policy: EntangledPolicy, demos: TensorDictBase) -> TensorDictBase:
@@ -139,17 +166,13 @@ def adapt_lora(
     check_lora_adaptable(policy)
     if config.shots is not None:
         demos = select_demos(demos, config.shots, config.seed)
-    text_encoder = policy.text_encoder
-    # the frozen text encoder lives outside the module tree: share it, do not copy it
-    adapted = copy.deepcopy(policy, memo={id(text_encoder): text_encoder})
     # Every random draw of the run comes from the seed, not from the process's state: the
     # adapters' initialisation and Diffusion Policy's training noise from the "init"
     # stream, the batch order from its own generator; a callback (rollouts, DDIM noise)
     # runs in a fork of its own, so a cached evaluation that draws nothing changes nothing.
-    with torch.random.fork_rng(devices=_cuda_devices(adapted)):
+    with torch.random.fork_rng(devices=_cuda_devices(policy)):
         torch.manual_seed(int(torch.randint(2**62, (), generator=_generator(config.seed, "init"))))
-        report: LoRAReport = add_lora(adapted, lora or LoRAConfig(rank=8))
-        adapted.lora_report = report
+        adapted = lora_copy(policy, lora)  # the copy draws nothing; the adapters' A does
         adapted.eval()
         data = _batch_data(adapted, demos)
         loss_module = make_loss_module(adapted)

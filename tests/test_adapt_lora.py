@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from disc_modules.adapt import AdaptConfig
-from disc_modules.adapt_lora import adapt_lora, lora_bc_loss
+from disc_modules.adapt_lora import adapt_lora, lora_bc_loss, lora_copy
 from disc_modules.baselines.lora import LoRAConfig, LoRAUpdate
 from disc_modules.keys import ACTION_CHUNK_KEY, INSTRUCTION_KEY, STATE_KEY
 from disc_modules.policies import build_policy
@@ -81,6 +81,20 @@ def test_the_budget_sets_the_rank_and_diffusion_policy_adapts(text_encoder):
     assert report.trainable == sum(p.numel() for p in adapters(adapted).values())
     assert report.rank == 3 and abs(report.trainable - 25_000) / 25_000 < 0.05
     assert any(isinstance(m, LoRAUpdate) for m in adapted.modules())
+
+
+def test_a_lora_copy_acts_as_the_policy_and_leaves_it_without_adapters(text_encoder):
+    policy = baseline("film", text_encoder).eval()
+    td = TensorDict(
+        {INSTRUCTION_KEY: [INSTRUCTION] * 3, STATE_KEY: task_demos()[STATE_KEY][:3]}, [3]
+    )
+    expected = policy(td.clone())[ACTION_CHUNK_KEY]
+    adapted = lora_copy(policy, LoRAConfig(rank=2))
+    assert adapters(adapted) and not adapters(policy)  # the adapters are on the copy only
+    assert adapted.lora_report.rank == 2 and adapted.text_encoder is policy.text_encoder
+    assert torch.equal(adapted(td.clone())[ACTION_CHUNK_KEY], expected)  # B = 0
+    with pytest.raises(TypeError, match="not an entangled baseline"):
+        lora_copy(tiny_policy(text_encoder))
 
 
 def test_a_policy_with_a_hypernetwork_is_refused(text_encoder):

@@ -354,7 +354,8 @@ def test_lora_eval_times_the_three_variants_and_refuses_differing_actions(tmp_pa
     record = bench.main([*argv, "--results", str(tmp_path / "b.json")])
     assert set(record["median_ms"]) == set(bench.VARIANTS) and record["lora_rank"] >= 1
     assert record["policy"] == "DiffusionPolicy" and record["inference_steps"] == 2
-    assert "same actions" in (tmp_path / "b.md").read_text()
+    md = (tmp_path / "b.md").read_text()
+    assert "same actions" in md and "Batch 2, 2 DDIM steps, LoRA rank" in md
     real = bench.act
 
     def off_when_cached(policy, td, cached):
