@@ -9,8 +9,11 @@ paraphrase training.
         --reuse film/canonical/canonical=results/metaworld_ml45_state_compare_main/film.json
 
 For each variant (``t1``: the default DISC; ``win_only``: the WIN alone; ``film``,
-``hyperzero``, ``hypogen``: baselines at DISC's trainable count) four cells, each one ``recipes/bc_metaworld.py`` run (own subprocess, same demos, seed,
-steps and evaluation configurations):
+``hyperzero``, ``hypogen``, ``octo``, ``dp``: baselines at DISC's trainable count) four cells,
+each one ``recipes/bc_metaworld.py`` run (own subprocess, same demos, seed, steps and
+evaluation configurations). Diffusion Policy samples with ``--dp-inference-steps`` DDIM steps
+(10, as in the main comparison). At one thread a cell trains and evaluates in about 16 min
+(FiLM, HyperZero), 27 min (DISC, HyPoGen), 1.5 h (Octo-style) or 2 h (Diffusion Policy):
 
 =========================  ======================  ==============================
 cell                       trained on              evaluated on
@@ -60,9 +63,8 @@ RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
 
 #: DISC variant -> bc_metaworld.py flags that define it
 DISC_VARIANTS: dict[str, list[str]] = {"t1": [], "win_only": ["--num-steps", "0"]}
-#: baselines, each at the width that matches DISC's trainable count (Octo-style and
-#: Diffusion Policy are left out: a 10,000-step run of either takes hours here)
-BASELINE_VARIANTS = ("film", "hyperzero", "hypogen")
+#: baselines, each at the width that matches DISC's trainable count
+BASELINE_VARIANTS = ("film", "hyperzero", "hypogen", "octo", "dp")
 VARIANTS = (*DISC_VARIANTS, *BASELINE_VARIANTS)
 TRAININGS = ("canonical", "train")
 EVALUATIONS = ("canonical", "heldout")
@@ -81,6 +83,9 @@ class Args:
     steps: int = arg(10_000, "training steps (the comparisons' budget; the ML45 default is 20,000)")
     warmup_steps: int = arg(500, "linear warm-up steps")
     eval_episodes: int = arg(20, "evaluation configurations per task")
+    dp_inference_steps: int = arg(
+        10, "DDIM steps of the dp cells' evaluations (the main comparison's 10; 100 is ~10x slower)"
+    )
     seed: int = arg(0, "training seed")
     threads: int | None = arg(None, "torch CPU threads per run (1 when two jobs share 2 cores)")
     table_only: bool = arg(False, "only tabulate finished cells")
@@ -160,6 +165,8 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
         ]
         if trained == "train":
             cmd += ["--paraphrases", "train"]
+    if variant == "dp":  # every dp cell samples alike, so its evaluations pair
+        cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     return cmd
@@ -279,7 +286,12 @@ def main(argv=None) -> dict:
         "with a 95% bootstrap interval over the 900 episodes (one training seed: evaluation "
         "noise only); differences are paired on the same configurations. Held-out: 10 "
         "paraphrases per task never seen in training, episode k uses string k mod 10 "
-        "(`disc_modules/data/metaworld_paraphrases.json`). `-`: not run yet.",
+        "(`disc_modules/data/metaworld_paraphrases.json`). `-`: not run yet."
+        + (
+            f" Diffusion Policy samples with {args.dp_inference_steps} DDIM steps."
+            if "dp" in args.variants
+            else ""
+        ),
         "",
         "| variant | trained on | canonical | held-out | held-out minus canonical |",
         "|---|---|---|---|---|",

@@ -301,6 +301,45 @@ def test_paraphrase_cells_of_a_baseline_train_at_the_matched_width(tmp_path):
     assert heldout[heldout.index("--checkpoint") + 1] == str(tmp_path / "film/policy.safetensors")
 
 
+def test_paraphrase_cells_of_octo_and_dp_match_sizes_and_every_dp_cell_samples_alike(tmp_path):
+    from disc_modules.policies import matched_sizes
+
+    recipe = _recipe("paraphrases_metaworld")
+    args = parse_dataclass(recipe.Args, ["--out-dir", str(tmp_path)])
+    sizes = matched_sizes("cpu", "metaworld_state")
+    for variant in ("octo", "dp"):
+        cmd = recipe.cell_command(args, variant, "train", "canonical")
+        at = cmd.index("--policy")
+        assert cmd[at : at + 4] == ["--policy", variant, "--width", str(sizes[variant][0])]
+    assert "--dp-inference-steps" not in recipe.cell_command(args, "octo", "train", "heldout")
+    # training cell and both evaluations of its policy: the same DDIM steps, so they pair
+    for trained in recipe.TRAININGS:
+        for evaluated in recipe.EVALUATIONS:
+            cmd = recipe.cell_command(args, "dp", trained, evaluated)
+            assert cmd[cmd.index("--dp-inference-steps") + 1] == "10"
+    fewer = parse_dataclass(recipe.Args, ["--out-dir", str(tmp_path), "--dp-inference-steps", "4"])
+    cmd = recipe.cell_command(fewer, "dp", "canonical", "heldout")
+    assert cmd[cmd.index("--dp-inference-steps") + 1] == "4"
+
+
+def test_a_reused_dp_run_must_have_sampled_with_the_cells_ddim_steps(tmp_path):
+    from disc_modules.policies import matched_sizes
+
+    recipe = _recipe("paraphrases_metaworld")
+    width, _ = matched_sizes("cpu", "metaworld_state")["dp"]
+    done = tmp_path / "dp.json"
+    run = {"policy": "dp", "width": width, "preset": "auto", "device": "auto", "steps": 10_000}
+    run["dp_inference_steps"] = 10
+    done.write_text(json.dumps({"args": run, "overall": 0.9, "machine": {"cuda": None}}))
+    reuse = ["--results", str(tmp_path / "t.json"), "--reuse", f"dp/canonical/canonical={done}"]
+    args = parse_dataclass(recipe.Args, reuse)
+    assert recipe.run_cell(args, "dp", "canonical", "canonical")["overall"] == 0.9
+    run["dp_inference_steps"] = None  # sampled with the model's 100 steps: not that cell
+    done.write_text(json.dumps({"args": run, "overall": 0.9, "machine": {"cuda": None}}))
+    with pytest.raises(SystemExit, match="other settings"):
+        recipe.run_cell(args, "dp", "canonical", "canonical")
+
+
 def test_paraphrase_cells_at_the_cpu_g4_preset_run_on_the_cpu(tmp_path):
     recipe = _recipe("paraphrases_metaworld")
     args = parse_dataclass(recipe.Args, ["--preset", "cpu_g4", "--out-dir", str(tmp_path)])
