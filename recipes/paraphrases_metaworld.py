@@ -13,7 +13,7 @@ For each variant (``t1``: the default DISC; ``win_only``: the WIN alone; ``film`
 each one ``recipes/bc_metaworld.py`` run (own subprocess, same demos, seed, steps and
 evaluation configurations). Diffusion Policy samples with ``--dp-inference-steps`` DDIM steps
 (10, as in the main comparison). At one thread a cell trains and evaluates in about 16 min
-(FiLM, HyperZero), 27 min (DISC, HyPoGen), 1.5 h (Octo-style) or 2 h (Diffusion Policy):
+(FiLM, HyperZero), 27 min (DISC, HyPoGen), 70 min (Octo-style) or 90 min (Diffusion Policy):
 
 =========================  ======================  ==============================
 cell                       trained on              evaluated on
