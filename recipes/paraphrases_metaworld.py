@@ -92,7 +92,8 @@ class Args:
     reuse: list[str] = arg(
         list,
         "VARIANT/TRAINED/EVALUATED=RESULTS.json: take a cell from an earlier bc_metaworld.py run "
-        "(e.g. the committed main result for t1/canonical/canonical)",
+        "(e.g. the committed main result for t1/canonical/canonical); a training cell must be "
+        "the run that trained its policy, not an --eval-only record",
     )
     out_dir: str = arg("runs/paraphrases", "per-cell logs and checkpoints")
     results: str = arg(
@@ -193,6 +194,15 @@ def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | N
             raise SystemExit(
                 f"--reuse {name}={reuse[name]} was trained with paraphrases={found[0]} and "
                 f"evaluated on {found[1]} instructions: not that cell."
+            )
+        if evaluated == "canonical" and run.get("eval_only"):
+            # an --eval-only record's training options are the defaults it was launched with,
+            # not how its policy was trained: comparing them would pass or fail by chance
+            raise SystemExit(
+                f"--reuse {name}={reuse[name]} is an --eval-only record (of "
+                f"{run.get('checkpoint')}): it says nothing of how that policy was trained. "
+                "Reuse the results file of the run that trained it, or drop the reuse to "
+                "train the cell here."
             )
         cmd = cell_command(args, variant, trained, evaluated)
         run = {**run, "preset": recorded_preset(record)}

@@ -393,6 +393,11 @@ def test_paraphrase_reuse_refuses_a_run_made_with_other_settings(tmp_path):
     done.write_text(json.dumps({"args": {**run, "steps": 3000}, "machine": {"cuda": None}}))
     with pytest.raises(SystemExit, match="other settings"):
         recipe.run_cell(args, "film", "canonical", "canonical")
+    # an evaluation of some policy file, launched with matching (ignored) training options
+    evaluated = {**run, "eval_only": True, "checkpoint": "film.safetensors"}
+    done.write_text(json.dumps({"args": evaluated, "overall": 0.9, "machine": {"cuda": None}}))
+    with pytest.raises(SystemExit, match="is an --eval-only record"):
+        recipe.run_cell(args, "film", "canonical", "canonical")
 
 
 def test_a_reused_heldout_cell_is_not_compared_on_how_its_policy_was_trained(tmp_path):
