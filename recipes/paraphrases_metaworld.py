@@ -86,6 +86,13 @@ class Args:
     dp_inference_steps: int = arg(
         10, "DDIM steps of the dp cells' evaluations (the main comparison's 10; 100 is ~10x slower)"
     )
+    eval_envs_per_task: int = arg(
+        1,
+        "bc_metaworld.py's --eval-envs-per-task for every cell: E configurations of a task "
+        "stepped together, the same episodes in fewer, bigger policy calls (Diffusion Policy's "
+        "evaluations: ~0.5x the policy time at E = 10; it draws other noise, deterministic "
+        "policies give the same outcomes)",
+    )
     seed: int = arg(0, "training seed")
     threads: int | None = arg(None, "torch CPU threads per run (1 when two jobs share 2 cores)")
     table_only: bool = arg(False, "only tabulate finished cells")
@@ -168,17 +175,21 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
             cmd += ["--paraphrases", "train"]
     if variant == "dp":  # every dp cell samples alike, so its evaluations pair
         cmd += ["--dp-inference-steps", str(args.dp_inference_steps)]
+    if args.eval_envs_per_task != 1:
+        cmd += ["--eval-envs-per-task", str(args.eval_envs_per_task)]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     return cmd
 
 
-#: bc_metaworld.py settings a reused cell may differ in: paths, speed, the device (the
-#: preset it resolves to is compared), the policy file
-#: an evaluation read, and the two axes the cell names itself (checked above)
+#: bc_metaworld.py settings a reused cell may differ in: paths, speed (envs stepped
+#: together: the same configurations), the device (the preset it resolves to is
+#: compared), the policy file an evaluation read, and the two axes the cell names itself
+#: (checked above)
 REUSE_SKIP = (
     "threads", "device", "progress", "out_dir", "results", "overwrite", "logger", "videos",
     "video_tasks", "checkpoint_every", "checkpoint", "eval_only", "paraphrases", "instructions",
+    "eval_envs_per_task",
 )  # fmt: skip
 
 

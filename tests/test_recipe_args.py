@@ -320,6 +320,13 @@ def test_paraphrase_cells_of_octo_and_dp_match_sizes_and_every_dp_cell_samples_a
     fewer = parse_dataclass(recipe.Args, ["--out-dir", str(tmp_path), "--dp-inference-steps", "4"])
     cmd = recipe.cell_command(fewer, "dp", "canonical", "heldout")
     assert cmd[cmd.index("--dp-inference-steps") + 1] == "4"
+    assert "--eval-envs-per-task" not in cmd  # the recipe's default: one env per task
+    batched = parse_dataclass(
+        recipe.Args, ["--out-dir", str(tmp_path), "--eval-envs-per-task", "10"]
+    )
+    for trained, evaluated in [("canonical", "heldout"), ("train", "canonical")]:
+        cmd = recipe.cell_command(batched, "dp", trained, evaluated)
+        assert cmd[cmd.index("--eval-envs-per-task") + 1] == "10"
 
 
 def test_a_reused_dp_run_must_have_sampled_with_the_cells_ddim_steps(tmp_path):
@@ -333,6 +340,9 @@ def test_a_reused_dp_run_must_have_sampled_with_the_cells_ddim_steps(tmp_path):
     done.write_text(json.dumps({"args": run, "overall": 0.9, "machine": {"cuda": None}}))
     reuse = ["--results", str(tmp_path / "t.json"), "--reuse", f"dp/canonical/canonical={done}"]
     args = parse_dataclass(recipe.Args, reuse)
+    assert recipe.run_cell(args, "dp", "canonical", "canonical")["overall"] == 0.9
+    batched = {**run, "eval_envs_per_task": 10}  # the same configurations, stepped ten at a time
+    done.write_text(json.dumps({"args": batched, "overall": 0.9, "machine": {"cuda": None}}))
     assert recipe.run_cell(args, "dp", "canonical", "canonical")["overall"] == 0.9
     run["dp_inference_steps"] = None  # sampled with the model's 100 steps: not that cell
     done.write_text(json.dumps({"args": run, "overall": 0.9, "machine": {"cuda": None}}))
