@@ -152,3 +152,27 @@ def test_ddp_two_cpu_processes(tmp_path):
     b = torch.load(tmp_path / "params_rank1.pt", weights_only=True)
     torch.testing.assert_close(a, b, rtol=0, atol=0)  # DDP keeps the replicas identical
     assert (tmp_path / "checkpoints" / "last").exists()  # rank 0 wrote the checkpoint
+
+
+def test_a_finished_run_resumed_keeps_its_training_stats(text_encoder, tmp_path):
+    """Re-running a finished training (to export or evaluate again) takes no step: its
+    train_stats.json keeps the last loss window and names the run that trained it."""
+    import json
+
+    from disc_modules.train.trainer import fit_and_save
+
+    def run(command: str):
+        torch.manual_seed(0)
+        policy = build_disc_policy(TINY, text_encoder, metaworld_obs_config(), 4, horizon=2)
+        cfg = TrainConfig(steps=6, batch_size=16, log_every=3, logger="none", progress=False)
+        build = {"note": command}
+        fit_and_save(policy, toy_data(), ["open the drawer", "push the puck"], cfg, tmp_path, build)
+        return json.loads((tmp_path / "train_stats.json").read_text())
+
+    trained = run("train")
+    assert trained["steps_run"] == 6 and trained["loss"] == trained["loss"]  # not NaN
+    again = run("again")
+    assert again["steps_run"] == 0 and again["loss"] == trained["loss"]
+    assert again["samples_per_s"] == trained["samples_per_s"] > 0
+    assert again["trained_by"]["utc_time"] == trained["utc_time"]
+    assert run("third")["trained_by"] == again["trained_by"]  # the trainer, not the last re-run

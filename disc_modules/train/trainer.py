@@ -444,6 +444,7 @@ class BCTrainer:
         c = self.config
         torch.manual_seed(c.seed + self.rank)
         resumed = self.maybe_resume()
+        start_step = self.progress.step
         self.policy.train()
         bar = tqdm(
             total=c.steps,
@@ -479,7 +480,9 @@ class BCTrainer:
         bar.close()
         self.save()
         stats.update(
-            train_loop_seconds=self.progress.seconds, train_loop_complete=self.progress.complete
+            train_loop_seconds=self.progress.seconds,
+            train_loop_complete=self.progress.complete,
+            steps_run=self.progress.step - start_step,
         )
         return stats
 
@@ -572,5 +575,14 @@ def fit_and_save(
     from disc_modules.provenance import provenance
 
     record = {**provenance(), **stats, "config": asdict(config), "diagnostics": trainer.diagnostics}
-    atomic_write_text(Path(out_dir) / "train_stats.json", json.dumps(record, indent=1))
+    previous = Path(out_dir) / "train_stats.json"
+    if stats["steps_run"] == 0 and previous.exists():
+        # a finished run resumed (to export or evaluate again) took no step: keep the last
+        # window its training measured, and who trained it, not an empty window
+        old = json.loads(previous.read_text())
+        record.update({k: old[k] for k in ("loss", "samples_per_s") if k in old})
+        record["trained_by"] = old.get("trained_by") or {
+            k: old[k] for k in ("command", "git_commit", "utc_time") if k in old
+        }
+    atomic_write_text(previous, json.dumps(record, indent=1))
     return path
