@@ -161,6 +161,12 @@ def _seed_list(seeds: list[int]) -> str:
     return ", ".join(str(s) for s in seeds) if seeds else "none"
 
 
+def _seeds_of(*diffs: dict | None) -> str:
+    """The seeds of a row's differences: once if they agree, else per column (``a / b``)."""
+    per = [_seed_list(d["seeds"]) if d else "none" for d in diffs]
+    return per[0] if len(set(per)) == 1 else " / ".join(per)
+
+
 def pooled_cells(tables: SeedTables, variant: str) -> dict:
     """Per cell, the pooled success over the seeds that ran it."""
     out = {}
@@ -280,16 +286,16 @@ def main(argv=None) -> dict:
                 for cell in (("train", "heldout"), ("train", "canonical"), ("canonical", "heldout"))
             }
             vs = entry[f"{args.reference}_minus_this"]
-            shared = sorted({s for d in vs.values() if d for s in d["seeds"]})
             pairs.append(
                 f"| {NAMES.get(variant, variant)} | {_signed(vs['train/heldout'])} | "
                 f"{_signed(vs['train/canonical'])} | {_signed(vs['canonical/heldout'])} | "
-                f"{_seed_list(shared)} |"
+                f"{_seeds_of(vs['train/heldout'], vs['train/canonical'], vs['canonical/heldout'])} |"
             )
         record["variants"][variant] = entry
     gains = [
         f"| {NAMES.get(v, v)} | {_signed(e['paraphrase_gain_heldout'])} | "
-        f"{_signed(e['paraphrase_gain_canonical'])} |"
+        f"{_signed(e['paraphrase_gain_canonical'])} | "
+        f"{_seeds_of(e['paraphrase_gain_heldout'], e['paraphrase_gain_canonical'])} |"
         for v, e in record["variants"].items()
     ]
     settings = first["settings"]
@@ -309,14 +315,14 @@ def main(argv=None) -> dict:
         "",
         "What paraphrase training changes (50 paraphrases / task minus canonical only):",
         "",
-        "| policy | on held-out wording | on canonical instructions |",
-        "|---|---|---|",
+        "| policy | on held-out wording | on canonical instructions | seeds |",
+        "|---|---|---|---|",
         *gains,
         "",
         f"{reference} minus each policy, paired seed by seed:",
         "",
         "| policy | held-out, paraphrase-trained | canonical, paraphrase-trained "
-        "| held-out, canonical-only | seeds |",
+        "| held-out, canonical-only | seeds (per column where they differ) |",
         "|---|---|---|---|---|",
         *pairs,
         "",

@@ -102,6 +102,9 @@ def test_pooled_cells_and_pairs_are_the_stats_of_the_named_files(tmp_path):
     assert vs["difference"] == pytest.approx(one["difference"])
     md = out.with_suffix(".md").read_text()
     assert "| Octo-style | canonical only |" in md and "| 0 |" in md
+    # a row's seeds are named once where its columns agree, per column where they differ
+    assert pooled._seeds_of({"seeds": [0, 1]}, {"seeds": [0, 1]}) == "0, 1"
+    assert pooled._seeds_of({"seeds": [0]}, None, {"seeds": [0, 1]}) == "0 / none / 0, 1"
     assert out.with_suffix(".png").stat().st_size > 0
     with pytest.raises(SystemExit, match="already exists"):  # a result is not replaced unasked
         pooled.main([*argv, "--results", str(out)])
