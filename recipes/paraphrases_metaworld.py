@@ -89,9 +89,8 @@ class Args:
     eval_envs_per_task: int = arg(
         1,
         "bc_metaworld.py's --eval-envs-per-task for every cell: E configurations of a task "
-        "stepped together, the same episodes in fewer, bigger policy calls (Diffusion Policy's "
-        "evaluations: ~0.5x the policy time at E = 10; it draws other noise, deterministic "
-        "policies give the same outcomes)",
+        "stepped together, the same episodes in fewer, bigger policy calls (pays for Diffusion "
+        "Policy, which draws other noise; deterministic policies give the same outcomes)",
     )
     seed: int = arg(0, "training seed")
     threads: int | None = arg(None, "torch CPU threads per run (1 when two jobs share 2 cores)")
