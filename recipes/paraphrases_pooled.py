@@ -123,11 +123,6 @@ class SeedTables:
     def seeds(self) -> list[int]:
         return list(self.summaries)
 
-    def _summary_cell(self, seed: int, variant: str, trained: str, evaluated: str) -> dict | None:
-        """A cell's entry in a seed's summary (``None``: not run at that seed)."""
-        entry = self.summaries[seed][1]["variants"].get(variant)
-        return (entry and entry["cells"].get(f"{trained}/{evaluated}")) or None
-
     def cell(self, seed: int, variant: str, trained: str, evaluated: str) -> dict | None:
         """The results record of one cell at one seed (``None``: not run at that seed)."""
         path = self.files(seed, variant, trained, evaluated)
@@ -139,7 +134,8 @@ class SeedTables:
 
     def files(self, seed: int, variant: str, trained: str, evaluated: str) -> str | None:
         """The results file of one cell at one seed (``None``: not run at that seed)."""
-        cell = self._summary_cell(seed, variant, trained, evaluated)
+        entry = self.summaries[seed][1]["variants"].get(variant)
+        cell = entry and entry["cells"].get(f"{trained}/{evaluated}")
         return cell["results_file"] if cell else None
 
     def seeds_with(self, *needs: tuple[str, tuple[str, str]]) -> list[int]:
