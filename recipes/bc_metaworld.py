@@ -32,7 +32,7 @@ from disc_modules.cli import arg, device_type, parse_dataclass  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.data.chunks import add_action_chunks  # noqa: E402
 from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
-from disc_modules.data.paraphrases import instruction_set  # noqa: E402
+from disc_modules.data.paraphrases import INSTRUCTION_SETS, instruction_set  # noqa: E402
 from disc_modules.envs.metaworld import (  # noqa: E402
     MetaWorldConfig,
     check_tasks,
@@ -126,9 +126,10 @@ class Args:
     )
     instructions: str = arg(
         "canonical",
-        "instructions at evaluation: canonical, the training paraphrases, or the 10 held-out "
-        "ones (episode k uses string k mod 10)",
-        choices=["canonical", "train", "heldout"],
+        "instructions at evaluation: canonical, the training paraphrases, the 10 held-out "
+        "ones in the training style (episode k uses string k mod 10), or the 8 novel ones "
+        "that differ by construction (k mod 8; disc_modules/data/novel_wording.py)",
+        choices=list(INSTRUCTION_SETS),
     )
     #: 20,000 since seeds 0-2 at cpu_g4 pooled 96.1% against 93.8% at 10,000, and the whole
     #: default run took 52.5 min on a quiet 2-core CPU (docs/metaworld.md)

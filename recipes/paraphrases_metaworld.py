@@ -22,9 +22,12 @@ cell                       trained on              evaluated on
 ``V/canonical/heldout``    canonical instructions  the 10 held-out paraphrases
 ``V/train/canonical``      50 paraphrases / task   canonical
 ``V/train/heldout``        50 paraphrases / task   the 10 held-out paraphrases
+``V/T/novel``              either                  the 8 novel strings per task
 =========================  ======================  ==============================
 
-A held-out cell evaluates its training cell's exported policy (``--eval-only``); for a
+The novel strings differ from training by construction (held-out templates, verbs and
+nouns; ``disc_modules/data/novel_wording.py``); the table also gives their success per
+category (verb, object noun, structure, added clause). A held-out or novel cell evaluates its training cell's exported policy (``--eval-only``); for a
 ``--reuse``d training cell, the policy file that run recorded.
 The table gives success with a 95% bootstrap interval over the 900 episodes and
 paired differences on the shared configurations: held-out minus canonical for each
@@ -53,6 +56,7 @@ from disc_modules.cli import (  # noqa: E402
     same_recipe_settings,
 )
 from disc_modules.console import plain_logs  # noqa: E402
+from disc_modules.data.novel_wording import CATEGORIES, category_success  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
 from disc_modules.presets import recorded_preset, runner_device  # noqa: E402
@@ -67,7 +71,7 @@ DISC_VARIANTS: dict[str, list[str]] = {"t1": [], "win_only": ["--num-steps", "0"
 BASELINE_VARIANTS = ("film", "hyperzero", "hypogen", "octo", "dp")
 VARIANTS = (*DISC_VARIANTS, *BASELINE_VARIANTS)
 TRAININGS = ("canonical", "train")
-EVALUATIONS = ("canonical", "heldout")
+EVALUATIONS = ("canonical", "heldout", "novel")
 
 
 @dataclass
@@ -94,6 +98,10 @@ class Args:
     )
     seed: int = arg(0, "training seed")
     threads: int | None = arg(None, "torch CPU threads per run (1 when two jobs share 2 cores)")
+    trainings: list[str] = arg(
+        lambda: list(TRAININGS),
+        f"which trainings' cells to run or reuse, from {list(TRAININGS)} (the table has all)",
+    )
     table_only: bool = arg(False, "only tabulate finished cells")
     reuse: list[str] = arg(
         list,
@@ -145,7 +153,7 @@ def cell_path(args: Args, variant: str, trained: str, evaluated: str) -> Path:
     name = f"{variant}_trained_{'paraphrases' if trained == 'train' else 'canonical'}"
     return (
         Path(args.results).with_suffix("")
-        / f"{name}{'_heldout' if evaluated == 'heldout' else ''}.json"
+        / f"{name}{'' if evaluated == 'canonical' else '_' + evaluated}.json"
     )
 
 
@@ -158,9 +166,9 @@ def cell_command(args: Args, variant: str, trained: str, evaluated: str) -> list
         "--no-progress",
         "--results", str(cell_path(args, variant, trained, evaluated)),
     ]  # fmt: skip
-    if evaluated == "heldout":  # the training cell's exported policy on held-out strings
+    if evaluated != "canonical":  # the training cell's exported policy on other strings
         cmd += ["--eval-only", "--checkpoint", str(trained_policy(args, variant, trained))]
-        cmd += ["--instructions", "heldout", "--out-dir", str(out_dir / "heldout")]
+        cmd += ["--instructions", evaluated, "--out-dir", str(out_dir / evaluated)]
     else:
         cmd += ["--steps", str(args.steps), "--warmup-steps", str(args.warmup_steps)]
         cmd += [
@@ -193,7 +201,8 @@ REUSE_SKIP = (
 
 
 def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | None:
-    """A cell's results record: reused, existing, or run now (``None``: not run, table only)."""
+    """A cell's results record: reused, existing, or run now (``None``: not run: table only,
+    or a training left out of ``--trainings``)."""
     name = f"{variant}/{trained}/{evaluated}"
     reuse = _reused(args)
     if name in reuse:
@@ -218,7 +227,7 @@ def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | N
         run = {**run, "preset": recorded_preset(record)}
         # a held-out cell is an --eval-only of a policy file: how that file was trained is not its
         # setting
-        skip = REUSE_SKIP + (TRAINING_SETTINGS if evaluated == "heldout" else ())
+        skip = REUSE_SKIP + (TRAINING_SETTINGS if evaluated != "canonical" else ())
         if not same_recipe_settings(RECIPE, run, cmd, skip):
             raise SystemExit(
                 f"--reuse {name}={reuse[name]} was run with other settings than this cell "
@@ -229,7 +238,7 @@ def run_cell(args: Args, variant: str, trained: str, evaluated: str) -> dict | N
     path = cell_path(args, variant, trained, evaluated)
     if path.exists():
         return json.loads(path.read_text())
-    if args.table_only:
+    if args.table_only or trained not in args.trainings:
         return None
     cmd = cell_command(args, variant, trained, evaluated)
     log = Path(args.out_dir) / f"{cell_path(args, variant, trained, evaluated).stem}.log"
@@ -261,7 +270,10 @@ def main(argv=None) -> dict:
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"Unknown variants {unknown}; choose from {list(VARIANTS)}.")
-    cells, rows, summary = {}, [], {}
+    unknown = [t for t in args.trainings if t not in TRAININGS]
+    if unknown:
+        raise SystemExit(f"Unknown trainings {unknown}; choose from {list(TRAININGS)}.")
+    cells, rows, category_rows, summary = {}, [], [], {}
     for variant in args.variants:
         for trained in TRAININGS:
             for evaluated in EVALUATIONS:
@@ -271,9 +283,19 @@ def main(argv=None) -> dict:
         for trained in TRAININGS:
             gap, paired = _diff(c[trained, "heldout"], c[trained, "canonical"])
             entry[f"heldout_minus_canonical_trained_{trained}"] = paired
+            novel_gap, paired = _diff(c[trained, "novel"], c[trained, "canonical"])
+            entry[f"novel_minus_canonical_trained_{trained}"] = paired
             cols = [_pct(c[trained, e]) if c[trained, e] else "-" for e in EVALUATIONS]
             label = "50 paraphrases / task" if trained == "train" else "canonical only"
-            rows.append(f"| {variant} | {label} | {cols[0]} | {cols[1]} | {gap} |")
+            rows.append(f"| {variant} | {label} | {' | '.join(cols)} | {gap} | {novel_gap} |")
+            if c[trained, "novel"] is not None:
+                by_category = category_success(c[trained, "novel"])
+                entry[f"novel_by_category_trained_{trained}"] = by_category
+                category_rows.append(
+                    f"| {variant} | {label} | "
+                    + " | ".join(f"{100 * by_category[k]['success']:.1f}" for k in CATEGORIES)
+                    + " |"
+                )
         buys, paired = _diff(c["train", "heldout"], c["canonical", "heldout"])
         entry["paraphrase_training_gain_on_heldout"] = paired
         entry["cells"] = {
@@ -291,7 +313,7 @@ def main(argv=None) -> dict:
             for t in TRAININGS
             for e in EVALUATIONS
         }
-        rows.append(f"| {variant} | paraphrase training gain on held-out | | {buys} | |")
+        rows.append(f"| {variant} | paraphrase training gain on held-out | | {buys} | | | |")
         summary[variant] = entry
     out = Path(args.results)
     record = {**started, "settings": asdict(args), "seeds": {"train_seed": args.seed}}
@@ -313,9 +335,18 @@ def main(argv=None) -> dict:
             else ""
         ),
         "",
-        "| variant | trained on | canonical | held-out | held-out minus canonical |",
-        "|---|---|---|---|---|",
+        "| variant | trained on | canonical | held-out | novel | held-out minus canonical "
+        "| novel minus canonical |",
+        "|---|---|---|---|---|---|---|",
         *rows,
+        "",
+        "Novel wording: 8 strings per task that differ from training by construction (held-out "
+        "templates, verbs and nouns; `disc_modules/data/novel_wording.py`), two per category; "
+        "success in % per category (225 episodes each):",
+        "",
+        "| variant | trained on | " + " | ".join(CATEGORIES) + " |",
+        "|---|---|" + "---|" * len(CATEGORIES),
+        *category_rows,
         "",
         provenance_line(started),
         f"Per-cell commands and per-task results: `{out.with_suffix('')}/` and the files the "

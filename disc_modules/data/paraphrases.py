@@ -8,7 +8,11 @@ evaluates with:
 
 * ``"canonical"`` -- the one instruction per task of ``metaworld_tasks.json``;
 * ``"train"`` -- the training paraphrases (50; shared scene: 12);
-* ``"heldout"`` -- the held-out paraphrases (10; shared scene: 3), never seen in training.
+* ``"heldout"`` -- the held-out paraphrases (10; shared scene: 3), never seen in training,
+  written in the training strings' style;
+* ``"novel"`` -- 8 held-out strings per task that differ from training *by construction*
+  (held-out templates, verbs and nouns; :mod:`disc_modules.data.novel_wording`), two per
+  category, episode ``k`` using string ``k mod 8``.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from importlib import resources
 
 __all__ = ["INSTRUCTION_SETS", "load_paraphrases", "instruction_set", "normalise_instruction"]
 
-INSTRUCTION_SETS = ("canonical", "train", "heldout")
+INSTRUCTION_SETS = ("canonical", "train", "heldout", "novel")
 
 
 @lru_cache(maxsize=1)
@@ -47,6 +51,15 @@ def instruction_set(task: str, which: str) -> list[str]:
         )
     if which == "canonical":
         return [task_instruction(task)]
+    if which == "novel":
+        from disc_modules.data.novel_wording import load_novel_wording
+
+        novel = load_novel_wording()
+        if task not in novel:
+            raise ValueError(
+                f"No novel wording for task {task!r}; tasks: {', '.join(sorted(novel))}."
+            )
+        return [s["text"] for s in novel[task]]
     table = load_paraphrases()
     if task not in table:
         raise ValueError(f"No paraphrases for task {task!r}; tasks: {', '.join(sorted(table))}.")
