@@ -131,8 +131,9 @@ def _reused(args: Args) -> dict[str, str]:
 
 
 def trained_policy(args: Args, variant: str, trained: str) -> Path:
-    """The policy file a held-out cell evaluates: its training cell's, or the policy file
-    that a ``--reuse``d training cell recorded."""
+    """The policy file a held-out or novel cell evaluates: the one that its training cell
+    (``--reuse``d, or the results file at its place) recorded, found by SHA-256 among the
+    committed copies when the recorded path is gone; else where that cell will write it."""
     reused = _reused(args).get(f"{variant}/{trained}/canonical")
     if reused:
         record = json.loads(Path(reused).read_text())
@@ -143,6 +144,15 @@ def trained_policy(args: Args, variant: str, trained: str) -> Path:
                 f"--reuse {variant}/{trained}/canonical={reused}: {err} The held-out cell would "
                 f"evaluate another policy or none; reuse {variant}/{trained}/heldout as well, "
                 "or drop the reuse to train here."
+            ) from None
+    trained_cell = cell_path(args, variant, trained, "canonical")
+    if trained_cell.exists():  # the file that cell's run exported (or a committed copy of it)
+        try:
+            return recorded_policy_file(json.loads(trained_cell.read_text()), trained_cell)
+        except PolicyFileError as err:
+            raise SystemExit(
+                f"{variant}/{trained}/canonical ({trained_cell}): {err} Its evaluations on "
+                "other wording would evaluate another policy or none."
             ) from None
     out_dir = Path(args.out_dir) / (variant if trained == "train" else f"{variant}_canonical")
     return out_dir / "policy.safetensors"

@@ -288,7 +288,9 @@ def test_paraphrase_cells_of_a_baseline_train_at_the_matched_width(tmp_path):
     from disc_modules.policies import matched_sizes
 
     recipe = _recipe("paraphrases_metaworld")
-    args = parse_dataclass(recipe.Args, ["--out-dir", str(tmp_path)])
+    args = parse_dataclass(
+        recipe.Args, ["--out-dir", str(tmp_path), "--results", str(tmp_path / "p.json")]
+    )
     width, _ = matched_sizes("cpu", "metaworld_state")["film"]
     train = recipe.cell_command(args, "film", "train", "canonical")
     at = train.index("--policy")
@@ -305,7 +307,9 @@ def test_paraphrase_cells_of_octo_and_dp_match_sizes_and_every_dp_cell_samples_a
     from disc_modules.policies import matched_sizes
 
     recipe = _recipe("paraphrases_metaworld")
-    args = parse_dataclass(recipe.Args, ["--out-dir", str(tmp_path)])
+    args = parse_dataclass(
+        recipe.Args, ["--out-dir", str(tmp_path), "--results", str(tmp_path / "p.json")]
+    )
     sizes = matched_sizes("cpu", "metaworld_state")
     for variant in ("octo", "dp"):
         cmd = recipe.cell_command(args, variant, "train", "canonical")
@@ -696,3 +700,29 @@ def _asdict_args(args) -> dict:
     from dataclasses import asdict
 
     return json.loads(json.dumps(asdict(args)))
+
+
+def test_novel_cell_evaluates_the_policy_its_training_cell_recorded(tmp_path):
+    from disc_modules.guards import file_sha256
+
+    recipe = _recipe("paraphrases_metaworld")
+    args = parse_dataclass(
+        recipe.Args, ["--out-dir", str(tmp_path / "runs"), "--results", str(tmp_path / "p.json")]
+    )
+    policy = tmp_path / "elsewhere" / "film.safetensors"
+    policy.parent.mkdir()
+    policy.write_bytes(b"a trained policy")
+    trained = recipe.cell_path(args, "film", "train", "canonical")
+    trained.parent.mkdir(parents=True)
+    record = {"checkpoint": str(policy), "checkpoint_sha256": file_sha256(policy)}
+    trained.write_text(json.dumps(record))
+    novel = recipe.cell_command(args, "film", "train", "novel")
+    assert novel[novel.index("--checkpoint") + 1] == str(policy)
+    assert novel[novel.index("--instructions") + 1] == "novel"
+    assert (
+        recipe.cell_path(args, "film", "train", "novel").name
+        == "film_trained_paraphrases_novel.json"
+    )
+    policy.write_bytes(b"replaced since")  # another policy than the one the cell recorded
+    with pytest.raises(SystemExit, match="would evaluate another policy"):
+        recipe.cell_command(args, "film", "train", "novel")
