@@ -6,6 +6,11 @@ settings are checked against a schema, the model is first built on the
 tensors before anything is allocated, and no path stored in the file is
 opened (the text encoder and any pretrained vision weights come from the
 caller; the encoder is checked against the one the policy was trained with).
+
+DISC policies are also saved as a Hugging Face-style directory
+(:meth:`disc_modules.policy.DISCPolicy.save_pretrained`: ``config.json`` +
+``model.safetensors``), which reuses this module's checks;
+:meth:`~disc_modules.policy.DISCPolicy.from_pretrained` reads both formats.
 """
 
 from __future__ import annotations
@@ -58,16 +63,9 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
             "text_model", "instruction_style", "train_seed"}``; the observation-encoder config and
             the text encoder's fingerprint are taken from the policy.
     """
-    from torch.nn.utils import parametrize
-
     from disc_modules.policies import policy_revision
 
-    if any(parametrize.is_parametrized(m) for m in policy.modules()):
-        raise ValueError(
-            "The policy has parametrized weights (LoRA adapters?); fold them in with "
-            "disc_modules.baselines.merge_lora(policy) before save_policy, so the file "
-            "loads into the plain architecture."
-        )
+    _refuse_parametrized(policy)
     path = Path(path)
     meta = dict(build, obs_config=asdict(policy.obs_encoder.config))
     if build.get("policy") == "octo":  # which attention rules the weights were trained under
@@ -81,6 +79,17 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
     save_model(policy, str(tmp), metadata={_BUILD_KEY: json.dumps(meta)})
     os.replace(tmp, path)
     return path
+
+
+def _refuse_parametrized(policy) -> None:
+    from torch.nn.utils import parametrize
+
+    if any(parametrize.is_parametrized(m) for m in policy.modules()):
+        raise ValueError(
+            "The policy has parametrized weights (LoRA adapters?); fold them in with "
+            "disc_modules.baselines.merge_lora(policy) before saving it, so the file "
+            "loads into the plain architecture."
+        )
 
 
 def recorded_policy_file(
@@ -180,20 +189,12 @@ def read_build(path: str | Path) -> dict:
     Raises:
         PolicyFileError: not written by :func:`save_policy`, or settings outside the schema.
     """
-    from safetensors import safe_open
-
     from disc_modules.hyper import HyperConfig
     from disc_modules.policies import POLICIES
     from disc_modules.presets import PRESETS
 
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"No policy file at {path}.")
-    try:
-        with safe_open(str(path), "pt") as f:
-            meta = f.metadata() or {}
-    except Exception as err:  # safetensors raises its own error types
-        raise PolicyFileError(f"{path} is not a safetensors file: {err}") from err
+    meta = _read_metadata(path)
     if _BUILD_KEY not in meta:
         raise PolicyFileError(
             f"{path} was not written by disc_modules.io.save_policy (no '{_BUILD_KEY}' metadata)."
@@ -232,6 +233,25 @@ def read_build(path: str | Path) -> dict:
     return build
 
 
+def _read_metadata(path: str | Path) -> dict:
+    """The string metadata of a safetensors file (reads only its header).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        PolicyFileError: not a safetensors file.
+    """
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"No policy file at {path}.")
+    try:
+        with safe_open(str(path), "pt") as f:
+            return f.metadata() or {}
+    except Exception as err:  # safetensors raises its own error types
+        raise PolicyFileError(f"{path} is not a safetensors file: {err}") from err
+
+
 def _check_positive_int(value, key: str, path: Path) -> None:
     # bool is an int subclass: a JSON ``true`` is not a count
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -243,6 +263,12 @@ def _obs_config(build: dict) -> ObsEncoderConfig:
     obs["image_keys"] = tuple(tuple(k) if isinstance(k, list) else k for k in obs["image_keys"])
     if isinstance(obs.get("state_key"), list):
         obs["state_key"] = tuple(obs["state_key"])
+    if isinstance(obs.get("augment"), dict):
+        from disc_modules.augment import AugmentConfig
+
+        obs["augment"] = AugmentConfig(
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in obs["augment"].items()}
+        )
     # A path inside a file is never followed: every weight is in the file itself.
     obs["pretrained_weights"] = None
     return ObsEncoderConfig(**obs)
@@ -269,23 +295,30 @@ def _check_text_encoder(build: dict, text_encoder: FrozenTextEncoder, path) -> N
     recorded = build.get("text_encoder")
     if recorded is None:  # written before fingerprints were recorded: the shapes still check
         return
+    _check_fingerprint(recorded, text_encoder, path, build.get("text_model"))
+
+
+def _check_fingerprint(
+    recorded: dict, text_encoder: FrozenTextEncoder, path, text_model: str | None
+) -> None:
+    """Refuse ``text_encoder`` unless its fingerprint matches the ``recorded`` one.
+
+    ``text_model``: what the file says it was trained with (``None``: the packaged MiniLM).
+    """
     mine = text_encoder.fingerprint
     diff = [k for k in recorded if recorded[k] != mine.get(k)]
     if diff:
-        trained = build.get("text_model") or "the packaged all-MiniLM-L6-v2"
+        trained = text_model or "the packaged all-MiniLM-L6-v2"
         raise PolicyFileError(
             f"{path} was trained with another text encoder ({trained}); the one given differs in "
             f"{diff}. Pass the encoder it was trained with (--text-model PATH in the recipes)."
         )
 
 
-def _check_shapes(skeleton, path) -> None:
-    from safetensors import safe_open
-
-    state = skeleton.state_dict(keep_vars=True)
+def _shape_problems(state: dict, stored: dict) -> str:
+    """What differs between a module's ``state_dict(keep_vars=True)`` and the tensor shapes
+    ``stored`` in a file (``{name: shape}``); ``""`` when they fit."""
     expected = {k: tuple(v.shape) for k, v in state.items()}
-    with safe_open(str(path), "pt") as f:
-        stored = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     # save_model stores a tensor tied across modules (refinement steps sharing one set of
     # blocks, --share-steps) once, under one of its names: any of them counts
     names_of: dict[int, set[str]] = {}
@@ -296,21 +329,33 @@ def _check_shapes(skeleton, path) -> None:
     )
     extra = sorted(set(stored) - set(expected))
     wrong = sorted(k for k in set(expected) & set(stored) if expected[k] != stored[k])
-    if missing or extra or wrong:
-        detail = "; ".join(
-            part
-            for part in (
-                f"missing {missing[:3]}" if missing else "",
-                f"unexpected {extra[:3]}" if extra else "",
-                "shape of " + ", ".join(f"{k} {stored[k]} vs {expected[k]}" for k in wrong[:3])
-                if wrong
-                else "",
-            )
-            if part
+    return "; ".join(
+        part
+        for part in (
+            f"missing {missing[:3]}" if missing else "",
+            f"unexpected {extra[:3]}" if extra else "",
+            "shape of " + ", ".join(f"{k} {stored[k]} vs {expected[k]}" for k in wrong[:3])
+            if wrong
+            else "",
         )
+        if part
+    )
+
+
+def _check_shapes(
+    skeleton, path, described_by: str = "its settings describe", edited: str = "its metadata"
+) -> None:
+    """Refuse a file whose tensors do not fit ``skeleton`` (built on the meta device from
+    the settings) before any real tensor is allocated."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        stored = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    detail = _shape_problems(skeleton.state_dict(keep_vars=True), stored)
+    if detail:
         raise PolicyFileError(
-            f"{path}: its tensors do not fit the architecture its settings describe ({detail}); "
-            "the file is corrupt or its metadata was edited."
+            f"{path}: its tensors do not fit the architecture {described_by} ({detail}); "
+            f"the file is corrupt or {edited} was edited."
         )
 
 

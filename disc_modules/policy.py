@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import os
+import warnings
+from dataclasses import replace
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -10,6 +14,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from disc_modules.configuration import ACTIVATIONS as _ACTIVATIONS
+from disc_modules.configuration import ConfigError, DISCConfig, TargetMLPConfig
 from disc_modules.hyper.policy import HyperConfig, HyperPolicy
 from disc_modules.keys import (
     ACTION_CHUNK_KEY,
@@ -19,7 +25,7 @@ from disc_modules.keys import (
     TASK_MASK_KEY,
     TASK_TOKENS_KEY,
 )
-from disc_modules.language import FrozenTextEncoder
+from disc_modules.language import FrozenTextEncoder, TextEncoderConfig, default_text_model_path
 from disc_modules.target import TargetApply, TargetSpec
 from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
 
@@ -30,24 +36,6 @@ __all__ = [
     "read_instructions",
     "unique_instructions",
 ]
-
-
-@dataclass
-class TargetMLPConfig:
-    """The generated target policy: a plain MLP.
-
-    Attributes:
-        hidden: width of every hidden layer (paper: 320).
-        depth: number of Linear layers (paper: 5, i.e. 4 hidden layers).
-        activation: ``"relu"`` (paper), ``"gelu"`` or ``"silu"``.
-    """
-
-    hidden: int = 320
-    depth: int = 5
-    activation: str = "relu"
-
-
-_ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "silu": nn.SiLU}
 
 
 def make_target_mlp(
@@ -175,6 +163,10 @@ class DISCPolicy(TensorDictModuleBase):
         self.per_sample_generation = False
         #: instructions generated per call when gradients are off (see :meth:`generate`)
         self.generation_chunk = 8
+        #: the :class:`~disc_modules.configuration.DISCConfig` this policy was built from
+        #: (set by :meth:`from_config` and :meth:`build`; ``None`` for a policy assembled
+        #: from parts, e.g. the HyperZero / HyPoGen baselines)
+        self.config: DISCConfig | None = None
 
     @property
     def spec(self) -> TargetSpec:
@@ -271,10 +263,316 @@ class DISCPolicy(TensorDictModuleBase):
         target: TargetMLPConfig | None = None,
         hyper: HyperConfig | None = None,
     ) -> DISCPolicy:
-        """Assemble a policy from configs (the presets call this)."""
-        obs_encoder = ObservationEncoder(obs_config)
-        mlp = make_target_mlp(obs_encoder.feature_dim, action_dim * horizon, target)
-        hyper_cfg = hyper or HyperConfig()
-        hyper_cfg = HyperConfig(**{**hyper_cfg.__dict__, "task_dim": text_encoder.feature_dim})
-        hp = HyperPolicy.from_config(TargetSpec.from_module(mlp), hyper_cfg)
-        return cls(hp, obs_encoder, text_encoder, action_dim, horizon)
+        """Assemble a policy from configs (the presets call this).
+
+        ``hyper.task_dim`` is taken from ``text_encoder``; the policy's :attr:`config`
+        names the encoder by where it was loaded from (``text.model=None`` for the
+        packaged MiniLM).
+        """
+        hyper_cfg = replace(hyper or HyperConfig(), task_dim=text_encoder.feature_dim)
+        config = DISCConfig(
+            text=text_config_of(text_encoder),
+            obs=obs_config,
+            hyper=hyper_cfg,
+            target=target or TargetMLPConfig(),
+            action_dim=action_dim,
+            horizon=horizon,
+        )
+        return cls.from_config(config, text_encoder)
+
+    @classmethod
+    def from_config(
+        cls, config: DISCConfig, text_encoder: FrozenTextEncoder | None = None
+    ) -> DISCPolicy:
+        """A new (randomly initialised) policy of ``config``.
+
+        Args:
+            config: the :class:`~disc_modules.configuration.DISCConfig`.
+            text_encoder: the frozen encoder; ``None`` loads the one ``config.text``
+                names (the packaged MiniLM by default).
+
+        Raises:
+            ConfigError: an invalid config, or an encoder whose token width is not
+                ``config.hyper.task_dim`` or whose ``max_length`` is not
+                ``config.text.max_length``.
+        """
+        config = DISCConfig.from_dict(config.to_dict())  # validated, and a copy of its own
+        if text_encoder is None:
+            text_encoder = FrozenTextEncoder.from_config(config.text)
+        if text_encoder.feature_dim != config.hyper.task_dim:
+            raise ConfigError(
+                f"hyper.task_dim: {config.hyper.task_dim} but the text encoder "
+                f"({text_encoder.name}) gives {text_encoder.feature_dim}-dim tokens; set "
+                f"hyper.task_dim={text_encoder.feature_dim} (from_preset(..., "
+                f"task_dim={text_encoder.feature_dim})) or pass the encoder the config names."
+            )
+        length = getattr(text_encoder, "max_length", config.text.max_length)
+        if length != config.text.max_length:
+            raise ConfigError(
+                f"text.max_length: {config.text.max_length} but the text encoder reads "
+                f"{length} tokens; set text.max_length={length} or load the encoder with "
+                f"FrozenTextEncoder.from_config(config.text)."
+            )
+        obs_encoder = ObservationEncoder(config.obs)
+        mlp = make_target_mlp(
+            obs_encoder.feature_dim, config.action_dim * config.horizon, config.target
+        )
+        hp = HyperPolicy.from_config(TargetSpec.from_module(mlp), config.hyper)
+        policy = cls(hp, obs_encoder, text_encoder, config.action_dim, config.horizon)
+        policy.config = config
+        return policy
+
+    # ------------------------------------------------------ save / load
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` and ``model.safetensors`` into ``directory``.
+
+        Each file is written under a temporary name and moved into place
+        (``os.replace``), so a reader sees an old or a new file, never a partial one;
+        the weights are replaced first, the config last. The weights file's metadata
+        records the text encoder's fingerprint (checked by :meth:`from_pretrained`);
+        the text encoder's own weights are not saved.
+
+        Returns:
+            ``directory``.
+
+        Raises:
+            ValueError: the policy has no :attr:`config` (assembled from parts: use
+                :func:`disc_modules.io.save_policy`), or LoRA-parametrized weights.
+            ConfigError: its config no longer describes its modules (edited after
+                the build).
+        """
+        from safetensors.torch import save_model
+
+        from disc_modules import io
+        from disc_modules.guards import _file_mode, atomic_write_text
+        from disc_modules.policies import policy_revision
+
+        if self.config is None:
+            raise ValueError(
+                "This policy has no DISCConfig (it was assembled from parts, e.g. a "
+                "HyperZero / HyPoGen baseline); save it with disc_modules.io.save_policy."
+            )
+        io._refuse_parametrized(self)
+        config_text = self.config.to_json()
+        with torch.device("meta"), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="ObservationEncoder: no pretrained")
+            skeleton = type(self).from_config(self.config, self.text_encoder)
+        mine = {k: tuple(v.shape) for k, v in self.state_dict().items()}
+        problems = io._shape_problems(skeleton.state_dict(keep_vars=True), mine)
+        if problems:
+            raise ConfigError(
+                f"config: it no longer describes this policy's modules ({problems}); "
+                "was policy.config edited after the build?"
+            )
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        # one metadata entry: safetensors writes several in a random order, and a release
+        # rewritten from the same tensors should be the same bytes
+        record = {
+            "version": PRETRAINED_FORMAT_VERSION,
+            "policy_revision": policy_revision("disc"),
+            "text_encoder": self.text_encoder.fingerprint,
+        }
+        metadata = {PRETRAINED_FORMAT_KEY: json.dumps(record, sort_keys=True)}
+        tmp, target = directory / f".{WEIGHTS_NAME}.tmp", directory / WEIGHTS_NAME
+        try:
+            save_model(self, str(tmp), metadata=metadata)
+            os.chmod(tmp, _file_mode(target))  # safetensors writes 0600; weights are for all
+            os.replace(tmp, target)
+        finally:
+            tmp.unlink(missing_ok=True)
+        atomic_write_text(directory / CONFIG_NAME, config_text)
+        return directory
+
+    @classmethod
+    def from_pretrained(
+        cls, path_or_name: str | Path, text_encoder: FrozenTextEncoder | None = None
+    ) -> DISCPolicy:
+        """Load a trained policy, in eval mode; no code from the files is executed.
+
+        Args:
+            path_or_name: one of
+
+                * a directory written by :meth:`save_pretrained` (``config.json`` +
+                  ``model.safetensors``);
+                * a ``.safetensors`` file written by :func:`disc_modules.io.save_policy`
+                  (the format of earlier revisions; loaded by
+                  :func:`~disc_modules.io.load_policy`, and :meth:`save_pretrained`
+                  migrates it);
+                * a release name (:data:`disc_modules.release.RELEASES`, e.g.
+                  ``"metaworld-ml45-state"``), when no such path exists.
+            text_encoder: the frozen encoder the policy was trained with. ``None``: the
+                packaged MiniLM, allowed only when the policy was trained with it (a
+                path or Hub name stored in a file is never opened).
+
+        The config is parsed with ``json`` and validated
+        (:meth:`DISCConfig.from_dict`), the policy is built on the ``meta`` device and
+        its shapes compared with the weights file's before anything is allocated, any
+        ``obs.pretrained_weights`` path is ignored (every weight is in the file), and a
+        text encoder other than the one recorded in the weights is refused.
+
+        Raises:
+            FileNotFoundError: nothing at ``path_or_name`` and no such release.
+            disc_modules.io.PolicyFileError: an invalid config or weights file, another
+                text encoder than the trained one, or tensors that do not fit the config.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from disc_modules import DISCPolicy
+            >>> from disc_modules.keys import ACTION_CHUNK_KEY, INSTRUCTION_KEY, STATE_KEY
+            >>> policy = DISCPolicy.from_pretrained("metaworld-ml45-state")
+            >>> policy.config.hyper.rows_per_token, policy.config.ensemble_decay
+            (4, -0.5)
+            >>> obs = TensorDict(
+            ...     {INSTRUCTION_KEY: ["open the drawer"], STATE_KEY: torch.zeros(1, 39)},
+            ...     batch_size=[1],
+            ... )
+            >>> with torch.no_grad():
+            ...     policy(obs)[ACTION_CHUNK_KEY].shape
+            torch.Size([1, 8, 4])
+        """
+        from disc_modules.release import RELEASES, release_dir
+
+        path = Path(path_or_name)
+        if not path.exists() and str(path_or_name) in RELEASES:
+            path = release_dir(str(path_or_name))
+        if path.is_dir():
+            policy = cls._from_directory(path, text_encoder)
+        elif path.is_file():
+            policy = cls._from_policy_file(path, text_encoder)
+        else:
+            raise FileNotFoundError(
+                f"No policy at {path_or_name}: give a directory written by save_pretrained, "
+                "a .safetensors file written by disc_modules.io.save_policy, or a release "
+                f"name ({', '.join(RELEASES)})."
+            )
+        return policy.eval()
+
+    @classmethod
+    def _from_policy_file(cls, path: Path, text_encoder: FrozenTextEncoder | None) -> DISCPolicy:
+        from disc_modules import io
+
+        if PRETRAINED_FORMAT_KEY in io._read_metadata(path):
+            raise io.PolicyFileError(
+                f"{path} is the weights file of a save_pretrained directory; pass the "
+                f"directory ({path.parent}), which holds its {CONFIG_NAME}."
+            )
+        name = io.read_build(path).get("policy", "disc")
+        if name != "disc":
+            raise io.PolicyFileError(
+                f"{path} holds a {name!r} policy; DISCPolicy.from_pretrained loads DISC "
+                "policies: use disc_modules.io.load_policy."
+            )
+        policy = io.load_policy(path, text_encoder)  # meta build, shape and encoder checks
+        if not isinstance(policy, cls) or policy.config is None:  # pragma: no cover
+            raise io.PolicyFileError(f"{path} did not rebuild into a DISCPolicy.")
+        return policy
+
+    @classmethod
+    def _from_directory(cls, path: Path, text_encoder: FrozenTextEncoder | None) -> DISCPolicy:
+        from safetensors.torch import load_model
+
+        from disc_modules import io
+
+        config_path, weights = path / CONFIG_NAME, path / WEIGHTS_NAME
+        for needed in (config_path, weights):
+            if not needed.is_file():
+                raise io.PolicyFileError(
+                    f"{path} holds no {needed.name}: not a save_pretrained directory."
+                )
+        if config_path.stat().st_size > _MAX_CONFIG_BYTES:
+            raise io.PolicyFileError(
+                f"{config_path} is {config_path.stat().st_size:,} bytes; a config is a few "
+                "KB: the file is corrupt or crafted."
+            )
+        try:
+            config = DISCConfig.from_json(config_path.read_text(encoding="utf-8"))
+        except (ConfigError, UnicodeDecodeError) as err:
+            raise io.PolicyFileError(f"{config_path}: {err}") from None
+        record = _pretrained_record(weights)
+        fingerprint = record["text_encoder"]
+        if text_encoder is None:
+            if config.text.model is not None:
+                raise io.PolicyFileError(
+                    f"{path} was trained with the text encoder {config.text.model!r}; pass it "
+                    "(DISCPolicy.from_pretrained(path, FrozenTextEncoder.from_config("
+                    "TextEncoderConfig(model=...)))): a path or name stored in a file is never "
+                    "opened."
+                )
+            text_encoder = FrozenTextEncoder.from_config(config.text)
+        io._check_fingerprint(fingerprint, text_encoder, weights, config.text.model)
+        # a path inside a file is never followed: every weight is in the weights file
+        build = replace(config, obs=replace(config.obs, pretrained_weights=None))
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="ObservationEncoder: no pretrained")
+            try:
+                with torch.device("meta"):  # shapes only: a crafted size allocates nothing
+                    skeleton = cls.from_config(build, text_encoder)
+            except ConfigError as err:
+                raise io.PolicyFileError(f"{config_path}: {err}") from None
+            io._check_shapes(skeleton, weights, f"{config_path} describes", f"{CONFIG_NAME}")
+            del skeleton
+            policy = cls.from_config(build, text_encoder)
+        load_model(policy, str(weights))
+        policy.config = config
+        return policy
+
+
+#: file names of a :meth:`DISCPolicy.save_pretrained` directory (as Hugging Face's)
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+#: metadata entry marking a save_pretrained weights file, and its format version
+PRETRAINED_FORMAT_KEY = "disc_pretrained"
+PRETRAINED_FORMAT_VERSION = 1
+_MAX_CONFIG_BYTES = 1 << 20
+
+
+def _pretrained_record(path: Path) -> dict:
+    """The validated ``disc_pretrained`` metadata of a save_pretrained weights file.
+
+    Raises:
+        PolicyFileError: not a save_pretrained file, an unreadable record, or weights
+            trained under another definition of DISC (``policies.POLICY_REVISIONS``).
+    """
+    from disc_modules.io import PolicyFileError, _read_metadata
+    from disc_modules.policies import policy_revision
+
+    raw = _read_metadata(path).get(PRETRAINED_FORMAT_KEY)
+    if raw is None:
+        raise PolicyFileError(
+            f"{path} was not written by DISCPolicy.save_pretrained "
+            f"(no '{PRETRAINED_FORMAT_KEY}' metadata)."
+        )
+    try:
+        record = json.loads(raw)
+    except json.JSONDecodeError:
+        record = None
+    if not isinstance(record, dict) or not isinstance(record.get("text_encoder"), dict):
+        raise PolicyFileError(f"{path}: its '{PRETRAINED_FORMAT_KEY}' metadata is unreadable.")
+    if record.get("version") != PRETRAINED_FORMAT_VERSION:
+        raise PolicyFileError(
+            f"{path}: save_pretrained format {record.get('version')!r}; this library reads "
+            f"{PRETRAINED_FORMAT_VERSION!r}."
+        )
+    recorded, current = record.get("policy_revision"), policy_revision("disc")
+    if recorded != current:
+        raise PolicyFileError(
+            f"{path} was trained under revision {recorded!r} of the DISC policy; this "
+            f"library builds revision {current} (disc_modules.policies.POLICY_REVISIONS)."
+        )
+    return record
+
+
+def text_config_of(text_encoder: FrozenTextEncoder) -> TextEncoderConfig:
+    """The :class:`~disc_modules.language.TextEncoderConfig` naming a loaded encoder:
+    ``model=None`` for the packaged MiniLM, else where it was loaded from."""
+    name = getattr(text_encoder, "name", None)
+    try:
+        packaged = name == default_text_model_path()
+    except ImportError:  # pragma: no cover - the package is a dependency
+        packaged = False
+    return TextEncoderConfig(
+        model=None if packaged else (name or "custom"),
+        max_length=getattr(text_encoder, "max_length", TextEncoderConfig.max_length),
+    )

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from disc_modules.augment import AugmentConfig
+from disc_modules.configuration import PRESET_NAMES, preset_sizes
 from disc_modules.hyper.policy import HyperConfig
 from disc_modules.keys import IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
 from disc_modules.language import FrozenTextEncoder
@@ -37,36 +38,10 @@ class Preset:
     target: TargetMLPConfig
 
 
-PRESETS: dict[str, Preset] = {
-    # The authors' released configuration: d = 128, 4 heads, WIN = 4-layer
-    # transformer decoder, T = 1, target 5 x Linear with hidden 320.
-    "paper": Preset(
-        HyperConfig(d_model=128, num_heads=4, win_layers=4, num_steps=1), TargetMLPConfig(320, 5)
-    ),
-    # Runs BC on Meta-World states on 2 CPU cores: narrower tokens, a 2-layer
-    # cross-attention-only WIN (no self-attention over the ~800 row queries).
-    "cpu": Preset(
-        HyperConfig(d_model=64, num_heads=4, win_layers=2, num_steps=1, win_self_attention=False),
-        TargetMLPConfig(256, 4),
-    ),
-    # `cpu` with four parameter rows per token: the simulators attend over a
-    # quarter of the row tokens (1/16 of the attention between hidden layers,
-    # 1/4 over the 39 input tokens). d = 60 and a 1-layer WIN
-    # pay for the slot projections: 1,164,834 trainable against `cpu`'s
-    # 1,161,274, and every baseline's matched width is the same for both
-    # (python -m disc_modules.policies --preset cpu_g4; docs/architecture.md).
-    "cpu_g4": Preset(
-        HyperConfig(
-            d_model=60,
-            num_heads=4,
-            win_layers=1,
-            num_steps=1,
-            win_self_attention=False,
-            rows_per_token=4,
-        ),
-        TargetMLPConfig(256, 4),
-    ),
-}
+#: The named sizes, derived from :mod:`disc_modules.configuration` (where each preset is
+#: defined and explained); :meth:`disc_modules.configuration.DISCConfig.from_preset` gives
+#: the whole config of one.
+PRESETS: dict[str, Preset] = {name: Preset(*preset_sizes(name)) for name in PRESET_NAMES}
 
 
 def resolve_preset(preset: str, on_cuda: bool, cpu_default: str = "cpu_g4") -> str:
