@@ -138,7 +138,9 @@ def recorded_policy_file(
             raise PolicyFileError(
                 f"the policy file {path} recorded in {results_file} is missing (paths are "
                 f"relative to the repository root), and no file under {committed}/ has its "
-                "SHA-256."
+                "SHA-256. Policy files are not kept in git (only the release checkpoints): "
+                "rerun the record's command to retrain it, or restore a file committed before "
+                "with git log --all -- 'results/*.safetensors' and git show COMMIT:PATH."
             )
         warnings.warn(
             f"the policy file {path} recorded in {results_file} is missing; using {copy}, "

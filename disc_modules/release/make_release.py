@@ -3,7 +3,8 @@
     python -m disc_modules.release.make_release            # every release
     python -m disc_modules.release.make_release shared-scene-state
 
-Run from a checkout (the source files are under ``results/``). For each release the
+Run from a checkout with the source files under ``results/`` (restore them from the git
+history: see :data:`LAST_COMMIT_WITH_SOURCES`). For each release the
 source file (written by :func:`disc_modules.io.save_policy`) must have the SHA-256 every
 listed results record says it was evaluated with; it is loaded with
 :func:`disc_modules.io.load_policy` and written with
@@ -28,6 +29,8 @@ from disc_modules.policy import DISCPolicy
 from disc_modules.release import RELEASES, release_dir
 
 ROOT = Path(__file__).resolve().parents[2]
+#: the last commit whose tree holds the ``results/`` policy files (they are in its history)
+LAST_COMMIT_WITH_SOURCES = "d81a745"
 
 
 @dataclass(frozen=True)
@@ -213,6 +216,12 @@ def make_release(name: str) -> Path:
     """Write release ``name`` from its :data:`SOURCES` entry; returns its directory."""
     source = SOURCES[name]
     path = ROOT / source.policy
+    if not path.is_file():
+        raise SystemExit(
+            f"{name}: the source policy file {source.policy} is not in this checkout. Policy "
+            f"files left the tracked tree after commit {LAST_COMMIT_WITH_SOURCES}; restore it "
+            f"with: git show {LAST_COMMIT_WITH_SOURCES}:{source.policy} > {source.policy}"
+        )
     sha256 = file_sha256(path)
     records = _checked_records(source, sha256)
     trained = _record(source.trained)
