@@ -54,12 +54,14 @@ def parse_dataclass(cls, argv: Sequence[str] | None = None, description: str | N
                 item = typing.get_args(inner)[0]
                 parser.add_argument(flag, nargs="*", type=item, default=default, help=help_text)
                 continue
+            # not given (None) means the field's default (e.g. "the preset's"): the page
+            # shows the choices without a None, and the type checks them
             choices = f.metadata.get("choices")
             parser.add_argument(
                 flag,
-                type=_none_or(inner),
+                type=_none_or(inner, choices),
                 default=default,
-                choices=None if choices is None else [None, *choices],
+                metavar=None if choices is None else "{" + ",".join(map(str, choices)) + "}",
                 help=help_text,
             )
             continue
@@ -85,9 +87,15 @@ def _help_with_default(text: str, default) -> str:
     return f"{text} (default: {shown})"
 
 
-def _none_or(kind):
+def _none_or(kind, choices=None):
     def convert(text: str):
-        return None if text.lower() == "none" else kind(text)
+        if text.lower() == "none":
+            return None
+        value = kind(text)
+        if choices is not None and value not in choices:
+            shown = ", ".join(map(repr, choices))
+            raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {shown})")
+        return value
 
     convert.__name__ = kind.__name__
     return convert

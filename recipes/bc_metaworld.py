@@ -64,7 +64,12 @@ from disc_modules.presets import (  # noqa: E402
 )
 from disc_modules.provenance import provenance  # noqa: E402
 from disc_modules.report import write_report  # noqa: E402
-from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
+from disc_modules.train.trainer import (  # noqa: E402
+    capped_warmup,
+    fit_and_save,
+    resolve_device,
+    train_config_from,
+)
 
 
 @dataclass
@@ -200,6 +205,12 @@ class Args:
     logger: str = arg("csv", "training logger", choices=["csv", "tensorboard", "wandb", "none"])
     compile: bool = arg(False, "torch.compile the policy modules")
     progress: bool = arg(True, "progress bars")
+
+    def __post_init__(self):
+        # a warm-up of --steps or more never reaches --lr: capped to 10% of --steps (main
+        # says so), and the records hold the warm-up that ran
+        self.warmup_given = self.warmup_steps
+        self.warmup_steps = capped_warmup(self.steps, self.warmup_steps)
 
 
 # Args fields that change DISC's hypernetwork from its preset (HyperConfig fields); an
@@ -597,6 +608,14 @@ def main(argv=None, args_class: type = Args) -> dict:
     args = parse_dataclass(args_class, argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.warmup_steps != args.warmup_given and not args.eval_only:
+        print(
+            f"warning: --warmup-steps {args.warmup_given} is not below --steps {args.steps}: "
+            f"warm-up capped to {args.warmup_steps} steps (10% of --steps) so the learning "
+            "rate reaches --lr",
+            file=sys.stderr,
+            flush=True,
+        )
     try:
         check_args(args, argv)
         device = resolve_device(args.device)

@@ -111,6 +111,9 @@ def test_recipe_help_documents_every_flag(path, capsys):
     assert page.startswith("usage:") and undocumented_flags(page) == []
     assert vocabulary_problems(page) == []
     assert "(default: None)" not in page and "default: the preset's) (default" not in page
+    # a flag left out means its default ("the preset's"): None is no choice to offer
+    assert "{None," not in page and "None}" not in page
+    assert "`" not in page  # plain text, no reST / Markdown markup
 
 
 @pytest.mark.parametrize("cmd", ENTRY_POINTS, ids=lambda c: c[-1])
@@ -129,6 +132,8 @@ def test_help_runs_and_every_flag_is_documented(cmd):
     assert undocumented_flags(proc.stdout) == []
     # benchmarks run long; the python -m tools are quick and need no --threads
     assert vocabulary_problems(proc.stdout, long_running=cmd[1] != "-m") == []
+    if cmd[1] == "-m":  # the tools' pages are plain text (the benchmarks' print their docs)
+        assert "`" not in proc.stdout, proc.stdout[:300]
     assert (
         "(default: None)" not in proc.stdout
         and "default: the preset's) (default" not in proc.stdout
@@ -153,3 +158,64 @@ def test_stage_lines_print_at_each_fraction_and_after_a_resume(capsys):
     quiet = StageLines(30, "eval round", enabled=False)
     quiet.update(30)
     assert capsys.readouterr().out == ""
+
+
+def test_progress_bar_is_plain_and_timed_off_a_terminal(monkeypatch):
+    """A log file gets a line at most every 10 s and one at the end, not tqdm's updates."""
+    import io
+
+    from disc_modules import console
+
+    clock = [0.0]
+    monkeypatch.setattr(console.time, "monotonic", lambda: clock[0])
+    log = io.StringIO()
+    bar = console.progress_bar(total=1000, desc="train", unit="step", file=log)
+    assert isinstance(bar, console.PlainProgress)
+    for step in range(1, 1001):
+        clock[0] = step * 0.1  # 10 steps/s: 100 s in all
+        bar.update()
+        if step == 50:
+            bar.set_postfix(loss="0.1234")
+    bar.close()
+    bar.close()  # a second close prints nothing more
+    text = log.getvalue()
+    assert "\r" not in text and "\x1b" not in text
+    lines = text.splitlines()
+    assert len(lines) == 10  # at 10 s, 20 s, ..., 100 s (the last is also the end)
+    assert lines[0].startswith("train 100/1000 (10%) 10.0 step/s, elapsed 0:10, ETA 1:30")
+    assert lines[0].endswith("loss=0.1234")
+    assert lines[-1].startswith("train 1000/1000 (100%)") and "ETA 0:00" in lines[-1]
+
+    short = io.StringIO()  # shorter than the interval: only the line at the end
+    for _ in console.progress_bar(range(3), desc="import", unit="file", file=short):
+        pass
+    assert short.getvalue().splitlines() == ["import 3/3 (100%) ? file/s, elapsed 0:00, ETA 0:00"]
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    from tqdm.auto import tqdm
+
+    on_terminal = console.progress_bar(total=3, file=Terminal())
+    assert isinstance(on_terminal, tqdm)  # the terminal keeps tqdm's bar
+    on_terminal.close()
+
+
+def test_an_optional_choice_left_out_is_the_default_and_none_is_not_offered():
+    """``--step-gate``: not given means the preset's gate; the page lists only real choices."""
+    import dataclasses
+
+    from disc_modules.cli import arg, parse_dataclass
+
+    @dataclasses.dataclass
+    class Args:
+        step_gate: str | None = arg(
+            None, "gate (default: the preset's)", choices=["sigmoid", "exp"]
+        )
+
+    assert parse_dataclass(Args, []).step_gate is None
+    assert parse_dataclass(Args, ["--step-gate", "exp"]).step_gate == "exp"
+    with pytest.raises(SystemExit) as bad:
+        parse_dataclass(Args, ["--step-gate", "tanh"])
+    assert bad.value.code == 2

@@ -230,3 +230,13 @@ def test_small_collections_skip_the_worker_pool(tmp_path, monkeypatch, demo_dir)
     for data in (serial, pooled):
         assert torch.equal(data[STATE_KEY], reference[STATE_KEY])
         assert torch.equal(data[ACTION_KEY], reference[ACTION_KEY])
+
+
+def test_collection_bar_writes_plain_lines_to_a_log_file(tmp_path, capsys):
+    """Off a terminal the demo bar prints plain lines (here one, at the end), no tqdm updates."""
+    collect_demos(tmp_path, DemoConfig(tasks=["reach"], demos_per_task=1, workers=1))
+    err = capsys.readouterr().err
+    assert "\r" not in err and "\x1b" not in err
+    lines = [line for line in err.splitlines() if line.startswith("demos ")]
+    assert len(lines) == 1 and lines[0].startswith("demos 1/1 (100%)")
+    assert lines[0].endswith("task=reach, failed=0")

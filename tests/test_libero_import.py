@@ -173,3 +173,16 @@ def test_recipe_without_data_says_how_to_get_it():
     )
     assert proc.returncode == 2
     assert "--hdf5-dir" in proc.stderr and "not shipped by any package" in proc.stderr
+
+
+def test_import_bar_writes_plain_lines_to_a_log_file(tmp_path, capsys):
+    """Off a terminal the import bar prints plain lines (here one, at the end)."""
+    src = tmp_path / "src"
+    src.mkdir()
+    write_demo_file(src / "a_demo.hdf5")
+    write_demo_file(src / "b_demo.hdf5", instruction="open the drawer")
+    import_libero(src, tmp_path / "store", config=LiberoImportConfig(image_size=16))
+    err = capsys.readouterr().err
+    assert "\r" not in err and "\x1b" not in err
+    lines = [line for line in err.splitlines() if line.startswith("import libero_90")]
+    assert len(lines) == 1 and lines[0].startswith("import libero_90 2/2 (100%)")

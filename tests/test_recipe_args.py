@@ -726,3 +726,27 @@ def test_novel_cell_evaluates_the_policy_its_training_cell_recorded(tmp_path):
     policy.write_bytes(b"replaced since")  # another policy than the one the cell recorded
     with pytest.raises(SystemExit, match="would evaluate another policy"):
         recipe.cell_command(args, "film", "train", "novel")
+
+
+def test_a_warm_up_of_steps_or_more_is_capped_said_and_recorded(tmp_path, capsys):
+    """The README's ``--steps 300`` under the default 500-step warm-up: the warm-up is
+    capped to 10% of the steps, one warning line says so, and the args (which the results
+    record and the runners compare) hold the warm-up that runs."""
+    from dataclasses import asdict
+
+    from disc_modules.cli import recipe_args
+
+    recipe = _recipe("bc_metaworld")
+    args = parse_dataclass(recipe.Args, ["--steps", "300"])
+    assert args.warmup_steps == 30 and asdict(args)["warmup_steps"] == 30
+    assert parse_dataclass(recipe.Args, []).warmup_steps == 500  # below 20,000: as given
+    assert (
+        recipe_args(ROOT / "recipes" / "bc_metaworld.py", ["--steps", "300"])["warmup_steps"] == 30
+    )
+    with pytest.raises(SystemExit, match="no-such-task"):  # stops at the checks, before work
+        recipe.main(["--steps", "300", "--tasks", "no-such-task", "--out-dir", str(tmp_path)])
+    warning = [line for line in capsys.readouterr().err.splitlines() if "warm-up" in line]
+    assert warning == [
+        "warning: --warmup-steps 500 is not below --steps 300: warm-up capped to 30 steps "
+        "(10% of --steps) so the learning rate reaches --lr"
+    ]

@@ -49,7 +49,7 @@ def make_trainer(text_encoder, out_dir, steps, **kw):
         log_every=5,
         checkpoint_every=1000,
         logger="none",
-        progress=False,
+        progress=kw.pop("progress", False),
         **kw,
     )
     return BCTrainer(policy, buffer, ["open the drawer", "push the puck"], cfg, out_dir)
@@ -176,3 +176,28 @@ def test_a_finished_run_resumed_keeps_its_training_stats(text_encoder, tmp_path)
     assert again["samples_per_s"] == trained["samples_per_s"] > 0
     assert again["trained_by"]["utc_time"] == trained["utc_time"]
     assert run("third")["trained_by"] == again["trained_by"]  # the trainer, not the last re-run
+
+
+def test_the_bar_writes_plain_lines_to_a_log_file(text_encoder, tmp_path, capsys):
+    """Off a terminal (pytest's capture, a log file) the bar is no stream of tqdm updates."""
+    make_trainer(text_encoder, tmp_path, steps=30, progress=True).train()
+    err = capsys.readouterr().err
+    assert "\r" not in err and "\x1b" not in err
+    lines = [line for line in err.splitlines() if line.startswith("train ")]
+    assert len(lines) == 1 and lines[0].startswith("train 30/30 (100%)")  # well under 10 s
+    assert "ETA" in lines[0] and "loss=" in lines[0]
+
+
+def test_no_progress_line_before_the_first_logging_window(text_encoder, tmp_path, capsys):
+    """``--no-progress``: a line per 10% of the steps, but none without a window's loss."""
+    make_trainer(text_encoder, tmp_path, steps=12).train()  # a window every 5 steps
+    out = [line for line in capsys.readouterr().out.splitlines() if line.startswith("train step")]
+    assert "nan" not in "".join(out) and "samples_per_s=0," not in "".join(out)
+    assert out[0].startswith("train step 5/12") and out[-1].startswith("train step 12/12")
+
+
+def test_a_warm_up_past_the_last_step_is_capped():
+    with pytest.warns(UserWarning, match="capped to 30 steps"):
+        config = TrainConfig(steps=300, warmup_steps=500)
+    assert config.warmup_steps == 30
+    assert TrainConfig(steps=300, warmup_steps=299).warmup_steps == 299

@@ -14,7 +14,8 @@ from disc_modules.data.lerobot_format import export_lerobot
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0].strip("`"))
+    # plain text: the docstring's first line without its reST markup
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0].replace("`", ""))
     parser.add_argument("store", help="demo store folder (e.g. data/metaworld/state_d100)")
     parser.add_argument("out", help="dataset folder to create")
     parser.add_argument(

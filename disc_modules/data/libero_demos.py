@@ -436,11 +436,10 @@ def import_libero(
         )
     with store_lock(root, timeout=lock_timeout):
         manifest = open_store(root, settings)
-        from tqdm.auto import tqdm
+        from disc_modules.console import progress_bar
 
-        for i, (task, path) in enumerate(
-            zip(tqdm(tasks, desc=f"import {suite}", unit="file", disable=not progress), files)
-        ):
+        bar = progress_bar(tasks, desc=f"import {suite}", unit="file", disable=not progress)
+        for i, (task, path) in enumerate(zip(bar, files)):
             sha = file_sha256(path)
             if not _pending(root, manifest, {task: sha}):
                 continue

@@ -298,7 +298,7 @@ def collect_demos(
 
 
 def _collect_locked(root: Path, config: DemoConfig, settings: dict, progress: bool) -> dict:
-    from tqdm.auto import tqdm
+    from disc_modules.console import progress_bar
 
     manifest = open_store(root, settings)
     todo = _pending(root, manifest, config.tasks)
@@ -315,7 +315,7 @@ def _collect_locked(root: Path, config: DemoConfig, settings: dict, progress: bo
         )
         for t in todo
     ]
-    bar = tqdm(
+    bar = progress_bar(
         total=len(config.tasks),
         initial=len(config.tasks) - len(todo),
         desc="demos",

@@ -12,7 +12,8 @@
   pickle) is refused before it is read (:func:`~disc_modules.guards.check_pickle_free`);
 * stops: Ctrl-C and SIGTERM (a preempted cluster job) finish the current step,
   write a checkpoint and exit (``torchrl.checkpoint.StopOnSignal``);
-* TorchRL loggers (CSV by default), a tqdm bar with loss and samples/s;
+* TorchRL loggers (CSV by default), a tqdm bar with loss and samples/s (a plain line
+  every 10 s where the output is no terminal: :func:`~disc_modules.console.progress_bar`);
 * multi-GPU / multi-process by ``torchrun`` (DDP; gloo on CPU, NCCL on CUDA).
 """
 
@@ -41,7 +42,7 @@ from torchrl.data import (
 )
 from torchrl.objectives import BCLoss
 
-from disc_modules.console import BCLOSS_ANNOTATION_WARNING, StageLines
+from disc_modules.console import BCLOSS_ANNOTATION_WARNING, StageLines, progress_bar
 from disc_modules.data.memmap_store import is_memory_mapped
 from disc_modules.data.sampler import TaskGroupedSampler
 from disc_modules.guards import UsageError, atomic_write_text, check_pickle_free
@@ -55,7 +56,17 @@ __all__ = [
     "make_loss_module",
     "train_config_from",
     "fit_and_save",
+    "capped_warmup",
 ]
+
+
+def capped_warmup(steps: int, warmup_steps: int) -> int:
+    """The warm-up a run of ``steps`` gets: ``warmup_steps``, or 10% of ``steps`` when the
+    warm-up would not end before the last step (the learning rate would never reach its
+    set value, and the cosine decay would not run)."""
+    if isinstance(steps, int) and steps >= 1 and warmup_steps >= steps:
+        return steps // 10
+    return warmup_steps
 
 
 @dataclass
@@ -68,7 +79,8 @@ class TrainConfig:
         lr: AdamW learning rate (paper: 1e-4).
         weight_decay: AdamW weight decay on weight matrices (paper: 1e-4);
             biases, norms and embeddings get none.
-        warmup_steps: linear warm-up before the cosine decay.
+        warmup_steps: linear warm-up before the cosine decay; a warm-up of ``steps`` or more is
+            capped to 10% of ``steps`` with a warning (:func:`capped_warmup`).
         min_lr_ratio: the cosine ends at ``lr * min_lr_ratio``.
         grad_clip: max global grad norm (``None`` = no clipping; the paper
             clips only DiT).
@@ -117,6 +129,15 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.logger must be one of csv, tensorboard, wandb, none; got {self.logger!r}."
             )
+        warmup = capped_warmup(self.steps, self.warmup_steps)
+        if warmup != self.warmup_steps:
+            warnings.warn(
+                f"TrainConfig.warmup_steps={self.warmup_steps} >= steps={self.steps}: the "
+                f"learning rate would never reach lr; the warm-up is capped to {warmup} steps "
+                "(10% of steps).",
+                stacklevel=3,
+            )
+            self.warmup_steps = warmup
 
 
 def train_config_from(args, device: torch.device | str) -> TrainConfig:
@@ -439,14 +460,12 @@ class BCTrainer:
         Returns:
             ``{"step", "loss", "samples_per_s"}`` of the last logging window.
         """
-        from tqdm.auto import tqdm
-
         c = self.config
         torch.manual_seed(c.seed + self.rank)
         resumed = self.maybe_resume()
         start_step = self.progress.step
         self.policy.train()
-        bar = tqdm(
+        bar = progress_bar(
             total=c.steps,
             initial=self.progress.step,
             desc="train",
@@ -490,6 +509,7 @@ class BCTrainer:
         """The step loop of :meth:`train`; updates ``stats`` in place."""
         c = self.config
         window_loss, window_n, t0 = 0.0, 0, time.perf_counter()
+        logged = False  # a logging window finished in this process: its loss can be shown
         loop_start, seconds_before = t0, self.progress.seconds
         while self.progress.step < c.steps:
             if stop.requested:  # a signal arrived during the last step
@@ -523,10 +543,14 @@ class BCTrainer:
                     self.logger.log_scalar("samples_per_s", stats["samples_per_s"], step=step)
                 bar.set_postfix(loss=f"{stats['loss']:.4f}", sps=f"{stats['samples_per_s']:.0f}")
                 window_loss, window_n, t0 = 0.0, 0, time.perf_counter()
+                logged = True
             if step % c.checkpoint_every == 0 and step < c.steps:
                 self.save()
             bar.update()
-            self._lines.update(loss=stats["loss"], samples_per_s=round(stats["samples_per_s"]))
+            # no line before the first window: it would read "loss=nan samples_per_s=0"
+            self._lines.update(
+                hold=not logged, loss=stats["loss"], samples_per_s=round(stats["samples_per_s"])
+            )
 
 
 def fit_and_save(
