@@ -321,13 +321,12 @@ def test_paraphrase_cells_of_octo_and_dp_match_sizes_and_every_dp_cell_samples_a
         for evaluated in recipe.EVALUATIONS:
             cmd = recipe.cell_command(args, "dp", trained, evaluated)
             assert cmd[cmd.index("--dp-inference-steps") + 1] == "10"
-    fewer = parse_dataclass(recipe.Args, ["--out-dir", str(tmp_path), "--dp-inference-steps", "4"])
+    here = ["--out-dir", str(tmp_path), "--results", str(tmp_path / "p.json")]
+    fewer = parse_dataclass(recipe.Args, [*here, "--dp-inference-steps", "4"])
     cmd = recipe.cell_command(fewer, "dp", "canonical", "heldout")
     assert cmd[cmd.index("--dp-inference-steps") + 1] == "4"
     assert "--eval-envs-per-task" not in cmd  # the recipe's default: one env per task
-    batched = parse_dataclass(
-        recipe.Args, ["--out-dir", str(tmp_path), "--eval-envs-per-task", "10"]
-    )
+    batched = parse_dataclass(recipe.Args, [*here, "--eval-envs-per-task", "10"])
     for trained, evaluated in [("canonical", "heldout"), ("train", "canonical")]:
         cmd = recipe.cell_command(batched, "dp", trained, evaluated)
         assert cmd[cmd.index("--eval-envs-per-task") + 1] == "10"
@@ -750,3 +749,20 @@ def test_a_warm_up_of_steps_or_more_is_capped_said_and_recorded(tmp_path, capsys
         "warning: --warmup-steps 500 is not below --steps 300: warm-up capped to 30 steps "
         "(10% of --steps) so the learning rate reaches --lr"
     ]
+
+
+def test_train_config_defaults_are_the_recipe_defaults():
+    from disc_modules.train.trainer import TrainConfig
+
+    recipe = _recipe("bc_metaworld")
+    args = parse_dataclass(recipe.Args, [])
+    cfg = TrainConfig()
+    for name in (
+        "lr",
+        "weight_decay",
+        "warmup_steps",
+        "grad_clip",
+        "tasks_per_batch",
+        "batch_size",
+    ):
+        assert getattr(cfg, name) == getattr(args, name), name

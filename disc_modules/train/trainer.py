@@ -71,22 +71,25 @@ def capped_warmup(steps: int, warmup_steps: int) -> int:
 
 @dataclass
 class TrainConfig:
-    """Trainer settings (defaults follow the paper where it gives one).
+    """Trainer settings. The defaults are the recipes' measured ones on Meta-World states
+    (``recipes/bc_metaworld.py``: lr 5e-4, 500 warm-up steps, clipping at 1.0, 8 tasks per
+    grouped batch), not the paper's 4-GPU, 50-epoch settings, which are named per field.
 
     Attributes:
         steps: optimisation steps.
         batch_size: transitions per step per process (paper: 256).
-        lr: AdamW learning rate (paper: 1e-4).
+        lr: AdamW learning rate (paper: 1e-4 over 50 epochs; 5e-4 measured here for
+            runs of 10,000-20,000 steps).
         weight_decay: AdamW weight decay on weight matrices (paper: 1e-4);
             biases, norms and embeddings get none.
         warmup_steps: linear warm-up before the cosine decay; a warm-up of ``steps`` or more is
             capped to 10% of ``steps`` with a warning (:func:`capped_warmup`).
         min_lr_ratio: the cosine ends at ``lr * min_lr_ratio``.
         grad_clip: max global grad norm (``None`` = no clipping; the paper
-            clips only DiT).
+            clips only DiT; the recipes clip at 1.0).
         sampling: ``"grouped"`` (K tasks x M transitions per batch: one weight
             generation per task) or ``"uniform"`` (the paper's transition sampling).
-        tasks_per_batch: K for grouped sampling.
+        tasks_per_batch: K for grouped sampling (the recipes' 8).
         amp: bf16 autocast when training on CUDA.
         compile: ``torch.compile`` the policy's modules.
         log_every: steps between log lines.
@@ -100,13 +103,13 @@ class TrainConfig:
 
     steps: int = 20_000
     batch_size: int = 256
-    lr: float = 1e-4
+    lr: float = 5e-4
     weight_decay: float = 1e-4
-    warmup_steps: int = 0
+    warmup_steps: int = 500
     min_lr_ratio: float = 0.0
-    grad_clip: float | None = None
+    grad_clip: float | None = 1.0
     sampling: str = "grouped"
-    tasks_per_batch: int = 16
+    tasks_per_batch: int = 8
     amp: bool = True
     compile: bool = False
     log_every: int = 100
@@ -173,7 +176,7 @@ def make_replay_buffer(
     data: TensorDictBase,
     batch_size: int,
     sampling: str = "grouped",
-    tasks_per_batch: int = 16,
+    tasks_per_batch: int = 8,
     scratch_dir: str | Path | None = None,
 ) -> TensorDictReplayBuffer:
     """A replay buffer holding ``data`` (with chunks) and sampling BC batches.
@@ -182,7 +185,7 @@ def make_replay_buffer(
         data: transitions ``[N]`` with ``"task_id"``.
         batch_size: transitions per sample.
         sampling: ``"grouped"`` or ``"uniform"``.
-        tasks_per_batch: K for grouped sampling.
+        tasks_per_batch: K for grouped sampling (the recipes' 8).
         scratch_dir: memory-map the storage there (for image data larger than RAM);
             ``None`` keeps it in memory. Ignored when ``data`` is memory-mapped already
             (:func:`~disc_modules.data.memmap_store.memmap_store`): the buffer then samples
