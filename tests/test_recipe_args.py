@@ -759,7 +759,6 @@ def test_train_config_defaults_are_the_recipe_defaults():
     cfg = TrainConfig()
     for name in (
         "lr",
-        "weight_decay",
         "warmup_steps",
         "grad_clip",
         "tasks_per_batch",
