@@ -30,7 +30,7 @@ from torch import nn
 from disc_modules.augment import AugmentConfig
 from disc_modules.hyper.meta_update import STEP_GATES
 from disc_modules.hyper.policy import HyperConfig
-from disc_modules.language import TextEncoderConfig
+from disc_modules.language import TEXT_POOLINGS, TextEncoderConfig
 from disc_modules.vision import ObsEncoderConfig
 
 __all__ = [
@@ -228,6 +228,8 @@ class DISCConfig:
         if t.model is not None:
             _string(t.model, "text.model", "a local directory or Hub name, or None (MiniLM)")
         _integer(t.max_length, "text.max_length", fix="tokens per instruction (paper: 32)")
+        if t.pooling not in TEXT_POOLINGS:
+            _fail("text.pooling", f"is {t.pooling!r}", f"choose one of {TEXT_POOLINGS}")
 
     def _validate_obs(self) -> None:
         o = _instance(self.obs, ObsEncoderConfig, "obs")

@@ -26,7 +26,7 @@ from safetensors.torch import load_model, save_model
 
 from disc_modules.baselines.octo import OCTO_ATTENTION
 from disc_modules.guards import file_sha256
-from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
+from disc_modules.language import TEXT_POOLINGS, FrozenTextEncoder, TextEncoderConfig
 from disc_modules.vision import ObsEncoderConfig
 
 __all__ = [
@@ -43,6 +43,7 @@ _BUILD_KEY = "disc_build"
 _BUILD_FIELDS = {
     "policy", "preset", "width", "hyper_overrides", "action_dim", "horizon", "text_model",
     "obs_config", "instruction_style", "paraphrases", "text_encoder", "octo_attention",
+    "text_pooling",
     "policy_revision", "train_seed",
 }  # fmt: skip
 #: no integer setting of a policy of this library comes near this; a larger one is crafted
@@ -219,6 +220,10 @@ def read_build(path: str | Path) -> dict:
     bad = set(obs) - {f.name for f in fields(ObsEncoderConfig)}
     if bad:
         raise PolicyFileError(f"{path}: obs_config names no ObsEncoderConfig field: {sorted(bad)}.")
+    if build.get("text_pooling", "tokens") not in TEXT_POOLINGS:
+        raise PolicyFileError(
+            f"{path}: text_pooling must be one of {TEXT_POOLINGS}, not {build['text_pooling']!r}."
+        )
     if build.get("octo_attention", "full") not in OCTO_ATTENTION:
         raise PolicyFileError(
             f"{path}: octo_attention must be one of {OCTO_ATTENTION}, not "
@@ -308,7 +313,8 @@ def _check_fingerprint(
     ``text_model``: what the file says it was trained with (``None``: the packaged MiniLM).
     """
     mine = text_encoder.fingerprint
-    diff = [k for k in recorded if recorded[k] != mine.get(k)]
+    # both ways: a key only one side has (``pooling`` beside an older file) is a difference
+    diff = [k for k in {**recorded, **mine} if recorded.get(k) != mine.get(k)]
     if diff:
         trained = text_model or "the packaged all-MiniLM-L6-v2"
         raise PolicyFileError(
@@ -382,7 +388,9 @@ def load_policy(path: str | Path, text_encoder: FrozenTextEncoder | None = None)
                 "(load_policy(path, FrozenTextEncoder.from_config(TextEncoderConfig(model=...))), "
                 "--text-model in the recipes): a path stored in a file is never opened."
             )
-        text_encoder = FrozenTextEncoder.from_config(TextEncoderConfig())
+        text_encoder = FrozenTextEncoder.from_config(
+            TextEncoderConfig(pooling=build.get("text_pooling", "tokens"))
+        )
     _check_text_encoder(build, text_encoder, path)
     with torch.device("meta"):  # shapes only: a crafted size allocates nothing
         skeleton = _build(build, text_encoder)

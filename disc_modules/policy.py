@@ -306,6 +306,12 @@ class DISCPolicy(TensorDictModuleBase):
                 f"hyper.task_dim={text_encoder.feature_dim} (from_preset(..., "
                 f"task_dim={text_encoder.feature_dim})) or pass the encoder the config names."
             )
+        pooling = getattr(text_encoder, "pooling", "tokens")
+        if pooling != config.text.pooling:
+            raise ConfigError(
+                f"text.pooling: {config.text.pooling!r} but the text encoder gives {pooling!r} "
+                f"features; set text.pooling={pooling!r} or load the encoder from the config."
+            )
         length = getattr(text_encoder, "max_length", config.text.max_length)
         if length != config.text.max_length:
             raise ConfigError(
@@ -575,4 +581,5 @@ def text_config_of(text_encoder: FrozenTextEncoder) -> TextEncoderConfig:
     return TextEncoderConfig(
         model=None if packaged else (name or "custom"),
         max_length=getattr(text_encoder, "max_length", TextEncoderConfig.max_length),
+        pooling=getattr(text_encoder, "pooling", "tokens"),
     )

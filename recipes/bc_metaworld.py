@@ -54,7 +54,7 @@ from disc_modules.guards import (  # noqa: E402
     check_writable_dir,
 )
 from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
-from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
+from disc_modules.language import TEXT_POOLINGS, FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy, policy_revision  # noqa: E402
 from disc_modules.presets import (  # noqa: E402
     PRESETS,
@@ -122,6 +122,12 @@ class Args:
     )
     text_model: str | None = arg(
         None, "text encoder directory (default: packaged all-MiniLM-L6-v2)"
+    )
+    text_pooling: str = arg(
+        "tokens",
+        "what the policy reads of the instruction: the text encoder's token features (the "
+        "paper's) or one mean-pooled, normalised sentence embedding",
+        choices=list(TEXT_POOLINGS),
     )
     paraphrases: str = arg(
         "none",
@@ -255,6 +261,7 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
         "action_dim": 4,
         "horizon": args.horizon,
         "text_model": args.text_model,
+        "text_pooling": args.text_pooling,
         "instruction_style": args.instruction_style,
         "paraphrases": args.paraphrases,
         "train_seed": args.seed,  # an --eval-only run of the file records this seed
@@ -511,6 +518,7 @@ def check_args(args: Args, argv=None) -> None:
             ("instruction_style", "instruction_style", "natural"),
             ("paraphrases", "paraphrases", "none"),
             ("text_model", "text_model", None),
+            ("text_pooling", "text_pooling", "tokens"),
         ):
             stored = build.get(key, default)
             if _given("--" + flag.replace("_", "-"), argv) and getattr(args, flag) != stored:
@@ -642,7 +650,9 @@ def main(argv=None, args_class: type = Args) -> dict:
     env_config = MetaWorldConfig(
         obs_mode=args.obs, camera=args.camera, image_size=args.image_size, max_steps=args.max_steps
     )
-    text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
+    text = FrozenTextEncoder.from_config(
+        TextEncoderConfig(model=args.text_model, pooling=args.text_pooling)
+    )
     train_seconds = None
     if args.eval_only:
         checkpoint = Path(args.checkpoint)

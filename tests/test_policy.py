@@ -289,3 +289,33 @@ def test_a_record_names_its_resolved_preset_and_older_ones_meant_cpu_by_auto():
     assert recorded_preset(legacy) == "cpu"  # before cpu_g4, auto on a CPU was cpu
     assert recorded_preset({**legacy, "machine": {"cuda": "H100"}}) == "paper"
     assert recorded_preset({"args": {"preset": "cpu"}}) == "cpu"
+
+
+def test_mean_pooling_gives_one_normalised_token_and_a_distinct_fingerprint():
+    tokens = FrozenTextEncoder.from_config(TextEncoderConfig())
+    pooled = FrozenTextEncoder.from_config(TextEncoderConfig(pooling="mean"))
+    feats, mask = tokens.encode(["open the drawer", "press the red button now"])
+    one, one_mask = pooled.encode(["open the drawer", "press the red button now"])
+    assert feats.shape[1] == 32 and one.shape == (2, 1, tokens.feature_dim)
+    assert one_mask.all() and torch.allclose(one.norm(dim=-1), torch.ones(2, 1))
+    m = mask.unsqueeze(-1).float()
+    expected = torch.nn.functional.normalize((feats * m).sum(1) / m.sum(1), dim=-1)
+    assert torch.allclose(one[:, 0], expected, atol=1e-5)  # the masked mean, not the pad tokens
+    assert "pooling" not in tokens.fingerprint  # older files' fingerprints still match
+    assert pooled.fingerprint["pooling"] == "mean"
+    with pytest.raises(ValueError, match="pooling must be one of"):
+        FrozenTextEncoder.from_config(TextEncoderConfig(pooling="max"))
+
+
+def test_a_policy_trained_on_pooled_features_refuses_a_token_encoder(tmp_path):
+    from disc_modules.io import PolicyFileError, load_policy, save_policy
+
+    pooled = FrozenTextEncoder.from_config(TextEncoderConfig(pooling="mean"))
+    policy = build_disc_policy("cpu", pooled, metaworld_obs_config(), 4, 2, d_model=16)
+    build = {"policy": "disc", "preset": "cpu", "hyper_overrides": {"d_model": 16},
+             "action_dim": 4, "horizon": 2, "text_pooling": "mean"}  # fmt: skip
+    path = save_policy(policy, tmp_path / "p.safetensors", build)
+    assert load_policy(path).hyper is not None  # rebuilt with the pooling the file records
+    with pytest.raises(PolicyFileError, match="differs in \\['pooling'\\]"):
+        load_policy(path, FrozenTextEncoder.from_config(TextEncoderConfig()))
+    assert policy.config.text.pooling == "mean"
