@@ -82,9 +82,9 @@ def rollouts(env, actor, episodes: int, max_steps: int, reset_actor=None) -> lis
 
 def policy_episodes(policy, task: str, seeds: list[int], max_steps: int, decay: float) -> list:
     """Roll ``policy`` out as the evaluation does (temporal ensembling, stop at success)."""
+    from disc_modules.ensemble import TemporalEnsemble
     from disc_modules.envs.metaworld import MetaWorldConfig
     from disc_modules.envs.torchrl_metaworld import make_torchrl_env
-    from disc_modules.evaluate import TemporalEnsemble
 
     env = make_torchrl_env(task, seeds, MetaWorldConfig(max_steps=max_steps), diagnostics=True)
     actor = TemporalEnsemble(policy, decay)

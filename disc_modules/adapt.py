@@ -455,7 +455,7 @@ class AdaptedPolicy(TensorDictModuleBase):
     Same keys as the policy: reads its ``in_keys`` (the instruction is ignored:
     every row uses ``params``) and writes ``("vla_action","chunk")`` ``(*B, H, A)``
     and ``"action"`` ``(*B, A)``, so :func:`~disc_modules.evaluate.evaluate_tasks`
-    and :class:`~disc_modules.evaluate.TemporalEnsemble` take it unchanged. The
+    and :class:`~disc_modules.ensemble.TemporalEnsemble` take it unchanged. The
     frozen policy is a submodule (``eval()`` / ``to()`` reach it).
 
     Args:

@@ -7,6 +7,8 @@ import dataclasses
 import typing
 from collections.abc import Sequence
 
+from disc_modules.records import TRAINING_SETTINGS  # re-exported: its home before
+
 __all__ = [
     "parse_dataclass",
     "arg",
@@ -15,12 +17,6 @@ __all__ = [
     "device_type",
     "TRAINING_SETTINGS",
 ]
-
-#: the training recipes' settings that say how a policy file is trained. An
-#: ``--eval-only`` run reads a finished policy file and never uses them: its record still
-#: holds their defaults of its day (``steps`` was 10,000 before ``bc_metaworld.py``'s
-#: 20,000), so runners that reuse such a record must not compare them
-TRAINING_SETTINGS = ("steps", "warmup_steps", "batch_size", "lr", "tasks_per_batch", "seed")
 
 
 def arg(default, help: str, **kwargs):  # noqa: A002 - mirrors argparse

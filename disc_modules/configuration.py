@@ -151,7 +151,7 @@ class DISCConfig:
         action_dim: A, the action width (4 on Meta-World, 7 on LIBERO).
         horizon: H, the action chunk length (paper: 8).
         ensemble_decay: the temporal-ensembling weight exponent used at evaluation
-            (:class:`disc_modules.evaluate.TemporalEnsemble`: weights
+            (:class:`disc_modules.ensemble.TemporalEnsemble`: weights
             ``exp(-decay * i)``, ``i = 0`` the oldest prediction). ``-0.5`` (weight the
             newest chunk) is what the recipes use and what every committed result was
             evaluated with; ACT's and the authors' ``0.01``, still ``TemporalEnsemble``'s

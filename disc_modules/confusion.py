@@ -24,9 +24,10 @@ import torch
 from torchrl.envs import SerialEnv
 
 from disc_modules.console import StageLines
+from disc_modules.ensemble import TemporalEnsemble
 from disc_modules.envs.metaworld import MetaWorldConfig, config_seed
 from disc_modules.envs.shared_scene import BLOCKS, BOWLS, SHARED_SCENE_TASKS
-from disc_modules.evaluate import TemporalEnsemble, keep_thread_count
+from disc_modules.evaluate import keep_thread_count
 
 __all__ = [
     "ACHIEVED_LABELS",

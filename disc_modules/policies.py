@@ -28,7 +28,8 @@ from disc_modules.baselines import (
 )
 from disc_modules.language import FrozenTextEncoder
 from disc_modules.policy import DISCPolicy, make_target_mlp
-from disc_modules.presets import PRESETS, build_disc_policy
+from disc_modules.policy_file import POLICIES, POLICY_REVISIONS, policy_revision
+from disc_modules.presets import PRESETS, SHARED_SCENE_STATE_DIM, build_disc_policy
 from disc_modules.target import TargetSpec
 from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
 
@@ -46,36 +47,13 @@ __all__ = [
     "matched_sizes",
 ]
 
-POLICIES = ("disc", "hyperzero", "hypogen", "film", "octo", "dp")
-
 #: The policies whose hypernetwork writes a target network (``generate``): few-shot
 #: adaptation fine-tunes that target and the manifold reads it; the others are entangled.
 HYPERNETWORK_POLICIES = ("disc", "hyperzero", "hypogen")
 
-#: Bumped when a policy's definition changes what a run computes at the same
-#: settings; a results file records its policy's revision, and a runner reuses a
-#: result only at the current one (a file without one is revision 1).
-#: octo 2: Octo's block attention rules (``OctoConfig.attention="block_causal"``).
-POLICY_REVISIONS = {"octo": 2}
-
-
-def policy_revision(name: str, build: dict | None = None) -> int:
-    """The :data:`POLICY_REVISIONS` entry of policy ``name`` (1 when never bumped).
-
-    Args:
-        name: a :data:`POLICIES` name.
-        build: the build record of the policy file that ran
-            (:func:`disc_modules.io.read_build`): its ``policy_revision`` when recorded;
-            a file written before that field was recorded is inferred from its settings
-            (an Octo-style file trained with full attention, or from before the option,
-            is revision 1).
-    """
-    if build is not None and "policy_revision" in build:
-        return build["policy_revision"]
-    if name == "octo" and build is not None and build.get("octo_attention", "full") == "full":
-        return 1
-    return POLICY_REVISIONS.get(name, 1)
-
+# POLICIES (the names), POLICY_REVISIONS (each policy's definition revision, recorded in
+# its files and results) and policy_revision() live in disc_modules.policy_file, below
+# the builders, so a policy file can be checked without building a policy.
 
 #: The config field each family scales (``None``: keep the family's default).
 SIZE_KNOBS = {
@@ -185,9 +163,7 @@ def _obs(obs: str) -> tuple[ObsEncoderConfig, int]:
     if obs in ("metaworld_state", "state"):
         return metaworld_obs_config(), 4
     if obs == "shared_scene_state":
-        from disc_modules.envs.shared_scene import STATE_DIM
-
-        return metaworld_obs_config(state_dim=STATE_DIM), 4
+        return metaworld_obs_config(state_dim=SHARED_SCENE_STATE_DIM), 4
     if obs == "libero":
         return libero_obs_config(), 7
     raise ValueError(f"obs must be one of {', '.join(OBS_LAYOUTS)}; got {obs!r}.")

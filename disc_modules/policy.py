@@ -349,22 +349,21 @@ class DISCPolicy(TensorDictModuleBase):
         """
         from safetensors.torch import save_model
 
-        from disc_modules import io
+        from disc_modules import policy_file
         from disc_modules.guards import _file_mode, atomic_write_text
-        from disc_modules.policies import policy_revision
 
         if self.config is None:
             raise ValueError(
                 "This policy has no DISCConfig (it was assembled from parts, e.g. a "
                 "HyperZero / HyPoGen baseline); save it with disc_modules.io.save_policy."
             )
-        io._refuse_parametrized(self)
+        policy_file._refuse_parametrized(self)
         config_text = self.config.to_json()
         with torch.device("meta"), warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="ObservationEncoder: no pretrained")
             skeleton = type(self).from_config(self.config, self.text_encoder)
         mine = {k: tuple(v.shape) for k, v in self.state_dict().items()}
-        problems = io._shape_problems(skeleton.state_dict(keep_vars=True), mine)
+        problems = policy_file._shape_problems(skeleton.state_dict(keep_vars=True), mine)
         if problems:
             raise ConfigError(
                 f"config: it no longer describes this policy's modules ({problems}); "
@@ -376,7 +375,7 @@ class DISCPolicy(TensorDictModuleBase):
         # rewritten from the same tensors should be the same bytes
         record = {
             "version": PRETRAINED_FORMAT_VERSION,
-            "policy_revision": policy_revision("disc"),
+            "policy_revision": policy_file.policy_revision("disc"),
             "text_encoder": self.text_encoder.fingerprint,
         }
         metadata = {PRETRAINED_FORMAT_KEY: json.dumps(record, sort_keys=True)}
@@ -457,57 +456,80 @@ class DISCPolicy(TensorDictModuleBase):
 
     @classmethod
     def _from_policy_file(cls, path: Path, text_encoder: FrozenTextEncoder | None) -> DISCPolicy:
-        from disc_modules import io
+        from disc_modules import policy_file as pf
 
-        if PRETRAINED_FORMAT_KEY in io._read_metadata(path):
-            raise io.PolicyFileError(
+        if PRETRAINED_FORMAT_KEY in pf._read_metadata(path):
+            raise pf.PolicyFileError(
                 f"{path} is the weights file of a save_pretrained directory; pass the "
                 f"directory ({path.parent}), which holds its {CONFIG_NAME}."
             )
-        name = io.read_build(path).get("policy", "disc")
+        build = pf.read_build(path)
+        name = build.get("policy", "disc")
         if name != "disc":
-            raise io.PolicyFileError(
+            raise pf.PolicyFileError(
                 f"{path} holds a {name!r} policy; DISCPolicy.from_pretrained loads DISC "
                 "policies: use disc_modules.io.load_policy."
             )
-        policy = io.load_policy(path, text_encoder)  # meta build, shape and encoder checks
+        # meta build, shape and encoder checks, as disc_modules.io.load_policy
+        policy = pf.load_checked(path, build, text_encoder, cls._from_build)
         if not isinstance(policy, cls) or policy.config is None:  # pragma: no cover
-            raise io.PolicyFileError(f"{path} did not rebuild into a DISCPolicy.")
+            raise pf.PolicyFileError(f"{path} did not rebuild into a DISCPolicy.")
         return policy
+
+    @classmethod
+    def _from_build(cls, build: dict, text_encoder: FrozenTextEncoder) -> DISCPolicy:
+        """A new policy of a :func:`disc_modules.io.save_policy` build record (``"disc"``):
+        its preset's sizes with the recorded ``hyper_overrides``, as
+        :func:`disc_modules.presets.build_disc_policy` builds them."""
+        from disc_modules.configuration import preset_sizes
+        from disc_modules.policy_file import _obs_config
+
+        hyper, target = preset_sizes(build["preset"])
+        hyper = HyperConfig(**{**hyper.__dict__, **build.get("hyper_overrides", {})})
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # random-init backbones are overwritten by the file
+            return cls.build(
+                text_encoder,
+                _obs_config(build),
+                build["action_dim"],
+                build["horizon"],
+                target,
+                hyper,
+            )
 
     @classmethod
     def _from_directory(cls, path: Path, text_encoder: FrozenTextEncoder | None) -> DISCPolicy:
         from safetensors.torch import load_model
 
-        from disc_modules import io
+        from disc_modules import policy_file as pf
 
         config_path, weights = path / CONFIG_NAME, path / WEIGHTS_NAME
         for needed in (config_path, weights):
             if not needed.is_file():
-                raise io.PolicyFileError(
+                raise pf.PolicyFileError(
                     f"{path} holds no {needed.name}: not a save_pretrained directory."
                 )
         if config_path.stat().st_size > _MAX_CONFIG_BYTES:
-            raise io.PolicyFileError(
+            raise pf.PolicyFileError(
                 f"{config_path} is {config_path.stat().st_size:,} bytes; a config is a few "
                 "KB: the file is corrupt or crafted."
             )
         try:
             config = DISCConfig.from_json(config_path.read_text(encoding="utf-8"))
         except (ConfigError, UnicodeDecodeError) as err:
-            raise io.PolicyFileError(f"{config_path}: {err}") from None
+            raise pf.PolicyFileError(f"{config_path}: {err}") from None
         record = _pretrained_record(weights)
         fingerprint = record["text_encoder"]
         if text_encoder is None:
             if config.text.model is not None:
-                raise io.PolicyFileError(
+                raise pf.PolicyFileError(
                     f"{path} was trained with the text encoder {config.text.model!r}; pass it "
                     "(DISCPolicy.from_pretrained(path, FrozenTextEncoder.from_config("
                     "TextEncoderConfig(model=...)))): a path or name stored in a file is never "
                     "opened."
                 )
             text_encoder = FrozenTextEncoder.from_config(config.text)
-        io._check_fingerprint(fingerprint, text_encoder, weights, config.text.model)
+        pf._check_fingerprint(fingerprint, text_encoder, weights, config.text.model)
         # a path inside a file is never followed: every weight is in the weights file
         build = replace(config, obs=replace(config.obs, pretrained_weights=None))
         with warnings.catch_warnings():
@@ -516,8 +538,8 @@ class DISCPolicy(TensorDictModuleBase):
                 with torch.device("meta"):  # shapes only: a crafted size allocates nothing
                     skeleton = cls.from_config(build, text_encoder)
             except ConfigError as err:
-                raise io.PolicyFileError(f"{config_path}: {err}") from None
-            io._check_shapes(skeleton, weights, f"{config_path} describes", f"{CONFIG_NAME}")
+                raise pf.PolicyFileError(f"{config_path}: {err}") from None
+            pf._check_shapes(skeleton, weights, f"{config_path} describes", f"{CONFIG_NAME}")
             del skeleton
             policy = cls.from_config(build, text_encoder)
         load_model(policy, str(weights))
@@ -541,8 +563,7 @@ def _pretrained_record(path: Path) -> dict:
         PolicyFileError: not a save_pretrained file, an unreadable record, or weights
             trained under another definition of DISC (``policies.POLICY_REVISIONS``).
     """
-    from disc_modules.io import PolicyFileError, _read_metadata
-    from disc_modules.policies import policy_revision
+    from disc_modules.policy_file import PolicyFileError, _read_metadata, policy_revision
 
     raw = _read_metadata(path).get(PRETRAINED_FORMAT_KEY)
     if raw is None:

@@ -17,11 +17,11 @@ __all__ = [
     "Preset",
     "PRESETS",
     "resolve_preset",
-    "recorded_preset",
     "runner_device",
     "build_disc_policy",
     "libero_obs_config",
     "metaworld_obs_config",
+    "SHARED_SCENE_STATE_DIM",
 ]
 
 
@@ -74,23 +74,6 @@ def runner_device(preset: str) -> str:
     return "auto" if preset == "paper" else "cpu"
 
 
-def recorded_preset(record: dict) -> str:
-    """The preset a recipe's results record ran with, resolved.
-
-    Records name it at top level (``"preset"``, since ``auto`` became ``cpu_g4`` on
-    CPU); an older record has only its ``args``, where ``auto`` meant ``paper`` on
-    CUDA and ``cpu`` otherwise.
-    """
-    if "preset" in record:
-        return record["preset"]
-    run = record.get("args", {})
-    preset = run.get("preset", "auto")
-    if preset != "auto":
-        return preset
-    on_gpu = bool(record.get("machine", {}).get("cuda")) and run.get("device") != "cpu"
-    return "paper" if on_gpu else "cpu"
-
-
 def libero_obs_config(
     pretrained_weights: str | None = None, augment: bool = True
 ) -> ObsEncoderConfig:
@@ -108,13 +91,17 @@ def libero_obs_config(
     )
 
 
+#: the state width of the shared scene (:data:`disc_modules.envs.shared_scene.STATE_DIM`,
+#: which the environment defines; a copy here so the core needs no environment code)
+SHARED_SCENE_STATE_DIM = 59
+
+
 def metaworld_obs_config(
     pixels: bool = False, pretrained_weights: str | None = None, state_dim: int = 39
 ) -> ObsEncoderConfig:
     """Meta-World: the state (normalised, passed through), or one camera + the state.
 
-    ``state_dim``: 39 on Meta-World, 59 in the shared scene
-    (:data:`disc_modules.envs.shared_scene.STATE_DIM`).
+    ``state_dim``: 39 on Meta-World, 59 in the shared scene (:data:`SHARED_SCENE_STATE_DIM`).
     """
     if pixels:
         return ObsEncoderConfig(

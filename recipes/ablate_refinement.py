@@ -37,17 +37,12 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-from disc_modules.cli import (  # noqa: E402
-    TRAINING_SETTINGS,
-    arg,
-    parse_dataclass,
-    recipe_args,
-    same_recipe_settings,
-)
+from disc_modules.cli import arg, parse_dataclass, recipe_args, same_recipe_settings  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
-from disc_modules.presets import PRESETS, recorded_preset, runner_device  # noqa: E402
+from disc_modules.presets import PRESETS, runner_device  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.records import TRAINING_SETTINGS, recorded_preset  # noqa: E402
 from disc_modules.report import train_minutes, write_json_and_markdown  # noqa: E402
 from disc_modules.stats import excludes_zero, paired_difference, success_interval  # noqa: E402
 

@@ -37,9 +37,9 @@ from disc_modules.data.libero_demos import (  # noqa: E402
     libero90_category,
     load_libero,
 )
+from disc_modules.ensemble import TemporalEnsemble  # noqa: E402
 from disc_modules.evaluate import (  # noqa: E402
     EvalConfig,
-    TemporalEnsemble,
     evaluate_tasks,
     summarize,
 )

@@ -564,7 +564,7 @@ def check_args(args: Args, argv=None) -> None:
 
 def record_videos(args: Args, policy, env_config: MetaWorldConfig, device) -> list[dict]:
     """One filmed episode per chosen task, on its first evaluation configuration."""
-    from disc_modules.evaluate import TemporalEnsemble
+    from disc_modules.ensemble import TemporalEnsemble
     from disc_modules.video import record_episode
 
     videos = []

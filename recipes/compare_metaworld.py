@@ -42,7 +42,7 @@ from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
 from disc_modules.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
-from disc_modules.io import PolicyFileError, read_build, recorded_policy_file  # noqa: E402
+from disc_modules.io import PolicyFileError, read_build  # noqa: E402
 from disc_modules.policies import (  # noqa: E402
     POLICIES,
     SIZE_KNOBS,
@@ -50,8 +50,9 @@ from disc_modules.policies import (  # noqa: E402
     policy_revision,
     policy_size,
 )
-from disc_modules.presets import PRESETS, recorded_preset, runner_device  # noqa: E402
+from disc_modules.presets import PRESETS, runner_device  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.records import recorded_policy_file, recorded_preset  # noqa: E402
 from disc_modules.report import train_minutes  # noqa: E402
 from disc_modules.stats import excludes_zero  # noqa: E402
 
@@ -471,7 +472,7 @@ def heldout_command(
     held-out wording, on the run's own configurations (``--eval-episodes``).
 
     ``policy``: the file to evaluate when it is not the recorded path (a committed copy
-    with the recorded SHA-256, :func:`disc_modules.io.recorded_policy_file`)."""
+    with the recorded SHA-256, :func:`disc_modules.records.recorded_policy_file`)."""
     run = run_name(name, seed)
     cmd = [
         sys.executable,

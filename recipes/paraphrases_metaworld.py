@@ -58,9 +58,10 @@ from disc_modules.cli import (  # noqa: E402
 from disc_modules.console import plain_logs  # noqa: E402
 from disc_modules.data.novel_wording import CATEGORIES, category_success  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
-from disc_modules.io import PolicyFileError, recorded_policy_file  # noqa: E402
-from disc_modules.presets import recorded_preset, runner_device  # noqa: E402
+from disc_modules.io import PolicyFileError  # noqa: E402
+from disc_modules.presets import runner_device  # noqa: E402
 from disc_modules.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.records import recorded_policy_file, recorded_preset  # noqa: E402
 from disc_modules.stats import paired_difference, success_interval  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"

@@ -21,8 +21,8 @@ from disc_modules.adapt import (
     least_similar_instruction,
     select_demos,
 )
+from disc_modules.ensemble import TemporalEnsemble
 from disc_modules.envs.metaworld import config_seed
-from disc_modules.evaluate import TemporalEnsemble
 from disc_modules.keys import (
     ACTION_CHUNK_KEY,
     ACTION_IS_PAD_KEY,

@@ -23,7 +23,7 @@ ENTRY_POINTS = [
             "policies",
             "stats",
             "manifold",
-            "envs.shared_scene",
+            "envs.shared_scene_render",
             "data.export_lerobot",
         )
     ),

@@ -15,11 +15,11 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import check_env_specs
 
+from disc_modules.ensemble import TemporalEnsemble
 from disc_modules.envs.metaworld import config_seed, expert_policy, task_category
 from disc_modules.envs.torchrl_metaworld import make_torchrl_env
 from disc_modules.evaluate import (
     EvalConfig,
-    TemporalEnsemble,
     evaluate_tasks,
     keep_thread_count,
     summarize,

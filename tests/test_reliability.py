@@ -26,15 +26,10 @@ from disc_modules.guards import (
     check_results_path,
     check_run_settings,
 )
-from disc_modules.io import (
-    PolicyFileError,
-    file_sha256,
-    load_policy,
-    recorded_policy_file,
-    save_policy,
-)
+from disc_modules.io import PolicyFileError, file_sha256, load_policy, save_policy
 from disc_modules.keys import INSTRUCTION_KEY, PARAMS_KEY, STATE_KEY, TASK_TOKENS_KEY
 from disc_modules.presets import build_disc_policy, metaworld_obs_config
+from disc_modules.records import recorded_policy_file
 from tests.conftest import task_batch
 from tests.test_train import make_trainer
 

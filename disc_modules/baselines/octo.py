@@ -22,11 +22,9 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from disc_modules.baselines.common import EntangledPolicy
+from disc_modules.policy_file import OCTO_ATTENTION  # checked in policy files too
 
 __all__ = ["OCTO_ATTENTION", "OctoConfig", "OctoStylePolicy"]
-
-#: ``OctoConfig.attention`` values
-OCTO_ATTENTION = ("block_causal", "full")
 
 
 @dataclass

@@ -44,7 +44,7 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
-from disc_modules.data.paraphrases import normalise_instruction
+from disc_modules.data.instruction_text import normalise_instruction
 
 __all__ = [
     "CATEGORIES",

@@ -18,9 +18,10 @@ evaluates with:
 from __future__ import annotations
 
 import json
-import re
 from functools import lru_cache
 from importlib import resources
+
+from disc_modules.data.instruction_text import normalise_instruction  # re-exported
 
 __all__ = ["INSTRUCTION_SETS", "load_paraphrases", "instruction_set", "normalise_instruction"]
 
@@ -64,8 +65,3 @@ def instruction_set(task: str, which: str) -> list[str]:
     if task not in table:
         raise ValueError(f"No paraphrases for task {task!r}; tasks: {', '.join(sorted(table))}.")
     return list(table[task][which])
-
-
-def normalise_instruction(text: str) -> str:
-    """Lower case, punctuation dropped, spaces collapsed: what makes two strings "the same"."""
-    return " ".join(re.sub(r"[^\w\s]", " ", text.lower()).split())

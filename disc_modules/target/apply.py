@@ -19,6 +19,8 @@ hypernetwork writes.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -26,7 +28,10 @@ from tensordict.utils import NestedKey
 
 from disc_modules.keys import OBS_FEATURES_KEY, PARAMS_KEY, TASK_INDEX_KEY
 from disc_modules.target.grouping import check_task_index, pack_by_task
-from disc_modules.target.layout import LinearLayout, TargetSpec
+from disc_modules.target.linear import LinearLayout
+
+if TYPE_CHECKING:  # annotations only: layout's TargetSpec.apply imports this module
+    from disc_modules.target.layout import TargetSpec
 
 __all__ = ["TargetApply", "apply_functional", "apply_grouped", "apply_mlp_fast", "apply_per_task"]
 

@@ -47,6 +47,7 @@ from disc_modules.data.memmap_store import is_memory_mapped
 from disc_modules.data.sampler import TaskGroupedSampler
 from disc_modules.guards import UsageError, atomic_write_text, check_pickle_free
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, TASK_ID_KEY
+from disc_modules.optim import param_groups  # re-exported: its home before
 
 __all__ = [
     "TrainConfig",
@@ -269,21 +270,6 @@ def make_loss_module(policy: nn.Module):
         loss = BCLoss(policy, loss_function="l2")
     loss.set_keys(action=ACTION_CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
     return loss
-
-
-def param_groups(module: nn.Module, weight_decay: float) -> list[dict]:
-    decay, no_decay = [], []
-    for name, p in module.named_parameters():
-        if not p.requires_grad:
-            continue
-        # matrices decay; biases, norm scales, embeddings / queries (1-D or named so) do not
-        (
-            decay if p.dim() >= 2 and "embed" not in name and "queries" not in name else no_decay
-        ).append(p)
-    return [
-        {"params": decay, "weight_decay": weight_decay},
-        {"params": no_decay, "weight_decay": 0.0},
-    ]
 
 
 class BCTrainer:

@@ -3,7 +3,7 @@
 import pytest
 import torch
 from conftest import HORIZON, STATE_DIM, tiny_config
-from disc_modules.evaluate import TemporalEnsemble
+from disc_modules.ensemble import TemporalEnsemble
 from disc_modules.io import load_policy, read_build
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
 from tensordict import TensorDict

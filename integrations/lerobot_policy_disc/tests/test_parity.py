@@ -2,7 +2,7 @@
 
 import torch
 from conftest import ACTION_DIM, HORIZON, STATE_DIM, TINY, tiny_config
-from disc_modules.evaluate import TemporalEnsemble
+from disc_modules.ensemble import TemporalEnsemble
 from disc_modules.hyper.policy import HyperConfig
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
 from disc_modules.policy import TargetMLPConfig

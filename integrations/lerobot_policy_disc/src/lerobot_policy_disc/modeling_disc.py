@@ -17,13 +17,13 @@ import dataclasses
 import torch
 import torch.nn.functional as F
 from disc_modules.augment import AugmentConfig
-from disc_modules.evaluate import TemporalEnsemble
+from disc_modules.ensemble import TemporalEnsemble
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
+from disc_modules.optim import param_groups
 from disc_modules.policy import DISCPolicy as LibraryDISCPolicy
 from disc_modules.policy import unique_instructions
 from disc_modules.presets import PRESETS, Preset, build_disc_policy
-from disc_modules.train.trainer import param_groups
 from disc_modules.vision import ObsEncoderConfig
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -264,7 +264,7 @@ class DISCPolicy(PreTrainedPolicy):
         """One action per batch row ``(B, A)``: a new chunk every call, then executed.
 
         ``chunk_mode="ensemble"``: the library's temporal ensembling over the last
-        ``horizon`` chunks (:class:`disc_modules.evaluate.TemporalEnsemble`, weights
+        ``horizon`` chunks (:class:`disc_modules.ensemble.TemporalEnsemble`, weights
         ``exp(-ensemble_decay * i)``, ``i = 0`` the oldest); ``"first"``: the new
         chunk's first action. :meth:`reset` clears the history.
         """
