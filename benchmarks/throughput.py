@@ -2,6 +2,7 @@
 
     python benchmarks/throughput.py [--device cpu|cuda] [--preset cpu|paper] [--obs state|libero]
     python benchmarks/throughput.py --baseline-rev f2496fa     # adds the same step on older code
+    python benchmarks/throughput.py --device cuda --preset paper --obs libero   # bf16 autocast
 
 Same batch size (256) over the 45 ML45 instructions, synthetic observations,
 one optimiser step per measurement (forward, backward, AdamW):
@@ -27,9 +28,16 @@ Every configuration runs in its own process, so the peak resident memory
 (``VmHWM``) is that configuration's. FLOPs per step: matmul FLOPs from
 ``torch.profiler(with_flops=True)`` plus attention (``scaled_dot_product_attention``,
 which the profiler does not count: ``4 B H Q S d_h`` forward, twice that
-backward). The fp32 matmul rate (2048^3; 512^3 with ``--tiny``, recorded as ``matmul_n``)
+backward). The matmul rate (2048^3; 512^3 with ``--tiny``, recorded as ``matmul_n``)
 is measured in the same process just before the configuration, and ``fraction`` =
 achieved FLOP/s / that rate.
+
+Precision (``--dtype``, recorded per row as ``autocast``): on CUDA, ``bf16`` (the
+default) runs every step under ``torch.autocast("cuda", dtype=torch.bfloat16)``, the
+trainer's own setting (``TrainConfig.amp``), and the matmul rate is then the bf16 one
+(``matmul_dtype``); ``fp32`` turns autocast off. On a CPU the steps run in fp32
+whatever ``--dtype`` says, as the trainer does (bf16 autocast on CPU was slower
+here: docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -76,9 +84,11 @@ CONFIGS = (
 
 
 # ----------------------------------------------------------------------------- child
-def matmul_gflops(device: torch.device, n: int = 2048, reps: int = 5) -> float:
-    """fp32 ``n x n`` matmul rate of this process, GFLOP/s."""
-    a = torch.randn(n, n, device=device)
+def matmul_gflops(
+    device: torch.device, n: int = 2048, reps: int = 5, dtype: torch.dtype = torch.float32
+) -> float:
+    """``n x n`` matmul rate of this process at ``dtype``, GFLOP/s."""
+    a = torch.randn(n, n, device=device, dtype=dtype)
     a @ a
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -153,6 +163,12 @@ def _timed(fn, steps: int, device: torch.device) -> float:
     return statistics.median(times)
 
 
+def autocast_dtype(args, device: torch.device) -> torch.dtype:
+    """The dtype the training steps run at: bf16 autocast on CUDA with ``--dtype bf16``
+    (the trainer's ``TrainConfig.amp``), fp32 otherwise (the trainer autocasts on CUDA only)."""
+    return torch.bfloat16 if args.dtype == "bf16" and device.type == "cuda" else torch.float32
+
+
 def measure_one(name: str, args) -> dict:
     """One configuration in this process (the child side of the benchmark)."""
     from tensordict import TensorDict
@@ -175,7 +191,8 @@ def measure_one(name: str, args) -> dict:
     n = args.batch_size
     # --tiny: a 512 matmul (~1 ms), not 2048 (~2 s on one core in each of the ~11 processes)
     matmul_n = 512 if args.tiny else 2048
-    rate = matmul_gflops(device, n=matmul_n)
+    dtype = autocast_dtype(args, device)
+    rate = matmul_gflops(device, n=matmul_n, dtype=dtype)
 
     def batch(grouped_k: int | None) -> TensorDict:
         if grouped_k:
@@ -207,7 +224,12 @@ def measure_one(name: str, args) -> dict:
             args.preset,
             width,
         ).to(device)
-    row: dict = {"trainable_params": count_trainable(policy), "matmul_n": matmul_n}
+    row: dict = {
+        "trainable_params": count_trainable(policy),
+        "matmul_n": matmul_n,
+        "autocast": str(dtype).removeprefix("torch."),
+        "matmul_dtype": str(dtype).removeprefix("torch."),
+    }
     if family == "target":
         return {**row, **_measure_target(name, policy, args, device, rate)}
     if family == "disc":
@@ -221,7 +243,11 @@ def measure_one(name: str, args) -> dict:
         grouped_k = 8  # the recipe's default batches (bc_metaworld --tasks-per-batch 8)
     if args.tiny and grouped_k:
         grouped_k = 4
-    cfg = TrainConfig(steps=1, batch_size=n, device=str(device), logger="none", progress=False)
+    # amp only when off: a --baseline-rev checkout's TrainConfig gets no argument it may lack
+    amp = {} if dtype == torch.bfloat16 or device.type != "cuda" else {"amp": False}
+    cfg = TrainConfig(
+        steps=1, batch_size=n, device=str(device), logger="none", progress=False, **amp
+    )
     trainer = BCTrainer(policy, buffer=None, instructions=tasks, config=cfg, out_dir=args.scratch)
     policy.train()
     batches = [batch(grouped_k) for _ in range(2)]
@@ -265,11 +291,15 @@ def _measure_target(name: str, policy, args, device: torch.device, rate: float) 
     obs = torch.randn(k, m, spec.in_features, device=device)
     fast = name == "target/baddbmm"
 
+    autocast = autocast_dtype(args, device) == torch.bfloat16
+
     def train_step():
-        apply_grouped(spec, params, obs, fast=fast).pow(2).mean().backward()
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
+            out = apply_grouped(spec, params, obs, fast=fast)
+        out.float().pow(2).mean().backward()
 
     def inference():
-        with torch.no_grad():
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
             apply_grouped(spec, params, obs, fast=fast)
 
     step_s = _timed(train_step, max(args.steps, 20), device)
@@ -364,6 +394,13 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--profile", action="store_true", help="record each training row's top ops by self time"
     )
+    parser.add_argument(
+        "--dtype",
+        default="bf16",
+        choices=["bf16", "fp32"],
+        help="training-step precision on CUDA: bf16 autocast (the trainer's default) or fp32; "
+        "CPU steps run fp32 either way, as in the trainer",
+    )
     parser.add_argument("--tiny", action="store_true", help="tiny models, batch 32 (tests)")
     parser.add_argument(
         "--results",
@@ -403,6 +440,7 @@ def main(argv=None) -> dict:
         "--device", args.device, "--preset", args.preset, "--obs", args.obs,
         "--batch-size", str(args.batch_size), "--steps", str(args.steps),
         "--per-sample-steps", str(args.per_sample_steps), "--image-size", str(args.image_size),
+        "--dtype", args.dtype,
     ]  # fmt: skip
     if args.tiny:
         child_argv.append("--tiny")
@@ -444,6 +482,7 @@ def main(argv=None) -> dict:
         "preset": args.preset,
         "obs": args.obs,
         "batch_size": args.batch_size,
+        "dtype": args.dtype,
         "num_tasks": 45,
         "seed": 0,
         "rows": rows,
@@ -456,7 +495,8 @@ def main(argv=None) -> dict:
         args.output or f"results/throughput_{torch.device(args.device).type}_{args.obs}.json"
     )
     lines = [
-        f"# Training throughput ({args.device}, preset {args.preset}, obs {args.obs}, batch {args.batch_size})",
+        f"# Training throughput ({args.device}, preset {args.preset}, obs {args.obs}, batch {args.batch_size}, "
+        f"{'bf16 autocast' if args.dtype == 'bf16' and torch.device(args.device).type == 'cuda' else 'fp32'})",
         "",
         "| configuration | samples/s | step ms | GFLOP / step | matmul GFLOP/s | fraction | peak RSS MB | saved for backward MB | trainable params |",
         "|---|---|---|---|---|---|---|---|---|",

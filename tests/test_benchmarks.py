@@ -80,14 +80,16 @@ PARENT_CONFIGS = ("disc/per_sample", "disc/grouped_k8", "octo", "target/baddbmm"
 
 
 def test_throughput_tiny(tmp_path):
-    r = run("throughput.py", tmp_path / "thr.json", "--configs", *PARENT_CONFIGS)
+    r = run("throughput.py", tmp_path / "thr.json", "--configs", *PARENT_CONFIGS, "--dtype", "bf16")
     assert tuple(r["rows"]) == PARENT_CONFIGS
+    assert r["dtype"] == "bf16"  # asked for; a CPU step runs fp32 all the same (the trainer's rule)
     for name, row in r["rows"].items():
         assert row["samples_per_s"] > 0 and row["trainable_params"] > 0, name
         assert row["gflop_per_step"] > 0 and row["matmul_gflops"] > 0, name
         assert 0 < row["fraction_of_matmul_rate"], name
         assert row["peak_memory_mb"] > 0, name  # each configuration in its own process
         assert row["matmul_n"] == 512, name  # --tiny's size for the machine's rate
+        assert row["autocast"] == row["matmul_dtype"] == "float32", name
     for name in ("disc/per_sample", "disc/grouped_k8", "octo"):
         assert r["rows"][name]["saved_for_backward_mb"] > 0, name
     assert r["rows"]["target/baddbmm"]["inference_ms"] > 0
@@ -118,6 +120,51 @@ def test_every_throughput_configuration_measures(capsys):
         row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert row["samples_per_s"] > 0 and row["trainable_params"] > 0, name
         assert row["gflop_per_step"] > 0 and 0 < row["fraction_of_matmul_rate"], name
+
+
+def test_throughput_dtype_is_bf16_autocast_on_cuda_only_and_recorded_per_row(capsys):
+    import torch
+
+    module = _throughput_module()
+    args = lambda dtype: type("Args", (), {"dtype": dtype})()  # noqa: E731
+    assert module.autocast_dtype(args("bf16"), torch.device("cuda")) == torch.bfloat16
+    assert module.autocast_dtype(args("fp32"), torch.device("cuda")) == torch.float32
+    assert module.autocast_dtype(args("bf16"), torch.device("cpu")) == torch.float32
+    widths = json.dumps(module.matched_widths(type("Args", (), {"tiny": True})()))
+    argv = ["--tiny", "--device", "cpu", "--one", "target/baddbmm", "--widths-json", widths]
+    capsys.readouterr()
+    module.main([*argv, "--dtype", "fp32"])
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert row["autocast"] == "float32" and row["inference_ms"] > 0
+    with pytest.raises(SystemExit):
+        module.main([*argv, "--dtype", "fp16"])  # argparse refuses it before any work
+
+
+def test_gpu_check_tiny_runs_every_step_on_the_cpu_and_writes_its_summary(tmp_path):
+    """``benchmarks/gpu_check.sh --tiny``: the GPU check's steps at CPU size, in order,
+    each PASS, and at most the 8 files a device run can bring back."""
+    proc = subprocess.run(
+        ["bash", str(ROOT / "benchmarks" / "gpu_check.sh"), "--tiny", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+        env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    names = [step["name"] for step in summary["steps"]]
+    assert names == ["env", "cuda_tests", "throughput", "latency", "pixel_fit"]
+    assert summary["mode"] == "tiny" and summary["passed"]
+    for step in summary["steps"]:
+        assert step["status"] == "PASS" and step["wall_s"] > 0, step
+    latency = next(s for s in summary["steps"] if s["name"] == "latency")["details"]
+    assert set(latency["measured_over_paper"]) >= {"control_step_disc", "generation_1"}
+    fit = json.loads((tmp_path / "pixel_fit.json").read_text())
+    assert fit["went_down"] and len(fit["losses"]) >= 2
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert len(files) <= 8 and "gpu_check.log" in files and "throughput.json" in files
+    assert "=== [pixel_fit] PASS" in proc.stdout
 
 
 def test_attention_flops_follow_the_op_signatures():
