@@ -145,3 +145,53 @@ def test_categories_cli_prints_a_row_per_record(tmp_path, capsys):
     path.write_text(json.dumps(record))
     assert nw.main(["--categories", str(path)]) == 0
     assert f"| {path} | 100.0 | 100.0 | 100.0 | 100.0 |" in capsys.readouterr().out
+
+
+def _record(task_outcomes: dict, seed: int, evaluated: str) -> dict:
+    return {
+        "seeds": {"train_seed": seed, "eval_configurations": "k in [0, 8)"},
+        "instructions": {"evaluated_on": evaluated},
+        "per_task": {t: {"outcomes": o, "episodes": len(o)} for t, o in task_outcomes.items()},
+        "overall": sum(map(sum, task_outcomes.values())) / sum(map(len, task_outcomes.values())),
+    }
+
+
+def test_ml45_novel_table_pools_seeds_and_pairs_against_win_only(tmp_path, monkeypatch):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("_nw45", root / "recipes/novel_wording_ml45.py")
+    recipe = sys.modules[spec.name] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    monkeypatch.chdir(tmp_path)
+    task = "assembly"
+    summaries = []
+    for seed in (0, 1):
+        summary = tmp_path / f"s{seed}.json"
+        folder = summary.with_suffix("")
+        folder.mkdir()
+        variants = {}
+        for variant, novel in (("win_only", [1] * 8), ("film", [1, 0] * 4)):
+            cells = {}
+            for evaluated, outcomes in (("canonical", [1] * 8), ("novel", novel)):
+                name = f"{variant}_trained_paraphrases{'_novel' if evaluated == 'novel' else ''}"
+                (folder / f"{name}.json").write_text(
+                    json.dumps(_record({task: outcomes}, seed, evaluated))
+                )
+            variants[variant] = {"cells": cells}
+        summary.write_text(json.dumps({"seeds": {"train_seed": seed}, "variants": variants}))
+        summaries.append(str(summary))
+    out = tmp_path / "t.json"
+    record = recipe.main(["--summaries", *summaries, "--results", str(out), "--threads", "1"])
+    film = record["table"]["film/train"]
+    assert film["seeds"] == [0, 1] and film["novel"]["mean"] == 0.5
+    assert film["novel_minus_canonical"]["difference"] == -0.5
+    assert film["reference_minus_this_on_novel"]["difference"] == 0.5
+    # string k mod 8: even k are verb / structure (k = 0, 2, 4, 6), all won by FiLM here
+    assert film["novel_by_category"] == {"verb": 1.0, "noun": 0.0, "structure": 1.0, "clause": 0.0}
+    assert "| FiLM | 50 paraphrases / task | 0,1 |" in out.with_suffix(".md").read_text()
+    assert out.with_suffix(".png").exists()
+    with pytest.raises(SystemExit, match="pass --overwrite"):
+        recipe.main(["--summaries", *summaries, "--results", str(out)])
