@@ -14,10 +14,11 @@ import torch
 
 from disc_modules.guards import UsageError, check_results_path
 
-__all__ = ["DEFAULT_CHECKPOINT", "add_run_options", "apply_run_options"]
+__all__ = ["DEFAULT_CHECKPOINT", "add_run_options", "apply_run_options", "load_any"]
 
-#: the committed ML45 DISC checkpoint the benchmarks evaluate unless told otherwise
-DEFAULT_CHECKPOINT = "results/metaworld_ml45_state.safetensors"
+#: the ML45 DISC policy the benchmarks evaluate unless told otherwise: the packaged release
+#: (policy files are not kept in git; any path or release name loads through load_any)
+DEFAULT_CHECKPOINT = "metaworld-ml45-state"
 
 
 def add_run_options(
@@ -26,7 +27,8 @@ def add_run_options(
     results: str,
     repeats: int,
     checkpoint: str | None = DEFAULT_CHECKPOINT,
-    checkpoint_help: str = "policy evaluated (default: the committed ML45 DISC checkpoint)",
+    checkpoint_help: str = "policy evaluated: a file, a save_pretrained directory or a release "
+    "name (default: the packaged ML45 DISC release)",
 ) -> None:
     """Add the shared options to ``parser``.
 
@@ -58,3 +60,16 @@ def apply_run_options(parser: argparse.ArgumentParser, args: argparse.Namespace)
         parser.error(str(err))
     if args.threads:
         torch.set_num_threads(args.threads)
+
+
+def load_any(checkpoint: str):
+    """A policy from a ``save_policy`` file (any policy of the library), or a DISC
+    ``save_pretrained`` directory or release name (:meth:`DISCPolicy.from_pretrained`)."""
+    from pathlib import Path
+
+    from disc_modules.io import load_policy
+    from disc_modules.policy import DISCPolicy
+
+    if Path(checkpoint).is_file():
+        return load_policy(checkpoint)
+    return DISCPolicy.from_pretrained(checkpoint)

@@ -1,7 +1,7 @@
 """What stepping Meta-World envs in one ``MetaWorldBatchEnv`` saves an evaluation.
 
     python benchmarks/env_batch.py [--tasks bin-picking] [--episodes 20] [--repeats 3]
-        [--checkpoint results/metaworld_ml45_state.safetensors] [--max-steps 500]
+        [--checkpoint metaworld-ml45-state] [--max-steps 500]
 
 One process, ``--episodes`` held-out configurations of each of ``--tasks``, each its
 own env (the few-shot recipe's layout with one task; ``--tasks`` many and
@@ -31,7 +31,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks._cli import add_run_options, apply_run_options  # noqa: E402
+from benchmarks._cli import add_run_options, apply_run_options, load_any  # noqa: E402
 from disc_modules.envs.metaworld import MetaWorldConfig, check_tasks  # noqa: E402
 from disc_modules.envs.torchrl_metaworld import evaluation_env_fns  # noqa: E402
 from disc_modules.evaluate import (  # noqa: E402
@@ -85,7 +85,6 @@ def main(argv=None) -> dict:
     except ValueError as err:
         parser.error(str(err))
     apply_run_options(parser, args)
-    from disc_modules.io import load_policy
 
     started = provenance()
     fns = evaluation_env_fns(
@@ -95,7 +94,7 @@ def main(argv=None) -> dict:
     config = EvalConfig(
         episodes_per_task=args.episodes, max_steps=args.max_steps, envs_per_task=args.episodes
     )
-    policy = load_policy(args.checkpoint).eval()
+    policy = load_any(args.checkpoint).eval()
     runs = time_variants(policy, args.tasks, fns, config, args.repeats)
     median = {name: statistics.median(run["seconds"]) for name, run in runs.items()}
     episodes = args.episodes * len(args.tasks)

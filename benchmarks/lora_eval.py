@@ -1,6 +1,6 @@
 """What a LoRA-adapted baseline's action step costs, with its adapted weights cached or not.
 
-    python benchmarks/lora_eval.py [--checkpoint results/metaworld_ml45_state_dp.safetensors]
+    python benchmarks/lora_eval.py --checkpoint runs/compare/dp_seed0/policy.safetensors
                                    [--batch 20] [--repeats 20]
 
 A LoRA adapter is a parametrization: every read of an adapted weight computes
@@ -86,10 +86,16 @@ def main(argv=None) -> dict:
         parser,
         results="results/lora_eval_cpu.json",
         repeats=20,
-        checkpoint="results/metaworld_ml45_state_dp.safetensors",
-        checkpoint_help="entangled baseline (default: the committed ML45 Diffusion Policy)",
+        checkpoint=None,
+        checkpoint_help="an entangled baseline's policy file (required: policy files are not "
+        "kept in git; train one with recipes/bc_metaworld.py --policy dp)",
     )
     args = parser.parse_args(argv)
+    if args.checkpoint is None:
+        parser.error(
+            "--checkpoint is required: an entangled baseline's policy file, e.g. "
+            "runs/bc_metaworld/policy.safetensors after recipes/bc_metaworld.py --policy dp"
+        )
     if args.batch < 1 or args.inference_steps < 1 or args.lora_budget < 1:
         parser.error("--batch, --inference-steps and --lora-budget must be >= 1")
     apply_run_options(parser, args)

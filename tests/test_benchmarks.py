@@ -332,7 +332,7 @@ def test_eval_batch_times_each_envs_per_task_and_refuses_differing_outcomes(tmp_
 
 
 def test_env_batch_times_both_envs_and_refuses_differing_outcomes(tmp_path, monkeypatch):
-    """The committed DISC policy gives the same episodes on the SerialEnv and the batch
+    """The packaged ML45 DISC release gives the same episodes on the SerialEnv and the batch
     env (the benchmark records both timings); outcomes that differ stop it."""
     import importlib.util
 
@@ -388,8 +388,24 @@ def test_shared_run_options_refuse_bad_values_before_any_work(tmp_path, monkeypa
 
 
 def test_lora_eval_times_the_three_variants_and_refuses_differing_actions(tmp_path, monkeypatch):
-    """On the committed Diffusion Policy: the adapters change the actions, caching them
+    """On a small Diffusion Policy file: the adapters change the actions, caching them
     does not (the benchmark checks both); cached actions that differ stop it."""
+    import torch
+
+    from disc_modules.io import save_policy
+    from disc_modules.language import FrozenTextEncoder
+    from disc_modules.policies import build_policy
+    from disc_modules.presets import metaworld_obs_config
+
+    dp = build_policy(
+        "dp", FrozenTextEncoder.from_config(), metaworld_obs_config(), 4, 8, "cpu", 16
+    )
+    with torch.no_grad():  # a trained-looking file: no zero-initialised output layer
+        g = torch.Generator().manual_seed(0)
+        for p in dp.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    build = {"policy": "dp", "preset": "cpu", "width": 16, "action_dim": 4, "horizon": 8}
+    checkpoint = save_policy(dp, tmp_path / "dp.safetensors", build)
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(
@@ -397,7 +413,8 @@ def test_lora_eval_times_the_three_variants_and_refuses_differing_actions(tmp_pa
     )
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    argv = ["--batch", "2", "--inference-steps", "2", "--repeats", "1", "--threads", "1"]
+    argv = ["--batch", "2", "--inference-steps", "2", "--repeats", "1", "--threads", "1",
+            "--checkpoint", str(checkpoint)]  # fmt: skip
     record = bench.main([*argv, "--results", str(tmp_path / "b.json")])
     assert set(record["median_ms"]) == set(bench.VARIANTS) and record["lora_rank"] >= 1
     assert record["policy"] == "DiffusionPolicy" and record["inference_steps"] == 2
