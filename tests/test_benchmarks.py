@@ -381,7 +381,7 @@ def test_shared_run_options_refuse_bad_values_before_any_work(tmp_path, monkeypa
     try:
         args = parser.parse_args(["--overwrite", "--threads", "1"])
         apply_run_options(parser, args)
-        assert torch.get_num_threads() == 1 and args.checkpoint.endswith(".safetensors")
+        assert torch.get_num_threads() == 1 and args.checkpoint == "metaworld-ml45-state"
     finally:
         torch.set_num_threads(threads)
     assert existing.read_text() == "{}"
