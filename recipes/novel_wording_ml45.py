@@ -24,6 +24,8 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from paraphrases_pooled import NAMES, TRAINED_LABEL  # noqa: E402
+
 from disc_modules.cli import arg, parse_dataclass  # noqa: E402
 from disc_modules.data.novel_wording import CATEGORIES, category_success  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
@@ -31,16 +33,9 @@ from disc_modules.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.stats import paired_seeds_difference, pooled_interval  # noqa: E402
 
 EVALUATIONS = ("canonical", "heldout", "novel")
-TRAININGS = {"train": "50 paraphrases / task", "canonical": "canonical only"}
-NAMES = {
-    "t1": "DISC (cpu_g4, T = 1)",
-    "win_only": "DISC, WIN only",
-    "film": "FiLM",
-    "hyperzero": "HyperZero",
-    "hypogen": "HyPoGen",
-    "octo": "Octo-style",
-    "dp": "Diffusion Policy",
-}
+#: the paraphrase study's trainings, paraphrase-trained first; labels and policy names as
+#: the pooled paraphrase table writes them
+TRAININGS = ("train", "canonical")
 REFERENCE = "win_only"
 
 
@@ -182,7 +177,7 @@ def plot(table: dict, variants: list[str], path: Path) -> Path:
                 )
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels([NAMES[n].replace(" (", "\n(") for n in names], fontsize=8)
-        ax.set_title(f"trained on {TRAININGS[trained]}")
+        ax.set_title(f"trained on {TRAINED_LABEL[trained]}")
         ax.set_ylim(0, 100)
     axes[0].set_ylabel("success (%), seeds pooled")
     axes[0].legend(loc="lower left", fontsize=8)
@@ -207,7 +202,8 @@ def main(argv=None) -> dict:
         raise SystemExit(f"{out} exists; pass --overwrite to replace it.")
     table = summarise(collect(args.summaries, args.variants))
     rows, category_rows = [], []
-    for trained, label in TRAININGS.items():
+    for trained in TRAININGS:
+        label = TRAINED_LABEL[trained]
         for v in args.variants:
             e = table.get(f"{v}/{trained}")
             if e is None:
