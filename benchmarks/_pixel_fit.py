@@ -78,11 +78,15 @@ def main(argv=None) -> dict:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    from disc_modules.data.libero_demos import LiberoImportConfig, import_libero, load_libero
+    from disc_modules.experiments.data.libero_demos import (
+        LiberoImportConfig,
+        import_libero,
+        load_libero,
+    )
+    from disc_modules.experiments.train.trainer import TrainConfig, fit_and_save
     from disc_modules.language import FrozenTextEncoder
     from disc_modules.policies import build_policy
     from disc_modules.presets import libero_obs_config
-    from disc_modules.train.trainer import TrainConfig, fit_and_save
 
     spec = importlib.util.spec_from_file_location("_bc_libero", ROOT / "recipes" / "bc_libero.py")
     recipe = sys.modules["_bc_libero"] = importlib.util.module_from_spec(spec)  # for its dataclass

@@ -6,8 +6,8 @@ Writes a synthetic store shaped like an imported LIBERO-90 one (90 tasks; two
 cameras, agentview and eye-in-hand, ``(S, S, 3)`` uint8 at ``--image-size``;
 8 proprio values; 7-dim actions; episodes of ``--episode-length`` steps) at
 each size, then, in a fresh process per size, builds the training buffer the
-way ``recipes/bc_libero.py`` does (:func:`~disc_modules.data.memmap_store.memmap_store`
-into the run directory, then :func:`~disc_modules.train.trainer.make_replay_buffer`)
+way ``recipes/bc_libero.py`` does (:func:`~disc_modules.experiments.data.memmap_store.memmap_store`
+into the run directory, then :func:`~disc_modules.experiments.train.trainer.make_replay_buffer`)
 and runs ``--steps`` steps of the data path of a DISC training step: a
 task-grouped batch (K tasks) sampled from the buffer, uint8 images turned into
 floats. The model is left out: its cost does not depend on the store.
@@ -36,10 +36,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from disc_modules.console import StageLines  # noqa: E402
+from disc_modules.experiments.console import StageLines  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 from disc_modules.guards import check_results_path  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 PROPRIO, ACTION_DIM = 8, 7
 
@@ -83,7 +83,12 @@ def write_synthetic_store(root: Path, size_gb: float, args) -> dict:
     """A LIBERO-90-shaped store of about ``size_gb`` on disk (reused when it is there)."""
     from tensordict import TensorDict
 
-    from disc_modules.data.storage import finished_tasks, open_store, record_task, write_task
+    from disc_modules.experiments.data.storage import (
+        finished_tasks,
+        open_store,
+        record_task,
+        write_task,
+    )
     from disc_modules.keys import (
         ACTION_KEY,
         EPISODE_KEY,
@@ -129,11 +134,11 @@ def write_synthetic_store(root: Path, size_gb: float, args) -> dict:
 
 def measure(store: Path, run_dir: Path, args, legacy: bool) -> dict:
     """Build the buffer and run the data path; memory and speed (in this fresh process)."""
-    from disc_modules.data.chunks import add_action_chunks
-    from disc_modules.data.memmap_store import memmap_store
-    from disc_modules.data.storage import read_store
+    from disc_modules.experiments.data.chunks import add_action_chunks
+    from disc_modules.experiments.data.memmap_store import memmap_store
+    from disc_modules.experiments.data.storage import read_store
+    from disc_modules.experiments.train.trainer import make_replay_buffer
     from disc_modules.keys import IMAGE_KEY, WRIST_IMAGE_KEY
-    from disc_modules.train.trainer import make_replay_buffer
 
     before = MemoryPoller.read()
     with MemoryPoller() as build_mem:

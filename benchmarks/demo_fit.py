@@ -31,9 +31,9 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 from disc_modules.guards import check_results_path  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 
 def chunk_errors(policy, batch, instructions: list[str]) -> dict:
@@ -89,8 +89,8 @@ def main(argv=None) -> dict:
     started = provenance()
 
     from disc_modules.baselines.diffusion import DiffusionPolicy
-    from disc_modules.data.chunks import add_action_chunks
-    from disc_modules.data.metaworld_demos import load_demos
+    from disc_modules.experiments.data.chunks import add_action_chunks
+    from disc_modules.experiments.data.metaworld_demos import load_demos
     from disc_modules.io import load_policy
     from disc_modules.keys import ACTION_CHUNK_KEY, TASK_ID_KEY
     from disc_modules.language import FrozenTextEncoder, TextEncoderConfig

@@ -6,10 +6,10 @@
 One process, ``--episodes`` held-out configurations of each of ``--tasks``, each its
 own env (the few-shot recipe's layout with one task; ``--tasks`` many and
 ``--episodes 1`` is an ML45 evaluation round). Each repeat evaluates the policy
-twice through :func:`disc_modules.evaluate.evaluate_tasks`, on a TorchRL
+twice through :func:`disc_modules.experiments.evaluate.evaluate_tasks`, on a TorchRL
 ``SerialEnv`` of the per-env wrappers (``make_task_env(..., batched=False)``, the
 path before the batch env) and on one
-:class:`~disc_modules.envs.metaworld_batch.MetaWorldBatchEnv` (the default), in
+:class:`~disc_modules.experiments.envs.metaworld_batch.MetaWorldBatchEnv` (the default), in
 alternating order; both envs are built before the clock starts. The outcomes and
 episode lengths must be the same; the benchmark stops with an error if not.
 
@@ -32,16 +32,16 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._cli import add_run_options, apply_run_options, load_any  # noqa: E402
-from disc_modules.envs.metaworld import MetaWorldConfig, check_tasks  # noqa: E402
-from disc_modules.envs.torchrl_metaworld import evaluation_env_fns  # noqa: E402
-from disc_modules.evaluate import (  # noqa: E402
+from disc_modules.experiments.envs.metaworld import MetaWorldConfig, check_tasks  # noqa: E402
+from disc_modules.experiments.envs.torchrl_metaworld import evaluation_env_fns  # noqa: E402
+from disc_modules.experiments.evaluate import (  # noqa: E402
     EvalConfig,
     evaluate_tasks,
     keep_thread_count,
     make_task_env,
 )
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 
 VARIANTS = {"serial": False, "batch": True}  # name -> make_task_env(batched=...)
 

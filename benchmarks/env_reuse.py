@@ -8,7 +8,7 @@ evaluates):
 
 - **build**: constructing and resetting the batched env with TorchRL's ``SerialEnv``
   (it builds every sub-env once to read its specs, closes it and builds it again)
-  against :class:`disc_modules.evaluate.BuiltOnceSerialEnv` (each sub-env built once).
+  against :class:`disc_modules.experiments.evaluate.BuiltOnceSerialEnv` (each sub-env built once).
 - **repeat**: ``--repeats`` evaluations of one policy, interleaved: each with a fresh
   env (``evaluate_tasks`` builds and closes it) against one env built beforehand and
   passed as ``env=`` (the few-shot recipe's 21 evaluations per task and seed), both
@@ -33,17 +33,17 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._cli import add_run_options, apply_run_options  # noqa: E402
-from disc_modules.envs.metaworld import task_instruction  # noqa: E402
-from disc_modules.envs.torchrl_metaworld import heldout_configuration_env_fns  # noqa: E402
-from disc_modules.evaluate import (  # noqa: E402
+from disc_modules.experiments.envs.metaworld import task_instruction  # noqa: E402
+from disc_modules.experiments.envs.torchrl_metaworld import heldout_configuration_env_fns  # noqa: E402
+from disc_modules.experiments.evaluate import (  # noqa: E402
     BuiltOnceSerialEnv,
     EvalConfig,
     evaluate_tasks,
     keep_thread_count,
     make_task_env,
 )
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 
 
 @keep_thread_count()

@@ -6,7 +6,7 @@
 One process, the shared-scene tasks (9, one scene), ``--episodes`` held-out
 configurations per task, every episode to ``--max-steps`` or its first success.
 Each ``--envs-per-task`` value E is one evaluation through
-:func:`disc_modules.evaluate.evaluate_tasks` (E envs per task, copy j on
+:func:`disc_modules.experiments.evaluate.evaluate_tasks` (E envs per task, copy j on
 configurations j, j + E, ...: bc_metaworld.py's ``--eval-envs-per-task``); the values
 are interleaved ``--repeats`` times and the medians compared with E = 1.
 
@@ -35,16 +35,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._cli import add_run_options, apply_run_options  # noqa: E402
 from disc_modules.baselines.diffusion import DiffusionPolicy  # noqa: E402
-from disc_modules.envs.metaworld import MetaWorldConfig, metaworld_tasks  # noqa: E402
-from disc_modules.envs.torchrl_metaworld import evaluation_env_fns  # noqa: E402
-from disc_modules.evaluate import (  # noqa: E402
+from disc_modules.experiments.envs.metaworld import MetaWorldConfig, metaworld_tasks  # noqa: E402
+from disc_modules.experiments.envs.torchrl_metaworld import evaluation_env_fns  # noqa: E402
+from disc_modules.experiments.evaluate import (  # noqa: E402
     EvalConfig,
     evaluate_tasks,
     keep_thread_count,
 )
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 from disc_modules.policies import POLICIES  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 
 def build(policy: str, checkpoint: str | None, dp_steps: int):
@@ -57,7 +57,7 @@ def build(policy: str, checkpoint: str | None, dp_steps: int):
 
         model = load_policy(checkpoint, text)
     else:
-        from disc_modules.envs.shared_scene import STATE_DIM
+        from disc_modules.experiments.envs.shared_scene import STATE_DIM
         from disc_modules.policies import build_policy, matched_sizes
         from disc_modules.presets import metaworld_obs_config
 

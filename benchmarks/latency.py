@@ -36,13 +36,13 @@ from tensordict import TensorDict  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from disc_modules.envs.metaworld import metaworld_tasks, task_instruction  # noqa: E402
+from disc_modules.experiments.envs.metaworld import metaworld_tasks, task_instruction  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 from disc_modules.keys import INSTRUCTION_KEY, STATE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder  # noqa: E402
 from disc_modules.policies import build_policy, count_trainable, match_width  # noqa: E402
 from disc_modules.presets import libero_obs_config  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 INSTRUCTIONS = [task_instruction(t) for t in metaworld_tasks("all")]
 

@@ -26,8 +26,8 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -74,7 +74,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    from disc_modules.envs.libero import make_libero_env
+    from disc_modules.experiments.envs.libero import make_libero_env
 
     t0 = time.perf_counter()
     env = make_libero_env(

@@ -39,10 +39,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._cli import add_run_options, apply_run_options  # noqa: E402
 from disc_modules.baselines.lora import LoRAConfig  # noqa: E402
-from disc_modules.envs.metaworld import task_instruction  # noqa: E402
+from disc_modules.experiments.envs.metaworld import task_instruction  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 from disc_modules.keys import ACTION_CHUNK_KEY, INSTRUCTION_KEY, STATE_KEY  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 VARIANTS = ("trained", "lora", "lora_cached")
 
@@ -99,7 +99,7 @@ def main(argv=None) -> dict:
     if args.batch < 1 or args.inference_steps < 1 or args.lora_budget < 1:
         parser.error("--batch, --inference-steps and --lora-budget must be >= 1")
     apply_run_options(parser, args)
-    from disc_modules.adapt_lora import check_lora_adaptable, lora_copy
+    from disc_modules.experiments.adapt_lora import check_lora_adaptable, lora_copy
     from disc_modules.io import load_policy
 
     started = provenance()

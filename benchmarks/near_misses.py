@@ -33,10 +33,10 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 from disc_modules.guards import check_results_path  # noqa: E402
 from disc_modules.keys import STATE_KEY  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
 
 #: observation slices of Meta-World v3's 39-value state (docs/metaworld.md)
 HAND, GOAL = slice(0, 3), slice(36, 39)
@@ -83,8 +83,8 @@ def rollouts(env, actor, episodes: int, max_steps: int, reset_actor=None) -> lis
 def policy_episodes(policy, task: str, seeds: list[int], max_steps: int, decay: float) -> list:
     """Roll ``policy`` out as the evaluation does (temporal ensembling, stop at success)."""
     from disc_modules.ensemble import TemporalEnsemble
-    from disc_modules.envs.metaworld import MetaWorldConfig
-    from disc_modules.envs.torchrl_metaworld import make_torchrl_env
+    from disc_modules.experiments.envs.metaworld import MetaWorldConfig
+    from disc_modules.experiments.envs.torchrl_metaworld import make_torchrl_env
 
     env = make_torchrl_env(task, seeds, MetaWorldConfig(max_steps=max_steps), diagnostics=True)
     actor = TemporalEnsemble(policy, decay)
@@ -96,9 +96,9 @@ def policy_episodes(policy, task: str, seeds: list[int], max_steps: int, decay: 
 
 def expert_episodes(task: str, seeds: list[int], max_steps: int) -> list:
     """The scripted expert on the same configurations, as demo collection rolls it out."""
-    from disc_modules.envs.expert_actor import ScriptedExpertActor
-    from disc_modules.envs.metaworld import MetaWorldConfig
-    from disc_modules.envs.torchrl_metaworld import make_expert_env
+    from disc_modules.experiments.envs.expert_actor import ScriptedExpertActor
+    from disc_modules.experiments.envs.metaworld import MetaWorldConfig
+    from disc_modules.experiments.envs.torchrl_metaworld import make_expert_env
 
     env = make_expert_env(task, seeds, MetaWorldConfig(max_steps=max_steps), diagnostics=True)
     try:
@@ -203,7 +203,7 @@ def main(argv=None) -> dict:
     out = check_results_path(Path(args.results), args.overwrite)
     if args.threads:
         torch.set_num_threads(args.threads)
-    from disc_modules.envs.metaworld import config_seed
+    from disc_modules.experiments.envs.metaworld import config_seed
     from disc_modules.io import load_policy
 
     started = provenance()

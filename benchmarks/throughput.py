@@ -173,12 +173,12 @@ def measure_one(name: str, args) -> dict:
     """One configuration in this process (the child side of the benchmark)."""
     from tensordict import TensorDict
 
-    from disc_modules.envs.metaworld import metaworld_tasks, task_instruction
+    from disc_modules.experiments.envs.metaworld import metaworld_tasks, task_instruction
+    from disc_modules.experiments.train.trainer import BCTrainer, TrainConfig
     from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, STATE_KEY
     from disc_modules.language import FrozenTextEncoder
     from disc_modules.policies import build_policy, count_trainable
     from disc_modules.presets import libero_obs_config, metaworld_obs_config
-    from disc_modules.train.trainer import BCTrainer, TrainConfig
 
     torch.manual_seed(0)
     device = torch.device(args.device)
@@ -432,8 +432,8 @@ def main(argv=None) -> dict:
     unknown = [c for c in args.configs if c not in CONFIGS]
     if unknown:
         raise SystemExit(f"Unknown configurations {unknown}; choose from {list(CONFIGS)}.")
-    from disc_modules.provenance import provenance, provenance_line
-    from disc_modules.report import write_json_and_markdown
+    from disc_modules.experiments.provenance import provenance, provenance_line
+    from disc_modules.experiments.report import write_json_and_markdown
 
     args.widths = matched_widths(args)
     child_argv = [

@@ -21,6 +21,18 @@ from disc_modules.hyper import (
 )
 from disc_modules.language import TextEncoderConfig
 from disc_modules.policy import DISCPolicy
+from disc_modules.policy_configs import (
+    POLICY_CONFIGS,
+    DiffusionPolicyConfig,
+    FiLMPolicyConfig,
+    HyperZeroPolicyConfig,
+    HyPoGenPolicyConfig,
+    OctoPolicyConfig,
+    load_pretrained,
+    policy_config,
+    policy_from_config,
+    save_pretrained,
+)
 from disc_modules.target import LinearLayout, TargetSpec, UnsupportedTargetError
 from disc_modules.vision import ObsEncoderConfig
 
@@ -36,6 +48,17 @@ __all__ = [
     "AugmentConfig",
     "HyperConfig",
     "TargetMLPConfig",
+    # every baseline's registered config, and building / saving / loading any policy
+    "POLICY_CONFIGS",
+    "FiLMPolicyConfig",
+    "OctoPolicyConfig",
+    "DiffusionPolicyConfig",
+    "HyperZeroPolicyConfig",
+    "HyPoGenPolicyConfig",
+    "policy_config",
+    "policy_from_config",
+    "save_pretrained",
+    "load_pretrained",
     # the hypernetwork and its blocks
     "HyperPolicy",
     "RefinementStep",

@@ -35,6 +35,18 @@ class AugmentConfig:
         brightness, contrast, saturation, hue: ``torchvision.transforms.v2.ColorJitter``
             strengths.
         jitter_p: probability that a sample is colour-jittered (authors: 0.8).
+
+    Examples:
+        >>> from disc_modules.augment import AugmentConfig
+        >>> AugmentConfig().crop_scale, AugmentConfig().jitter_p
+        ((0.8, 1.0), 0.8)
+        >>> colour_only = AugmentConfig(crop_scale=(1.0, 1.0))  # no cropping
+        >>> colour_only.crop_scale, colour_only.hue
+        ((1.0, 1.0), 0.05)
+        >>> colour_only.hue = 0.1
+        Traceback (most recent call last):
+          ...
+        dataclasses.FrozenInstanceError: cannot assign to field 'hue'
     """
 
     crop_scale: tuple[float, float] = (0.8, 1.0)
@@ -53,6 +65,17 @@ class ImageAugmentation(nn.Module):
 
     Args:
         config: :class:`AugmentConfig`.
+
+    Examples:
+        >>> import torch
+        >>> from disc_modules.augment import AugmentConfig, ImageAugmentation
+        >>> aug = ImageAugmentation(AugmentConfig(crop_scale=(0.5, 1.0)))
+        >>> images = torch.rand(2, 3, 16, 16)  # (N, 3, H, W) floats in [0, 1]
+        >>> out = aug(images)  # train mode: each image gets its own crop and colours
+        >>> out.shape, bool(out.min() >= 0 and out.max() <= 1), torch.equal(out, images)
+        (torch.Size([2, 3, 16, 16]), True, False)
+        >>> torch.equal(aug.eval()(images), images)  # identity in eval mode
+        True
     """
 
     def __init__(self, config: AugmentConfig | None = None):

@@ -41,6 +41,15 @@ __all__ = [
     "PRESET_NAMES",
     "preset_sizes",
     "PACKAGED_TEXT_DIM",
+    "POLICY_CONFIGS",
+    "register_policy_config",
+    "config_class",
+    "config_from_dict",
+    "config_from_json",
+    "register_nested",
+    "validate_text_config",
+    "validate_obs_config",
+    "check_text_encoder",
 ]
 
 #: width of the packaged all-MiniLM-L6-v2 token features (``TextEncoderConfig.model=None``)
@@ -57,6 +66,18 @@ class ConfigError(ValueError):
 
     The message starts with the field's dotted path (``hyper.d_model``) and says how to
     fix it.
+
+    Examples:
+        >>> from disc_modules.configuration import ConfigError, DISCConfig
+        >>> DISCConfig.from_preset("cpu", action_dim=4, d_model=62)
+        Traceback (most recent call last):
+          ...
+        disc_modules.configuration.ConfigError: hyper.d_model: 62 is not divisible by hyper.num_heads=4; choose a multiple of num_heads.
+        >>> try:
+        ...     DISCConfig.from_preset("gpu", action_dim=4)
+        ... except ValueError as err:  # a ConfigError is a ValueError
+        ...     print(type(err).__name__, err)
+        ConfigError Unknown preset 'gpu'; choose one of ['paper', 'cpu', 'cpu_g4'].
     """
 
 
@@ -68,6 +89,25 @@ class TargetMLPConfig:
         hidden: width of every hidden layer (paper: 320).
         depth: number of Linear layers (paper: 5, i.e. 4 hidden layers).
         activation: ``"relu"`` (paper), ``"gelu"`` or ``"silu"``.
+
+    Examples:
+        >>> from disc_modules.configuration import DISCConfig, TargetMLPConfig
+        >>> from disc_modules.policy import make_target_mlp
+        >>> small = TargetMLPConfig(hidden=32, depth=3, activation="gelu")
+        >>> DISCConfig.from_preset("cpu_g4", action_dim=4, target=small).target
+        TargetMLPConfig(hidden=32, depth=3, activation='gelu')
+        >>> make_target_mlp(39, 4 * 8, small)  # 39 state features -> a chunk of 8 x 4 actions
+        Sequential(
+          (0): Linear(in_features=39, out_features=32, bias=True)
+          (1): GELU(approximate='none')
+          (2): Linear(in_features=32, out_features=32, bias=True)
+          (3): GELU(approximate='none')
+          (4): Linear(in_features=32, out_features=32, bias=True)
+        )
+        >>> DISCConfig.from_preset("cpu", action_dim=4, target=TargetMLPConfig(activation="tanh"))
+        Traceback (most recent call last):
+          ...
+        disc_modules.configuration.ConfigError: target.activation: unknown activation 'tanh'; use one of ['gelu', 'relu', 'silu'].
     """
 
     hidden: int = 320
@@ -224,60 +264,10 @@ class DISCConfig:
         return self
 
     def _validate_text(self) -> None:
-        t = _instance(self.text, TextEncoderConfig, "text")
-        if t.model is not None:
-            _string(t.model, "text.model", "a local directory or Hub name, or None (MiniLM)")
-        _integer(t.max_length, "text.max_length", fix="tokens per instruction (paper: 32)")
-        if t.pooling not in TEXT_POOLINGS:
-            _fail("text.pooling", f"is {t.pooling!r}", f"choose one of {TEXT_POOLINGS}")
+        validate_text_config(self.text, "text")
 
     def _validate_obs(self) -> None:
-        o = _instance(self.obs, ObsEncoderConfig, "obs")
-        if not isinstance(o.image_keys, tuple):
-            _fail(
-                "obs.image_keys",
-                f"must be a tuple of keys, got {type(o.image_keys).__name__}",
-                'write e.g. image_keys=(("pixels", "image"),), or () for states only',
-            )
-        for i, key in enumerate(o.image_keys):
-            _nested_key(key, f"obs.image_keys[{i}]")
-        if o.state_key is not None:
-            _nested_key(o.state_key, "obs.state_key")
-        if not o.image_keys and o.state_key is None:
-            _fail(
-                "obs",
-                "selects no input (no image_keys and no state_key)",
-                "give camera keys and/or a state_key",
-            )
-        _integer(o.state_dim, "obs.state_dim", fix="39 on Meta-World, 59 in the shared scene")
-        if o.state_proj_dim is not None:
-            _integer(o.state_proj_dim, "obs.state_proj_dim", fix="a width, or None to pass through")
-        if o.pretrained_weights is not None:
-            _string(o.pretrained_weights, "obs.pretrained_weights", "a file path, or None")
-        _integer(o.groups, "obs.groups", fix="GroupNorm groups (16)")
-        if _RESNET_MIN_CHANNELS % o.groups:
-            _fail(
-                "obs.groups",
-                f"{o.groups} does not divide ResNet-18's {_RESNET_MIN_CHANNELS} channels",
-                "use 1, 2, 4, 8, 16, 32 or 64",
-            )
-        if o.augment is not None:
-            self._validate_augment(_instance(o.augment, AugmentConfig, "obs.augment", none=True))
-
-    @staticmethod
-    def _validate_augment(a: AugmentConfig) -> None:
-        for name, upper in (("crop_scale", 1.0), ("crop_ratio", None)):
-            value, path = getattr(a, name), f"obs.augment.{name}"
-            if not (isinstance(value, tuple) and len(value) == 2):
-                _fail(path, f"must be a (low, high) tuple, got {value!r}", "e.g. (0.8, 1.0)")
-            low, high = (_real(v, f"{path}[{i}]", "a positive number") for i, v in enumerate(value))
-            if not 0 < low <= high or (upper is not None and high > upper):
-                bound = f" <= {upper}" if upper is not None else ""
-                _fail(path, f"needs 0 < low <= high{bound}, got {value!r}", "e.g. (0.8, 1.0)")
-        for name in ("brightness", "contrast", "saturation"):
-            _real(getattr(a, name), f"obs.augment.{name}", "0 (off) or more", low=0.0)
-        _real(a.hue, "obs.augment.hue", "between 0 and 0.5", low=0.0, high=0.5)
-        _real(a.jitter_p, "obs.augment.jitter_p", "a probability", low=0.0, high=1.0)
+        validate_obs_config(self.obs, "obs")
 
     def _validate_hyper(self) -> None:
         h = _instance(self.hyper, HyperConfig, "hyper")
@@ -348,10 +338,23 @@ class DISCConfig:
         takes its default (configs stay readable when a field is added); a field
         without a default (``action_dim``) must be there.
 
+        A ``"policy"`` entry (what ``save_pretrained`` writes into config.json) must
+        say ``"disc"``; a baseline's config is read by
+        :func:`disc_modules.policy_configs.config_from_dict`.
+
         Raises:
             ConfigError: an unknown field (named by its dotted path, e.g.
                 ``hyper.d_modle``), a missing required field, or an invalid value.
         """
+        if isinstance(data, dict) and "policy" in data:
+            data = dict(data)
+            name = data.pop("policy")
+            if name != "disc":
+                _fail(
+                    "policy",
+                    f"this config describes a {name!r} policy, not DISC",
+                    "load it with disc_modules.load_pretrained, or read it with config_from_dict",
+                )
         return cls(**_read_fields(cls, data, ""))
 
     def to_json(self, indent: int | None = 2) -> str:
@@ -365,15 +368,7 @@ class DISCConfig:
         Raises:
             ConfigError: not JSON, or not a valid config (see :meth:`from_dict`).
         """
-
-        def refuse(constant):
-            raise ConfigError(f"config JSON holds {constant}; every number must be finite.")
-
-        try:
-            data = json.loads(text, parse_constant=refuse)
-        except json.JSONDecodeError as err:
-            raise ConfigError(f"not valid JSON: {err}") from None
-        return cls.from_dict(data)
+        return cls.from_dict(_parse_json(text))
 
     # ------------------------------------------------------------------- presets
     @classmethod
@@ -427,6 +422,150 @@ class DISCConfig:
         )
 
 
+# ------------------------------------------------------------- the registry
+#: every registered config class, by policy name (:func:`register_policy_config`)
+POLICY_CONFIGS: dict[str, type] = {}
+
+
+def register_policy_config(name: str):
+    """Class decorator: register a policy config under ``name`` (its ``policy`` attribute).
+
+    Raises:
+        ValueError: ``name`` is registered already.
+    """
+
+    def register(cls):
+        if name in POLICY_CONFIGS:
+            raise ValueError(f"A policy config named {name!r} is registered already.")
+        cls.policy = name
+        POLICY_CONFIGS[name] = cls
+        return cls
+
+    return register
+
+
+def config_class(name: str) -> type:
+    """The registered config class of policy ``name``.
+
+    Raises:
+        ConfigError: no policy of that name.
+    """
+    if name not in POLICY_CONFIGS:
+        raise ConfigError(
+            f"policy: unknown policy {name!r}; choose one of {', '.join(POLICY_CONFIGS)} "
+            "(or register a config with register_policy_config)."
+        )
+    return POLICY_CONFIGS[name]
+
+
+def config_from_dict(data: dict):
+    """A config of any registered policy from a dict with its ``"policy"`` name.
+
+    ``data`` is what ``save_pretrained`` writes as
+    ``config.json``: the config's :meth:`to_dict` plus ``"policy": name``. Without a
+    ``"policy"`` entry it is a DISC config (the release files of the first format).
+
+    Raises:
+        ConfigError: an unknown policy name, or an invalid config.
+    """
+    if not isinstance(data, dict):
+        _fail("the config", f"must be a JSON object, got {type(data).__name__}", "")
+    data = dict(data)
+    name = data.pop("policy", "disc")
+    return config_class(name).from_dict(data)
+
+
+def config_from_json(text: str):
+    """:func:`config_from_dict` of JSON text (plain ``json``; NaN is refused)."""
+    return config_from_dict(_parse_json(text))
+
+
+# ------------------------------------------------------ shared validation
+def validate_text_config(t, path: str = "text") -> None:
+    """Check a :class:`~disc_modules.language.TextEncoderConfig` (``path``: its field name)."""
+    t = _instance(t, TextEncoderConfig, path)
+    if t.model is not None:
+        _string(t.model, f"{path}.model", "a local directory or Hub name, or None (MiniLM)")
+    _integer(t.max_length, f"{path}.max_length", fix="tokens per instruction (paper: 32)")
+    if t.pooling not in TEXT_POOLINGS:
+        _fail(f"{path}.pooling", f"is {t.pooling!r}", f"choose one of {TEXT_POOLINGS}")
+
+
+def validate_obs_config(o, path: str = "obs") -> None:
+    """Check an :class:`~disc_modules.vision.ObsEncoderConfig` (``path``: its field name)."""
+    o = _instance(o, ObsEncoderConfig, path)
+    if not isinstance(o.image_keys, tuple):
+        _fail(
+            f"{path}.image_keys",
+            f"must be a tuple of keys, got {type(o.image_keys).__name__}",
+            'write e.g. image_keys=(("pixels", "image"),), or () for states only',
+        )
+    for i, key in enumerate(o.image_keys):
+        _nested_key(key, f"{path}.image_keys[{i}]")
+    if o.state_key is not None:
+        _nested_key(o.state_key, f"{path}.state_key")
+    if not o.image_keys and o.state_key is None:
+        _fail(
+            "obs",
+            "selects no input (no image_keys and no state_key)",
+            "give camera keys and/or a state_key",
+        )
+    _integer(o.state_dim, f"{path}.state_dim", fix="39 on Meta-World, 59 in the shared scene")
+    if o.state_proj_dim is not None:
+        _integer(o.state_proj_dim, f"{path}.state_proj_dim", fix="a width, or None to pass through")
+    if o.pretrained_weights is not None:
+        _string(o.pretrained_weights, f"{path}.pretrained_weights", "a file path, or None")
+    _integer(o.groups, f"{path}.groups", fix="GroupNorm groups (16)")
+    if _RESNET_MIN_CHANNELS % o.groups:
+        _fail(
+            f"{path}.groups",
+            f"{o.groups} does not divide ResNet-18's {_RESNET_MIN_CHANNELS} channels",
+            "use 1, 2, 4, 8, 16, 32 or 64",
+        )
+    if o.augment is not None:
+        _validate_augment(
+            _instance(o.augment, AugmentConfig, f"{path}.augment", none=True), f"{path}.augment"
+        )
+
+
+def _validate_augment(a: AugmentConfig, path: str = "obs.augment") -> None:
+    for name, upper in (("crop_scale", 1.0), ("crop_ratio", None)):
+        value, where = getattr(a, name), f"{path}.{name}"
+        if not (isinstance(value, tuple) and len(value) == 2):
+            _fail(where, f"must be a (low, high) tuple, got {value!r}", "e.g. (0.8, 1.0)")
+        low, high = (_real(v, f"{where}[{i}]", "a positive number") for i, v in enumerate(value))
+        if not 0 < low <= high or (upper is not None and high > upper):
+            bound = f" <= {upper}" if upper is not None else ""
+            _fail(where, f"needs 0 < low <= high{bound}, got {value!r}", "e.g. (0.8, 1.0)")
+    for name in ("brightness", "contrast", "saturation"):
+        _real(getattr(a, name), f"{path}.{name}", "0 (off) or more", low=0.0)
+    _real(a.hue, f"{path}.hue", "between 0 and 0.5", low=0.0, high=0.5)
+    _real(a.jitter_p, f"{path}.jitter_p", "a probability", low=0.0, high=1.0)
+
+
+def check_text_encoder(text: TextEncoderConfig, text_encoder, path: str = "text") -> None:
+    """Refuse a loaded text encoder whose pooling or token count is not the config's.
+
+    Raises:
+        ConfigError: naming ``text.pooling`` or ``text.max_length`` and the fix.
+    """
+    pooling = getattr(text_encoder, "pooling", "tokens")
+    if pooling != text.pooling:
+        raise ConfigError(
+            f"{path}.pooling: {text.pooling!r} but the text encoder gives {pooling!r} "
+            f"features; set {path}.pooling={pooling!r} or load the encoder from the config."
+        )
+    length = getattr(text_encoder, "max_length", text.max_length)
+    if length != text.max_length:
+        raise ConfigError(
+            f"{path}.max_length: {text.max_length} but the text encoder reads "
+            f"{length} tokens; set {path}.max_length={length} or load the encoder with "
+            f"FrozenTextEncoder.from_config(config.{path})."
+        )
+
+
+register_policy_config("disc")(DISCConfig)
+
 # ----------------------------------------------------------------------- helpers
 #: the fields holding a nested config: (owner, field) -> (class, may be None)
 _NESTED: dict[tuple[type, str], tuple[type, bool]] = {
@@ -436,6 +575,24 @@ _NESTED: dict[tuple[type, str], tuple[type, bool]] = {
     (DISCConfig, "target"): (TargetMLPConfig, False),
     (ObsEncoderConfig, "augment"): (AugmentConfig, True),
 }
+
+
+def register_nested(owner: type, name: str, cls: type, optional: bool = False) -> None:
+    """Declare that field ``name`` of config class ``owner`` holds a ``cls`` dataclass, so
+    ``from_dict`` turns its dict back into one (``optional``: it may be ``None``)."""
+    _NESTED[(owner, name)] = (cls, optional)
+
+
+def _parse_json(text: str):
+    """Plain ``json`` of a config file; NaN and infinities are refused."""
+
+    def refuse(constant):
+        raise ConfigError(f"config JSON holds {constant}; every number must be finite.")
+
+    try:
+        return json.loads(text, parse_constant=refuse)
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"not valid JSON: {err}") from None
 
 
 def _fail(path: str, problem: str, fix: str):

@@ -37,6 +37,32 @@ class TemporalEnsemble(TensorDictModuleBase):
 
     Keyword Args:
         chunk_key, action_key, init_key: TensorDict keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from disc_modules.ensemble import TemporalEnsemble
+        >>> from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
+        >>> # a stand-in policy: every entry of its chunk (E, H=2, A=1) is the state
+        >>> chunker = TensorDictModule(
+        ...     lambda state: state.unsqueeze(-2).expand(-1, 2, -1),
+        ...     in_keys=[STATE_KEY],
+        ...     out_keys=[ACTION_CHUNK_KEY],
+        ... )
+        >>> actor = TemporalEnsemble(chunker, decay=0.0)  # decay 0: equal weights
+        >>> def step(state, is_init=False):
+        ...     td = TensorDict(
+        ...         {STATE_KEY: torch.tensor([[state]]), "is_init": torch.tensor([[is_init]])},
+        ...         batch_size=[1],
+        ...     )
+        ...     return actor(td)[ACTION_KEY]
+        >>> step(1.0, is_init=True)
+        tensor([[1.]])
+        >>> step(3.0)  # the mean of both chunks' entries for this step
+        tensor([[2.]])
+        >>> step(5.0, is_init=True)  # a new episode clears the history
+        tensor([[5.]])
     """
 
     def __init__(

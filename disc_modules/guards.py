@@ -48,11 +48,45 @@ _TENSOR_FILE_SUFFIXES = (".json", ".memmap")
 
 
 class UsageError(ValueError):
-    """Bad input or a refused action; the message says how to fix it (recipes exit with it)."""
+    """Bad input or a refused action; the message says how to fix it (recipes exit with it).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from disc_modules.guards import UsageError, check_results_path
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> path = Path(tmp.name, "results.json")
+        >>> check_results_path(path, overwrite=False).name  # a new file: fine
+        'results.json'
+        >>> _ = path.write_text("{}")
+        >>> check_results_path(path, overwrite=False)
+        Traceback (most recent call last):
+          ...
+        disc_modules.guards.UsageError: .../results.json already exists (an earlier or committed result). Pass --results OTHER.json to write elsewhere, or --overwrite to replace it.
+        >>> check_results_path(path, overwrite=True).name  # replacing it, as asked
+        'results.json'
+        >>> tmp.cleanup()
+    """
 
 
 class UnsafeFileError(ValueError):
-    """A data or checkpoint file that could execute code when loaded."""
+    """A data or checkpoint file that could execute code when loaded.
+
+    Examples:
+        >>> import pickle, tempfile
+        >>> from pathlib import Path
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules.guards import UnsafeFileError, check_pickle_free
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     _ = TensorDict({"obs": torch.zeros(3, 2)}, batch_size=[3]).memmap(tmp)
+        ...     check_pickle_free(tmp)  # JSON and memmap files only: passes
+        ...     _ = Path(tmp, "other.pickle").write_bytes(pickle.dumps({"step": 1}))
+        ...     check_pickle_free(tmp)
+        Traceback (most recent call last):
+          ...
+        disc_modules.guards.UnsafeFileError: .../other.pickle is not a tensor or JSON file (it may be a pickle, which runs code when loaded); refusing to load .... Delete it and resume from an earlier checkpoint, or start the run afresh.
+    """
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

@@ -15,14 +15,13 @@ policy of the registry. DISC policies are also saved as a Hugging Face-style dir
 :meth:`~disc_modules.policy.DISCPolicy.from_pretrained` reads both formats.
 
 Which policy file a results record was evaluated with is an experiment-side question:
-:func:`disc_modules.records.recorded_policy_file`.
+:func:`disc_modules.experiments.records.recorded_policy_file`.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -33,7 +32,6 @@ from disc_modules.language import FrozenTextEncoder
 from disc_modules.policy_file import (
     _BUILD_KEY,
     PolicyFileError,
-    _obs_config,
     _refuse_parametrized,
     load_checked,
     policy_revision,
@@ -76,20 +74,11 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
 
 
 def _build(build: dict, text_encoder: FrozenTextEncoder):
-    from disc_modules.policies import build_policy
-    from disc_modules.policy import DISCPolicy
+    from disc_modules.policy_configs import _policy_of_build
 
-    name = build.get("policy", "disc")
-    if name == "disc":
-        return DISCPolicy._from_build(build, text_encoder)
-    args = (text_encoder, _obs_config(build), build["action_dim"], build["horizon"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # random-init backbones are overwritten by the file
-        policy = build_policy(name, *args, build["preset"], build.get("width"))
-    if name == "octo":
-        # a file from before Octo's block rules records none: it was trained with full attention
-        policy.config.attention = build.get("octo_attention", "full")
-    return policy
+    # the record becomes the policy's registered config (config_from_build), so a loaded
+    # policy carries the config save_pretrained writes
+    return _policy_of_build(build, text_encoder)
 
 
 def load_policy(path: str | Path, text_encoder: FrozenTextEncoder | None = None):

@@ -8,7 +8,13 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["TEXT_POOLINGS", "TextEncoderConfig", "FrozenTextEncoder", "default_text_model_path"]
+__all__ = [
+    "TEXT_POOLINGS",
+    "TextEncoderConfig",
+    "FrozenTextEncoder",
+    "default_text_model_path",
+    "text_config_of",
+]
 
 
 def default_text_model_path() -> str:
@@ -41,6 +47,19 @@ class TextEncoderConfig:
             ``(L, D)`` with their mask (the paper's); or ``"mean"``, one token ``(1, D)``:
             the masked mean of the token features, L2-normalised, which is the sentence
             embedding all-MiniLM-L6-v2 was trained to make paraphrases agree on.
+
+    Examples:
+        >>> from disc_modules import DISCConfig
+        >>> from disc_modules.language import TextEncoderConfig
+        >>> TextEncoderConfig()  # the packaged all-MiniLM-L6-v2, offline
+        TextEncoderConfig(model=None, max_length=32, pooling='tokens')
+        >>> sentence = TextEncoderConfig(max_length=16, pooling="mean")
+        >>> DISCConfig.from_preset("cpu_g4", action_dim=4, text=sentence).text.pooling
+        'mean'
+        >>> DISCConfig.from_preset("cpu_g4", action_dim=4, text=TextEncoderConfig(pooling="max"))
+        Traceback (most recent call last):
+          ...
+        disc_modules.configuration.ConfigError: text.pooling: is 'max'; choose one of ('tokens', 'mean').
     """
 
     model: str | None = None
@@ -61,6 +80,24 @@ class FrozenTextEncoder:
         tokenizer: its tokenizer.
         max_length: padded token count L.
         name: where it came from (for messages and checkpoints).
+
+    Examples:
+        >>> from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
+        >>> encoder = FrozenTextEncoder.from_config(TextEncoderConfig(max_length=8))  # MiniLM
+        >>> encoder.feature_dim, encoder.max_length
+        (384, 8)
+        >>> tokens, mask = encoder.encode(["open the drawer", "press the button"])
+        >>> tokens.shape, tokens.dtype, mask.dtype
+        (torch.Size([2, 8, 384]), torch.float32, torch.bool)
+        >>> mask[0].tolist()  # [CLS] open the drawer [SEP], then padding
+        [True, True, True, True, True, False, False, False]
+        >>> again, _ = encoder.encode(["open the drawer"])  # from the cache
+        >>> torch.equal(again[0], tokens[0])
+        True
+        >>> encoder.encode([" "])
+        Traceback (most recent call last):
+          ...
+        ValueError: Empty instruction: every task needs a non-empty natural-language instruction.
     """
 
     def __init__(
@@ -223,3 +260,18 @@ class FrozenTextEncoder:
     def to(self, device: torch.device | str) -> FrozenTextEncoder:
         self.model.to(device)
         return self
+
+
+def text_config_of(text_encoder) -> TextEncoderConfig:
+    """The :class:`~disc_modules.language.TextEncoderConfig` naming a loaded encoder:
+    ``model=None`` for the packaged MiniLM, else where it was loaded from."""
+    name = getattr(text_encoder, "name", None)
+    try:
+        packaged = name == default_text_model_path()
+    except ImportError:  # pragma: no cover - the package is a dependency
+        packaged = False
+    return TextEncoderConfig(
+        model=None if packaged else (name or "custom"),
+        max_length=getattr(text_encoder, "max_length", TextEncoderConfig.max_length),
+        pooling=getattr(text_encoder, "pooling", "tokens"),
+    )

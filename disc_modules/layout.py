@@ -15,15 +15,17 @@ never run, are left out) and fails naming each offending edge and each cycle.
   groups, the policy registry, the baselines (policies too: they may use the core, not
   the experiment side), the policy file formats (save / load and their checks) and
   the shipped releases, loadable by name.
-* **Experiment** (:data:`EXPERIMENT_MODULES`, :data:`EXPERIMENT_PACKAGES`): what
-  produces and reads this repository's results: demo data, environments, training,
+* **Experiment** (:data:`EXPERIMENT_PACKAGE`, the folder ``disc_modules/experiments/``):
+  what produces and reads this repository's results: demo data, environments, training,
   evaluation, few-shot adaptation, statistics, reports, provenance, results records
   (which policy file, preset and settings a record ran with), the command-line
   helpers and console output, the analyses (confusion matrices, the manifold,
   videos) and the release maker.
 
-Every module is on exactly one side; a new module is added to one of the lists below
-(the test fails on a module on neither).
+The folders show the split: everything under ``disc_modules/experiments/`` is the
+experiment side, everything else in ``disc_modules/`` is core. Every module is on
+exactly one side; a new core module is added to the lists below (the test fails on a
+module on neither).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ __all__ = [
     "PACKAGE",
     "CORE_MODULES",
     "CORE_PACKAGES",
+    "EXPERIMENT_PACKAGE",
     "EXPERIMENT_MODULES",
     "EXPERIMENT_PACKAGES",
     "side_of",
@@ -49,6 +52,8 @@ CORE_MODULES = frozenset(
         "disc_modules.presets",  # named sizes and the preset builders
         "disc_modules.policy",
         "disc_modules.policies",  # the registry of every policy and its builders
+        "disc_modules.policy_configs",  # one registered config per policy (baselines too)
+        "disc_modules.pretrained",  # save_pretrained / load_pretrained for any policy
         "disc_modules.policy_file",  # the save_policy file format and its checks
         "disc_modules.io",  # save_policy / load_policy
         "disc_modules.guards",  # atomic writes, the pickle check (no package imports)
@@ -63,26 +68,12 @@ CORE_MODULES = frozenset(
 #: core packages: the package and every module below it
 CORE_PACKAGES = frozenset({"disc_modules.hyper", "disc_modules.target", "disc_modules.baselines"})
 
-#: experiment-side modules, by dotted name
-EXPERIMENT_MODULES = frozenset(
-    {
-        "disc_modules.adapt",
-        "disc_modules.adapt_lora",
-        "disc_modules.cli",
-        "disc_modules.confusion",
-        "disc_modules.console",
-        "disc_modules.evaluate",
-        "disc_modules.manifold",
-        "disc_modules.provenance",
-        "disc_modules.records",  # what a results record ran with
-        "disc_modules.report",
-        "disc_modules.stats",
-        "disc_modules.video",
-        "disc_modules.release.make_release",
-    }
-)
+#: the experiment side is one package: ``disc_modules/experiments/`` and everything below it
+EXPERIMENT_PACKAGE = "disc_modules.experiments"
+#: experiment-side modules listed one by one (none: the package holds them all)
+EXPERIMENT_MODULES: frozenset[str] = frozenset()
 #: experiment-side packages: the package and every module below it
-EXPERIMENT_PACKAGES = frozenset({"disc_modules.data", "disc_modules.envs", "disc_modules.train"})
+EXPERIMENT_PACKAGES = frozenset({EXPERIMENT_PACKAGE})
 
 
 def _in_package(module: str, packages) -> bool:
@@ -92,8 +83,7 @@ def _in_package(module: str, packages) -> bool:
 def side_of(module: str) -> str | None:
     """``"core"``, ``"experiment"`` or ``None`` (on neither list) for a dotted module name.
 
-    An explicit module entry wins over a package entry (``disc_modules.release`` is core,
-    ``disc_modules.release.make_release`` experiment).
+    An explicit module entry wins over a package entry.
     """
     if module in CORE_MODULES:
         return "core"

@@ -1,5 +1,5 @@
 """The optimizer's parameter groups of a policy (model-side: the trainer and the LeRobot
-plugin build AdamW from them; :mod:`disc_modules.train.trainer` re-exports it)."""
+plugin build AdamW from them; :mod:`disc_modules.experiments.train.trainer` re-exports it)."""
 
 from __future__ import annotations
 

@@ -14,24 +14,11 @@ import warnings
 
 from torch import nn
 
-from disc_modules.baselines import (
-    DiffusionConfig,
-    DiffusionPolicy,
-    FiLMConfig,
-    FiLMPolicy,
-    HyperZero,
-    HyperZeroConfig,
-    HyPoGen,
-    HyPoGenConfig,
-    OctoConfig,
-    OctoStylePolicy,
-)
-from disc_modules.language import FrozenTextEncoder
-from disc_modules.policy import DISCPolicy, make_target_mlp
+from disc_modules.language import FrozenTextEncoder, text_config_of
+from disc_modules.policy_configs import policy_config, policy_from_config
 from disc_modules.policy_file import POLICIES, POLICY_REVISIONS, policy_revision
 from disc_modules.presets import PRESETS, SHARED_SCENE_STATE_DIM, build_disc_policy
-from disc_modules.target import TargetSpec
-from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
+from disc_modules.vision import ObsEncoderConfig
 
 __all__ = [
     "POLICIES",
@@ -99,43 +86,18 @@ def build_policy(
             horizon,
             **({"d_model": width} if width else {}),
         )
-    obs = ObservationEncoder(obs_config)
-    task_dim = text_encoder.feature_dim
-    if name in ("hyperzero", "hypogen"):
-        spec = TargetSpec.from_module(
-            make_target_mlp(obs.feature_dim, action_dim * horizon, PRESETS[preset].target)
-        )
-        if name == "hyperzero":
-            hyper = HyperZero(
-                spec, task_dim, HyperZeroConfig(**({"hidden": width} if width else {}))
-            )
-        else:
-            hyper = HyPoGen(spec, task_dim, HyPoGenConfig(**({"latent": width} if width else {})))
-        return DISCPolicy(hyper, obs, text_encoder, action_dim, horizon)
-    if name == "film":
-        return FiLMPolicy(
-            obs,
-            text_encoder,
-            action_dim,
-            horizon,
-            FiLMConfig(**({"hidden": width} if width else {})),
-        )
-    if name == "octo":
-        heads = (
-            next(h for h in (8, 4, 2, 1) if width and width % h == 0 and width // h >= 8)
-            if width
-            else 8
-        )
-        cfg = OctoConfig(d_model=width, num_heads=heads) if width else OctoConfig()
-        return OctoStylePolicy(obs, text_encoder, action_dim, horizon, cfg)
-    # The knob scales the step embedding with the U-Net: left at the paper's 256 it held
-    # half of a matched-size DP's parameters (docs/baselines.md).
-    cfg = (
-        DiffusionConfig(down_dims=(width, 2 * width, 4 * width), time_embed_dim=max(32, 2 * width))
-        if width
-        else DiffusionConfig()
+    # a baseline is built from its registered config (disc_modules.policy_configs), so
+    # the policy carries the config that rebuilds it (policy.policy_config)
+    config = policy_config(
+        name,
+        action_dim=action_dim,
+        obs=obs_config,
+        horizon=horizon,
+        preset=preset,
+        width=width,
+        text=text_config_of(text_encoder),
     )
-    return DiffusionPolicy(obs, text_encoder, action_dim, horizon, cfg)
+    return policy_from_config(config, text_encoder)
 
 
 def match_width(name: str, budget: int, build, lo: int = 8, hi: int = 2048, step: int = 8) -> int:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -25,7 +23,7 @@ from disc_modules.keys import (
     TASK_MASK_KEY,
     TASK_TOKENS_KEY,
 )
-from disc_modules.language import FrozenTextEncoder, TextEncoderConfig, default_text_model_path
+from disc_modules.language import FrozenTextEncoder, text_config_of
 from disc_modules.target import TargetApply, TargetSpec
 from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
 
@@ -119,6 +117,36 @@ class DISCPolicy(TensorDictModuleBase):
 
     Keyword Args:
         instruction_key, action_chunk_key, action_key: TensorDict keys.
+
+    Examples:
+        >>> import tempfile
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules import DISCConfig, DISCPolicy, TargetMLPConfig
+        >>> from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
+        >>> config = DISCConfig.from_preset(  # a tiny cpu preset on Meta-World states
+        ...     "cpu", action_dim=4, horizon=2, target=TargetMLPConfig(hidden=16, depth=2),
+        ...     d_model=16, num_heads=2, win_layers=1,
+        ... )
+        >>> policy = DISCPolicy.from_config(config).eval()  # loads the packaged MiniLM
+        >>> obs = TensorDict(
+        ...     {
+        ...         INSTRUCTION_KEY: ["open the drawer", "close the drawer", "open the drawer"],
+        ...         STATE_KEY: torch.randn(3, 39),
+        ...     },
+        ...     batch_size=[3],
+        ... )
+        >>> with torch.no_grad():
+        ...     out = policy(obs)  # parameters generated for the 2 distinct instructions
+        >>> out[ACTION_CHUNK_KEY].shape, out[ACTION_KEY].shape
+        (torch.Size([3, 2, 4]), torch.Size([3, 4]))
+        >>> torch.equal(out[ACTION_KEY], out[ACTION_CHUNK_KEY][:, 0])  # the chunk's first action
+        True
+        >>> with tempfile.TemporaryDirectory() as tmp, torch.no_grad():
+        ...     loaded = DISCPolicy.from_pretrained(policy.save_pretrained(tmp))
+        ...     again = loaded(obs.clone())
+        >>> loaded.config == config, torch.equal(again[ACTION_KEY], out[ACTION_KEY])
+        (True, True)
     """
 
     def __init__(
@@ -167,6 +195,21 @@ class DISCPolicy(TensorDictModuleBase):
         #: (set by :meth:`from_config` and :meth:`build`; ``None`` for a policy assembled
         #: from parts, e.g. the HyperZero / HyPoGen baselines)
         self.config: DISCConfig | None = None
+        self._policy_config = None  # a HyperZero / HyPoGen config (see policy_config)
+
+    @property
+    def policy_config(self):
+        """The registered config that rebuilds this policy: :attr:`config` for DISC, a
+        HyperZero / HyPoGen config (:mod:`disc_modules.policy_configs`) for those
+        baselines, ``None`` when assembled from parts."""
+        return self._policy_config if self._policy_config is not None else self.config
+
+    @policy_config.setter
+    def policy_config(self, value) -> None:
+        if isinstance(value, DISCConfig):
+            self.config, self._policy_config = value, None
+        else:
+            self._policy_config = value
 
     @property
     def spec(self) -> TargetSpec:
@@ -347,47 +390,14 @@ class DISCPolicy(TensorDictModuleBase):
             ConfigError: its config no longer describes its modules (edited after
                 the build).
         """
-        from safetensors.torch import save_model
+        from disc_modules.pretrained import write_pretrained
 
-        from disc_modules import policy_file
-        from disc_modules.guards import _file_mode, atomic_write_text
-
-        if self.config is None:
+        if self.policy_config is None:
             raise ValueError(
-                "This policy has no DISCConfig (it was assembled from parts, e.g. a "
-                "HyperZero / HyPoGen baseline); save it with disc_modules.io.save_policy."
+                "This policy has no DISCConfig (it was assembled from parts); build it with "
+                "DISCPolicy.from_config, or save it with disc_modules.io.save_policy."
             )
-        policy_file._refuse_parametrized(self)
-        config_text = self.config.to_json()
-        with torch.device("meta"), warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="ObservationEncoder: no pretrained")
-            skeleton = type(self).from_config(self.config, self.text_encoder)
-        mine = {k: tuple(v.shape) for k, v in self.state_dict().items()}
-        problems = policy_file._shape_problems(skeleton.state_dict(keep_vars=True), mine)
-        if problems:
-            raise ConfigError(
-                f"config: it no longer describes this policy's modules ({problems}); "
-                "was policy.config edited after the build?"
-            )
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        # one metadata entry: safetensors writes several in a random order, and a release
-        # rewritten from the same tensors should be the same bytes
-        record = {
-            "version": PRETRAINED_FORMAT_VERSION,
-            "policy_revision": policy_file.policy_revision("disc"),
-            "text_encoder": self.text_encoder.fingerprint,
-        }
-        metadata = {PRETRAINED_FORMAT_KEY: json.dumps(record, sort_keys=True)}
-        tmp, target = directory / f".{WEIGHTS_NAME}.tmp", directory / WEIGHTS_NAME
-        try:
-            save_model(self, str(tmp), metadata=metadata)
-            os.chmod(tmp, _file_mode(target))  # safetensors writes 0600; weights are for all
-            os.replace(tmp, target)
-        finally:
-            tmp.unlink(missing_ok=True)
-        atomic_write_text(directory / CONFIG_NAME, config_text)
-        return directory
+        return write_pretrained(self, directory, _build_any)
 
     @classmethod
     def from_pretrained(
@@ -437,170 +447,53 @@ class DISCPolicy(TensorDictModuleBase):
             ...     policy(obs)[ACTION_CHUNK_KEY].shape
             torch.Size([1, 8, 4])
         """
-        from disc_modules.release import RELEASES, release_dir
+        from disc_modules.pretrained import read_pretrained, resolve_pretrained
 
-        path = Path(path_or_name)
-        if not path.exists() and str(path_or_name) in RELEASES:
-            path = release_dir(str(path_or_name))
+        path = resolve_pretrained(path_or_name)
         if path.is_dir():
-            policy = cls._from_directory(path, text_encoder)
-        elif path.is_file():
-            policy = cls._from_policy_file(path, text_encoder)
+            policy = read_pretrained(path, text_encoder, _build_any)
+            if not isinstance(policy, cls):
+                from disc_modules.policy_file import PolicyFileError
+
+                raise PolicyFileError(
+                    f"{path} holds a {type(policy).__name__} ({policy.policy_config.policy!r}), "
+                    f"not a {cls.__name__}; load it with disc_modules.load_pretrained."
+                )
         else:
-            raise FileNotFoundError(
-                f"No policy at {path_or_name}: give a directory written by save_pretrained, "
-                "a .safetensors file written by disc_modules.io.save_policy, or a release "
-                f"name ({', '.join(RELEASES)})."
-            )
+            policy = cls._from_policy_file(path, text_encoder)
         return policy.eval()
 
     @classmethod
     def _from_policy_file(cls, path: Path, text_encoder: FrozenTextEncoder | None) -> DISCPolicy:
         from disc_modules import policy_file as pf
+        from disc_modules.pretrained import read_earlier_build
 
-        if PRETRAINED_FORMAT_KEY in pf._read_metadata(path):
-            raise pf.PolicyFileError(
-                f"{path} is the weights file of a save_pretrained directory; pass the "
-                f"directory ({path.parent}), which holds its {CONFIG_NAME}."
-            )
-        build = pf.read_build(path)
+        build = read_earlier_build(path)
         name = build.get("policy", "disc")
         if name != "disc":
             raise pf.PolicyFileError(
                 f"{path} holds a {name!r} policy; DISCPolicy.from_pretrained loads DISC "
                 "policies: use disc_modules.io.load_policy."
             )
-        # meta build, shape and encoder checks, as disc_modules.io.load_policy
-        policy = pf.load_checked(path, build, text_encoder, cls._from_build)
+        # meta build, shape and encoder checks, as disc_modules.io.load_policy; the
+        # record becomes a DISCConfig (disc_modules.policy_configs.config_from_build)
+        policy = pf.load_checked(path, build, text_encoder, _build_from_record)
         if not isinstance(policy, cls) or policy.config is None:  # pragma: no cover
             raise pf.PolicyFileError(f"{path} did not rebuild into a DISCPolicy.")
         return policy
 
-    @classmethod
-    def _from_build(cls, build: dict, text_encoder: FrozenTextEncoder) -> DISCPolicy:
-        """A new policy of a :func:`disc_modules.io.save_policy` build record (``"disc"``):
-        its preset's sizes with the recorded ``hyper_overrides``, as
-        :func:`disc_modules.presets.build_disc_policy` builds them."""
-        from disc_modules.configuration import preset_sizes
-        from disc_modules.policy_file import _obs_config
 
-        hyper, target = preset_sizes(build["preset"])
-        hyper = HyperConfig(**{**hyper.__dict__, **build.get("hyper_overrides", {})})
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # random-init backbones are overwritten by the file
-            return cls.build(
-                text_encoder,
-                _obs_config(build),
-                build["action_dim"],
-                build["horizon"],
-                target,
-                hyper,
-            )
+def _build_from_record(build: dict, text_encoder: FrozenTextEncoder) -> DISCPolicy:
+    from disc_modules.policy_file import disc_config_from_build
 
-    @classmethod
-    def _from_directory(cls, path: Path, text_encoder: FrozenTextEncoder | None) -> DISCPolicy:
-        from safetensors.torch import load_model
-
-        from disc_modules import policy_file as pf
-
-        config_path, weights = path / CONFIG_NAME, path / WEIGHTS_NAME
-        for needed in (config_path, weights):
-            if not needed.is_file():
-                raise pf.PolicyFileError(
-                    f"{path} holds no {needed.name}: not a save_pretrained directory."
-                )
-        if config_path.stat().st_size > _MAX_CONFIG_BYTES:
-            raise pf.PolicyFileError(
-                f"{config_path} is {config_path.stat().st_size:,} bytes; a config is a few "
-                "KB: the file is corrupt or crafted."
-            )
-        try:
-            config = DISCConfig.from_json(config_path.read_text(encoding="utf-8"))
-        except (ConfigError, UnicodeDecodeError) as err:
-            raise pf.PolicyFileError(f"{config_path}: {err}") from None
-        record = _pretrained_record(weights)
-        fingerprint = record["text_encoder"]
-        if text_encoder is None:
-            if config.text.model is not None:
-                raise pf.PolicyFileError(
-                    f"{path} was trained with the text encoder {config.text.model!r}; pass it "
-                    "(DISCPolicy.from_pretrained(path, FrozenTextEncoder.from_config("
-                    "TextEncoderConfig(model=...)))): a path or name stored in a file is never "
-                    "opened."
-                )
-            text_encoder = FrozenTextEncoder.from_config(config.text)
-        pf._check_fingerprint(fingerprint, text_encoder, weights, config.text.model)
-        # a path inside a file is never followed: every weight is in the weights file
-        build = replace(config, obs=replace(config.obs, pretrained_weights=None))
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="ObservationEncoder: no pretrained")
-            try:
-                with torch.device("meta"):  # shapes only: a crafted size allocates nothing
-                    skeleton = cls.from_config(build, text_encoder)
-            except ConfigError as err:
-                raise pf.PolicyFileError(f"{config_path}: {err}") from None
-            pf._check_shapes(skeleton, weights, f"{config_path} describes", f"{CONFIG_NAME}")
-            del skeleton
-            policy = cls.from_config(build, text_encoder)
-        load_model(policy, str(weights))
-        policy.config = config
-        return policy
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # random-init backbones are overwritten by the file
+        return DISCPolicy.from_config(disc_config_from_build(build, text_encoder), text_encoder)
 
 
-#: file names of a :meth:`DISCPolicy.save_pretrained` directory (as Hugging Face's)
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-#: metadata entry marking a save_pretrained weights file, and its format version
-PRETRAINED_FORMAT_KEY = "disc_pretrained"
-PRETRAINED_FORMAT_VERSION = 1
-_MAX_CONFIG_BYTES = 1 << 20
-
-
-def _pretrained_record(path: Path) -> dict:
-    """The validated ``disc_pretrained`` metadata of a save_pretrained weights file.
-
-    Raises:
-        PolicyFileError: not a save_pretrained file, an unreadable record, or weights
-            trained under another definition of DISC (``policies.POLICY_REVISIONS``).
-    """
-    from disc_modules.policy_file import PolicyFileError, _read_metadata, policy_revision
-
-    raw = _read_metadata(path).get(PRETRAINED_FORMAT_KEY)
-    if raw is None:
-        raise PolicyFileError(
-            f"{path} was not written by DISCPolicy.save_pretrained "
-            f"(no '{PRETRAINED_FORMAT_KEY}' metadata)."
-        )
-    try:
-        record = json.loads(raw)
-    except json.JSONDecodeError:
-        record = None
-    if not isinstance(record, dict) or not isinstance(record.get("text_encoder"), dict):
-        raise PolicyFileError(f"{path}: its '{PRETRAINED_FORMAT_KEY}' metadata is unreadable.")
-    if record.get("version") != PRETRAINED_FORMAT_VERSION:
-        raise PolicyFileError(
-            f"{path}: save_pretrained format {record.get('version')!r}; this library reads "
-            f"{PRETRAINED_FORMAT_VERSION!r}."
-        )
-    recorded, current = record.get("policy_revision"), policy_revision("disc")
-    if recorded != current:
-        raise PolicyFileError(
-            f"{path} was trained under revision {recorded!r} of the DISC policy; this "
-            f"library builds revision {current} (disc_modules.policies.POLICY_REVISIONS)."
-        )
-    return record
-
-
-def text_config_of(text_encoder: FrozenTextEncoder) -> TextEncoderConfig:
-    """The :class:`~disc_modules.language.TextEncoderConfig` naming a loaded encoder:
-    ``model=None`` for the packaged MiniLM, else where it was loaded from."""
-    name = getattr(text_encoder, "name", None)
-    try:
-        packaged = name == default_text_model_path()
-    except ImportError:  # pragma: no cover - the package is a dependency
-        packaged = False
-    return TextEncoderConfig(
-        model=None if packaged else (name or "custom"),
-        max_length=getattr(text_encoder, "max_length", TextEncoderConfig.max_length),
-        pooling=getattr(text_encoder, "pooling", "tokens"),
-    )
+def _build_any(config, text_encoder: FrozenTextEncoder) -> nn.Module:
+    """A new policy of a DISC config, or of a baseline config that runs in a
+    :class:`DISCPolicy` (HyperZero, HyPoGen; :mod:`disc_modules.policy_configs`)."""
+    if isinstance(config, DISCConfig):
+        return DISCPolicy.from_config(config, text_encoder)
+    return config.build(text_encoder)

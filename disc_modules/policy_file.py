@@ -24,9 +24,14 @@ from pathlib import Path
 
 import torch
 
-from disc_modules.configuration import PRESET_NAMES
+from disc_modules.configuration import PRESET_NAMES, DISCConfig, preset_sizes
 from disc_modules.hyper.policy import HyperConfig
-from disc_modules.language import TEXT_POOLINGS, FrozenTextEncoder, TextEncoderConfig
+from disc_modules.language import (
+    TEXT_POOLINGS,
+    FrozenTextEncoder,
+    TextEncoderConfig,
+    text_config_of,
+)
 from disc_modules.vision import ObsEncoderConfig
 
 __all__ = [
@@ -37,6 +42,7 @@ __all__ = [
     "PolicyFileError",
     "read_build",
     "load_checked",
+    "disc_config_from_build",
 ]
 
 POLICIES = ("disc", "hyperzero", "hypogen", "film", "octo", "dp")
@@ -84,7 +90,28 @@ _MAX_INT = 1 << 16
 
 class PolicyFileError(ValueError):
     """A policy file that is not a valid :func:`~disc_modules.io.save_policy` output (or
-    ``save_pretrained`` directory), or does not match its input."""
+    ``save_pretrained`` directory), or does not match its input.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import torch
+        >>> from safetensors.torch import save_file
+        >>> from disc_modules.policy_file import PolicyFileError, read_build
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> path = Path(tmp.name, "weights.safetensors")
+        >>> save_file({"w": torch.zeros(2)}, path)  # tensors, but no build record
+        >>> read_build(path)
+        Traceback (most recent call last):
+          ...
+        disc_modules.policy_file.PolicyFileError: .../weights.safetensors was not written by disc_modules.io.save_policy (no 'disc_build' metadata).
+        >>> save_file({"w": torch.zeros(2)}, path, metadata={"disc_build": '{"preset": "huge"}'})
+        >>> read_build(path)
+        Traceback (most recent call last):
+          ...
+        disc_modules.policy_file.PolicyFileError: .../weights.safetensors: unknown preset 'huge'.
+        >>> tmp.cleanup()
+    """
 
 
 def _refuse_parametrized(policy) -> None:
@@ -314,3 +341,24 @@ def load_checked(
     policy = build_policy(build, text_encoder)
     load_model(policy, str(path))
     return policy
+
+
+def disc_config_from_build(build: dict, text_encoder: FrozenTextEncoder) -> DISCConfig:
+    """The :class:`~disc_modules.configuration.DISCConfig` of a DISC build record: the
+    preset's sizes with the recorded ``hyper_overrides``, ``hyper.task_dim`` the
+    encoder's token width (the DISC branch of
+    :func:`disc_modules.policy_configs.config_from_build`).
+    """
+    from dataclasses import replace
+
+    hyper, target = preset_sizes(build["preset"])
+    overrides = dict(build.get("hyper_overrides") or {})
+    hyper = replace(hyper, **overrides, task_dim=text_encoder.feature_dim)
+    return DISCConfig(
+        text=text_config_of(text_encoder),
+        obs=_obs_config(build),
+        hyper=hyper,
+        target=target,
+        action_dim=build["action_dim"],
+        horizon=build["horizon"],
+    )

@@ -32,6 +32,20 @@ class Preset:
     Attributes:
         hyper: hypernetwork settings (``task_dim`` is taken from the text encoder).
         target: generated MLP settings.
+
+    Examples:
+        >>> from disc_modules.configuration import TargetMLPConfig
+        >>> from disc_modules.hyper import HyperConfig
+        >>> from disc_modules.presets import PRESETS, Preset
+        >>> cpu_g4 = PRESETS["cpu_g4"]
+        >>> cpu_g4.hyper.d_model, cpu_g4.hyper.rows_per_token, cpu_g4.target
+        (60, 4, TargetMLPConfig(hidden=256, depth=4, activation='relu'))
+        >>> tiny = Preset(  # build_disc_policy(tiny, text_encoder, obs_config, 4) builds it
+        ...     HyperConfig(d_model=16, num_heads=2, win_layers=1),
+        ...     TargetMLPConfig(hidden=16, depth=2),
+        ... )
+        >>> tiny.hyper.num_steps, tiny.hyper.step_gate  # HyperConfig's defaults for the rest
+        (1, 'sigmoid')
     """
 
     hyper: HyperConfig
@@ -129,7 +143,8 @@ def build_disc_policy(
             :class:`Preset`.
         text_encoder: the frozen text encoder.
         obs_config: the observation encoder settings.
-        action_dim, horizon: the action chunk shape.
+        action_dim: A, the action width.
+        horizon: H, the action chunk length.
         **hyper_overrides: :class:`HyperConfig` fields to change (e.g. ``num_steps=3``).
     """
     if isinstance(preset, str):

@@ -40,6 +40,24 @@ class ObsEncoderConfig:
         augment: random resized crop + colour jitter of the camera images in
             train mode (:mod:`disc_modules.augment`); ``None`` = no augmentation.
             On for LIBERO by default (as the paper), off for states.
+
+    Examples:
+        >>> from disc_modules import DISCConfig
+        >>> from disc_modules.augment import AugmentConfig
+        >>> from disc_modules.keys import IMAGE_KEY, STATE_KEY
+        >>> from disc_modules.vision import ObsEncoderConfig
+        >>> states = ObsEncoderConfig(state_key=STATE_KEY, state_dim=39)  # Meta-World states
+        >>> states.image_keys, states.state_proj_dim, states.augment
+        ((), None, None)
+        >>> camera = ObsEncoderConfig(  # a camera + an 8-wide proprio state projected to 256
+        ...     image_keys=(IMAGE_KEY,), state_dim=8, state_proj_dim=256, augment=AugmentConfig()
+        ... )
+        >>> DISCConfig.from_preset("paper", action_dim=7, obs=camera).obs.image_keys
+        (('observation', 'image'),)
+        >>> DISCConfig.from_preset("cpu", action_dim=4, obs=ObsEncoderConfig(state_key=None))
+        Traceback (most recent call last):
+          ...
+        disc_modules.configuration.ConfigError: obs: selects no input (no image_keys and no state_key); give camera keys and/or a state_key.
     """
 
     image_keys: tuple[NestedKey, ...] = ()
@@ -92,6 +110,27 @@ class ObservationEncoder(nn.Module):
 
     Args:
         config: :class:`ObsEncoderConfig`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules.keys import STATE_KEY
+        >>> from disc_modules.vision import ObsEncoderConfig, ObservationEncoder
+        >>> encoder = ObservationEncoder(ObsEncoderConfig(state_key=STATE_KEY, state_dim=4))
+        >>> encoder.feature_dim, encoder.in_keys  # the state, passed through
+        (4, [('observation', 'state')])
+        >>> mean, std = torch.tensor([1.0, 1.0, 0.0, 0.0]), torch.tensor([2.0, 2.0, 1.0, 1.0])
+        >>> encoder.set_state_stats(mean, std)  # the training data's statistics
+        >>> obs = TensorDict({STATE_KEY: torch.tensor([[3.0, 1.0, 0.5, -1.0]])}, batch_size=[1])
+        >>> encoder(obs)  # (state - mean) / std
+        tensor([[ 1.0000,  0.0000,  0.5000, -1.0000]])
+        >>> ObservationEncoder(ObsEncoderConfig(state_dim=4, state_proj_dim=16))(obs).shape
+        torch.Size([1, 16])
+        >>> obs[STATE_KEY][0, 0] = float("nan")
+        >>> encoder(obs)
+        Traceback (most recent call last):
+          ...
+        ValueError: Observation ('observation', 'state') holds NaN or inf; check the environment or the data.
     """
 
     def __init__(self, config: ObsEncoderConfig | None = None):

@@ -37,14 +37,14 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-from disc_modules.cli import arg, parse_dataclass, recipe_args, same_recipe_settings  # noqa: E402
-from disc_modules.console import plain_logs  # noqa: E402
+from disc_modules.experiments.cli import arg, parse_dataclass, recipe_args, same_recipe_settings  # noqa: E402
+from disc_modules.experiments.console import plain_logs  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.records import TRAINING_SETTINGS, recorded_preset  # noqa: E402
+from disc_modules.experiments.report import train_minutes, write_json_and_markdown  # noqa: E402
+from disc_modules.experiments.stats import excludes_zero, paired_difference, success_interval  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.presets import PRESETS, runner_device  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.records import TRAINING_SETTINGS, recorded_preset  # noqa: E402
-from disc_modules.report import train_minutes, write_json_and_markdown  # noqa: E402
-from disc_modules.stats import excludes_zero, paired_difference, success_interval  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
 
@@ -287,7 +287,7 @@ def training_curves(args: Args, started: dict) -> dict:
 
 
 def _minutes(minutes: float | None) -> str:
-    """Training minutes (:func:`~disc_modules.report.train_minutes`: the whole run's, over
+    """Training minutes (:func:`~disc_modules.experiments.report.train_minutes`: the whole run's, over
     resumes); ``-`` for a result evaluated apart from its training run."""
     return "-" if minutes is None else f"{minutes:.0f}"
 

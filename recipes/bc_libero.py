@@ -28,21 +28,25 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from disc_modules.cli import arg, parse_dataclass  # noqa: E402
-from disc_modules.console import plain_logs  # noqa: E402
-from disc_modules.data.libero_demos import (  # noqa: E402
+from disc_modules.ensemble import TemporalEnsemble  # noqa: E402
+from disc_modules.experiments.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.experiments.console import plain_logs  # noqa: E402
+from disc_modules.experiments.data.libero_demos import (  # noqa: E402
     LIBERO_SUITES,
     LiberoImportConfig,
     import_libero,
     libero90_category,
     load_libero,
 )
-from disc_modules.ensemble import TemporalEnsemble  # noqa: E402
-from disc_modules.evaluate import (  # noqa: E402
+from disc_modules.experiments.evaluate import (  # noqa: E402
     EvalConfig,
     evaluate_tasks,
     summarize,
 )
+from disc_modules.experiments.provenance import provenance  # noqa: E402
+from disc_modules.experiments.report import write_report  # noqa: E402
+from disc_modules.experiments.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
+from disc_modules.experiments.video import check_video_writer, record_episode  # noqa: E402
 from disc_modules.guards import (  # noqa: E402
     UsageError,
     check_results_path,
@@ -53,10 +57,6 @@ from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_buil
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import build_policy, policy_revision  # noqa: E402
 from disc_modules.presets import PRESETS, libero_obs_config, resolve_preset  # noqa: E402
-from disc_modules.provenance import provenance  # noqa: E402
-from disc_modules.report import write_report  # noqa: E402
-from disc_modules.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
-from disc_modules.video import check_video_writer, record_episode  # noqa: E402
 
 HOW_TO_GET_DATA = """No LIBERO demonstrations given (--hdf5-dir, or --dataset for a LeRobot dataset).
 The demo HDF5 files are not shipped by any package. Download the suite you want
@@ -151,7 +151,7 @@ def smoke_data(folder: Path, suite: str, image_size: int) -> list[str]:
     import numpy as np
 
     try:
-        from disc_modules.envs.libero import libero_task_names
+        from disc_modules.experiments.envs.libero import libero_task_names
 
         names = libero_task_names(suite)[:2]
     except ImportError:
@@ -262,7 +262,7 @@ def main(argv=None) -> dict | None:
 def _suite_tasks(suite: str) -> list[str] | None:
     """The suite's task names (to name a LeRobot dataset's tasks), or ``None`` without LIBERO."""
     try:  # without the libero extra, tasks keep their instructions as names
-        from disc_modules.envs.libero import libero_task_names
+        from disc_modules.experiments.envs.libero import libero_task_names
 
         return libero_task_names(suite)
     except ImportError:
@@ -301,7 +301,7 @@ def run(args: Args, started: dict) -> dict | None:
         t0 = time.perf_counter()
         import_config = LiberoImportConfig(image_size=args.image_size, flip=args.flip)
         if args.dataset:
-            from disc_modules.data.libero_lerobot import import_lerobot_libero
+            from disc_modules.experiments.data.libero_lerobot import import_lerobot_libero
 
             import_lerobot_libero(args.dataset, store, _suite_tasks(args.suite), import_config)
         else:
@@ -346,7 +346,11 @@ def run(args: Args, started: dict) -> dict | None:
         train_seconds = time.perf_counter() - t0
         tasks = args.eval_tasks or demos.tasks
     try:
-        from disc_modules.envs.libero import LIBERO_MAX_STEPS, libero_task_names, make_libero_env
+        from disc_modules.experiments.envs.libero import (
+            LIBERO_MAX_STEPS,
+            libero_task_names,
+            make_libero_env,
+        )
     except ImportError as err:
         print(
             f"Trained {checkpoint}; evaluation needs the libero extra (pip install -e .[libero]): {err}",

@@ -28,12 +28,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from disc_modules.cli import arg, device_type, parse_dataclass  # noqa: E402
-from disc_modules.console import plain_logs  # noqa: E402
-from disc_modules.data.chunks import add_action_chunks  # noqa: E402
-from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
-from disc_modules.data.paraphrases import INSTRUCTION_SETS, instruction_set  # noqa: E402
-from disc_modules.envs.metaworld import (  # noqa: E402
+from disc_modules.experiments.cli import arg, device_type, parse_dataclass  # noqa: E402
+from disc_modules.experiments.console import plain_logs  # noqa: E402
+from disc_modules.experiments.data.chunks import add_action_chunks  # noqa: E402
+from disc_modules.experiments.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
+from disc_modules.experiments.data.paraphrases import INSTRUCTION_SETS, instruction_set  # noqa: E402
+from disc_modules.experiments.envs.metaworld import (  # noqa: E402
     MetaWorldConfig,
     check_tasks,
     config_seed,
@@ -41,11 +41,19 @@ from disc_modules.envs.metaworld import (  # noqa: E402
     suite_of,
     task_category,
 )
-from disc_modules.envs.torchrl_metaworld import evaluation_env_fns, make_torchrl_env  # noqa: E402
-from disc_modules.evaluate import (  # noqa: E402
+from disc_modules.experiments.envs.torchrl_metaworld import evaluation_env_fns, make_torchrl_env  # noqa: E402
+from disc_modules.experiments.evaluate import (  # noqa: E402
     EvalConfig,
     evaluate_tasks,
     summarize,
+)
+from disc_modules.experiments.provenance import provenance  # noqa: E402
+from disc_modules.experiments.report import write_report  # noqa: E402
+from disc_modules.experiments.train.trainer import (  # noqa: E402
+    capped_warmup,
+    fit_and_save,
+    resolve_device,
+    train_config_from,
 )
 from disc_modules.guards import (  # noqa: E402
     UsageError,
@@ -61,14 +69,6 @@ from disc_modules.presets import (  # noqa: E402
     build_disc_policy,
     metaworld_obs_config,
     resolve_preset,
-)
-from disc_modules.provenance import provenance  # noqa: E402
-from disc_modules.report import write_report  # noqa: E402
-from disc_modules.train.trainer import (  # noqa: E402
-    capped_warmup,
-    fit_and_save,
-    resolve_device,
-    train_config_from,
 )
 
 
@@ -132,14 +132,14 @@ class Args:
     paraphrases: str = arg(
         "none",
         "train on the canonical instruction only, or on the 50 training paraphrases per task "
-        "(one drawn per task and batch; disc_modules/data/metaworld_paraphrases.json)",
+        "(one drawn per task and batch; disc_modules/experiments/data/metaworld_paraphrases.json)",
         choices=["none", "train"],
     )
     instructions: str = arg(
         "canonical",
         "instructions at evaluation: canonical, the training paraphrases, the 10 held-out "
         "ones in the training style (episode k uses string k mod 10), or the 8 novel ones "
-        "that differ by construction (k mod 8; disc_modules/data/novel_wording.py)",
+        "that differ by construction (k mod 8; disc_modules/experiments/data/novel_wording.py)",
         choices=list(INSTRUCTION_SETS),
     )
     #: 20,000 since seeds 0-2 at cpu_g4 pooled 96.1% against 93.8% at 10,000, and the whole
@@ -394,7 +394,7 @@ def write_results(
 
 def write_confusion(path: Path, record: dict) -> None:
     """The confusion matrix beside the results: appended to the .md, plotted to ``<stem>_confusion.png``."""
-    from disc_modules.confusion import confusion_markdown, plot_confusion
+    from disc_modules.experiments.confusion import confusion_markdown, plot_confusion
     from disc_modules.guards import atomic_write_text
 
     confusion = record["confusion"]
@@ -418,7 +418,7 @@ def write_confusion(path: Path, record: dict) -> None:
 
 
 def suite(args: Args):
-    """The :class:`~disc_modules.envs.suites.TaskSuite` of the run's tasks (one, by check_args)."""
+    """The :class:`~disc_modules.experiments.envs.suites.TaskSuite` of the run's tasks (one, by check_args)."""
     return suite_of(args.tasks[0])
 
 
@@ -565,7 +565,7 @@ def check_args(args: Args, argv=None) -> None:
 def record_videos(args: Args, policy, env_config: MetaWorldConfig, device) -> list[dict]:
     """One filmed episode per chosen task, on its first evaluation configuration."""
     from disc_modules.ensemble import TemporalEnsemble
-    from disc_modules.video import record_episode
+    from disc_modules.experiments.video import record_episode
 
     videos = []
     for task in args.video_tasks or args.tasks[: args.videos]:
@@ -644,7 +644,7 @@ def main(argv=None, args_class: type = Args) -> dict:
     except UsageError as err:
         raise SystemExit(f"error: {err}") from None
     if args.videos or args.video_tasks:
-        from disc_modules.video import check_video_writer
+        from disc_modules.experiments.video import check_video_writer
 
         check_video_writer()  # fail before training, not after
     env_config = MetaWorldConfig(
@@ -683,7 +683,7 @@ def main(argv=None, args_class: type = Args) -> dict:
     )
     result["videos"] = record_videos(args, policy, env_config, device)
     if args.confusion_episodes:
-        from disc_modules.confusion import instruction_confusion
+        from disc_modules.experiments.confusion import instruction_confusion
 
         result["confusion"] = instruction_confusion(
             policy,

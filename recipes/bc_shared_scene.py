@@ -6,7 +6,7 @@
         --instructions heldout --results runs/bc_shared_scene/heldout.json
 
 Nine tasks, "put the <red|green|blue> block in the <yellow|purple|white> bowl",
-in one scene (:mod:`disc_modules.envs.shared_scene`): all blocks and bowls are
+in one scene (:mod:`disc_modules.experiments.envs.shared_scene`): all blocks and bowls are
 present in every episode and placed at random, so only the instruction says
 what to do. This is ``recipes/bc_metaworld.py`` on those tasks, with the same
 trainer, flags and guarantees (resume, no overwrite, recorded provenance) and one
@@ -30,8 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bc_metaworld  # noqa: E402
 
-from disc_modules.cli import arg  # noqa: E402
-from disc_modules.envs.metaworld import metaworld_tasks  # noqa: E402
+from disc_modules.experiments.cli import arg  # noqa: E402
+from disc_modules.experiments.envs.metaworld import metaworld_tasks  # noqa: E402
 from disc_modules.presets import PRESETS  # noqa: E402
 
 

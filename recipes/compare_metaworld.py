@@ -37,10 +37,14 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 import torch  # noqa: E402
 
-from disc_modules.cli import arg, parse_dataclass, same_recipe_settings  # noqa: E402
-from disc_modules.console import plain_logs  # noqa: E402
-from disc_modules.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
-from disc_modules.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
+from disc_modules.experiments.cli import arg, parse_dataclass, same_recipe_settings  # noqa: E402
+from disc_modules.experiments.console import plain_logs  # noqa: E402
+from disc_modules.experiments.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
+from disc_modules.experiments.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.records import recorded_policy_file, recorded_preset  # noqa: E402
+from disc_modules.experiments.report import train_minutes  # noqa: E402
+from disc_modules.experiments.stats import excludes_zero  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.io import PolicyFileError, read_build  # noqa: E402
 from disc_modules.policies import (  # noqa: E402
@@ -51,10 +55,6 @@ from disc_modules.policies import (  # noqa: E402
     policy_size,
 )
 from disc_modules.presets import PRESETS, runner_device  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.records import recorded_policy_file, recorded_preset  # noqa: E402
-from disc_modules.report import train_minutes  # noqa: E402
-from disc_modules.stats import excludes_zero  # noqa: E402
 
 RECIPES = {
     "ml45": Path(__file__).resolve().parent / "bc_metaworld.py",
@@ -472,7 +472,7 @@ def heldout_command(
     held-out wording, on the run's own configurations (``--eval-episodes``).
 
     ``policy``: the file to evaluate when it is not the recorded path (a committed copy
-    with the recorded SHA-256, :func:`disc_modules.records.recorded_policy_file`)."""
+    with the recorded SHA-256, :func:`disc_modules.experiments.records.recorded_policy_file`)."""
     run = run_name(name, seed)
     cmd = [
         sys.executable,
@@ -553,7 +553,7 @@ def policy_summary(runs: dict[int, dict], disc_runs: dict[int, dict] | None) -> 
     the seeds both policies have, episode ``i`` of task ``t`` at seed ``s``
     against the same in DISC's run (same configuration, same seed index).
     """
-    from disc_modules.stats import paired_seeds_difference, pooled_interval
+    from disc_modules.experiments.stats import paired_seeds_difference, pooled_interval
 
     seeds = sorted(runs)
     pooled = pooled_interval([runs[s] for s in seeds])
@@ -596,7 +596,7 @@ def _check_heldout_pair(path: Path, heldout: dict, canonical: dict) -> None:
     Raises:
         SystemExit: naming the file and what differs.
     """
-    from disc_modules.stats import paired_difference
+    from disc_modules.experiments.stats import paired_difference
 
     mine, theirs = heldout.get("checkpoint_sha256"), canonical.get("checkpoint_sha256")
     if mine and theirs and mine != theirs:
@@ -628,7 +628,7 @@ def heldout_summary(args: Args, runs: dict[str, dict[int, dict]]) -> dict[str, d
     """
     from torchrl.collectors import paired_comparison
 
-    from disc_modules.stats import episode_outcomes, pooled_interval
+    from disc_modules.experiments.stats import episode_outcomes, pooled_interval
 
     out = {}
     for name, by_seed in runs.items():
@@ -833,7 +833,7 @@ def plot_wording(rows: dict[str, dict], path: Path) -> Path:
 
 def plot_policy_confusions(runs: dict[str, dict[int, dict]], out: Path) -> Path | None:
     """Each policy's language-swap matrix (seeds pooled), side by side: ``<out>_confusion.png``."""
-    from disc_modules.confusion import mean_confusion, plot_confusions
+    from disc_modules.experiments.confusion import mean_confusion, plot_confusions
 
     pooled = {}
     for name, by_seed in runs.items():

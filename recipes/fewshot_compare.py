@@ -13,7 +13,7 @@ shared ones; the record's ``seeds_left_out`` and the Markdown name the rest), an
 seeds are compared): episode ``k`` of a cell is then the same configuration in both,
 which makes the difference paired. For every (K, step): both success rates and the
 paired difference ``first - second`` with 95% intervals of a two-stage bootstrap
-(:func:`disc_modules.stats.run_interval`): adaptation runs (seeds) are resampled
+(:func:`disc_modules.experiments.stats.run_interval`): adaptation runs (seeds) are resampled
 within each task, then episodes within each run, the same draws for both sides.
 Episodes of one run share an adapted policy, so resampling them as if independent
 would leave out the spread between runs; with one seed that spread cannot be
@@ -30,11 +30,11 @@ from pathlib import Path
 
 import torch
 
-from disc_modules.cli import arg, parse_dataclass
+from disc_modules.experiments.cli import arg, parse_dataclass
+from disc_modules.experiments.provenance import provenance, provenance_line
+from disc_modules.experiments.report import success_curve_chart, write_json_and_markdown
+from disc_modules.experiments.stats import excludes_zero, paired_run_difference, run_interval
 from disc_modules.guards import UsageError, check_results_path
-from disc_modules.provenance import provenance, provenance_line
-from disc_modules.report import success_curve_chart, write_json_and_markdown
-from disc_modules.stats import excludes_zero, paired_run_difference, run_interval
 
 
 @dataclass

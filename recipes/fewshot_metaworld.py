@@ -7,7 +7,7 @@ For every test task, K (``--shots``), seed (``--seeds``) and starting point
 (``--inits``), the recipe picks K expert demonstrations (a seeded subset of
 ``--demos-pool`` collected per task: the subsets of a seed are nested over K),
 fine-tunes the target parameters of the trained DISC checkpoint on them
-(:func:`disc_modules.adapt.adapt`; the hypernetwork and encoder stay frozen) and
+(:func:`disc_modules.experiments.adapt.adapt`; the hypernetwork and encoder stay frozen) and
 evaluates the target at each step of ``--steps-at`` on ``--eval-episodes``
 held-out configurations (``config_seed(task, k, "eval")``, never a demo's), with
 the temporal ensembling of ``recipes/bc_metaworld.py`` (decay -0.5).
@@ -30,7 +30,7 @@ Policies with a hypernetwork (DISC, HyperZero, HyPoGen) adapt their generated
 parameters this way. An entangled baseline's checkpoint (FiLM, Octo-style,
 Diffusion Policy) adapts with LoRA adapters instead (``--inits lora``, its only
 starting point: the trained policy with zero-initialised adapters;
-:func:`disc_modules.adapt_lora.adapt_lora`), on the same demo subsets, batches,
+:func:`disc_modules.experiments.adapt_lora.adapt_lora`), on the same demo subsets, batches,
 Adam rate and evaluation, with as many trainable values as DISC generates per task
 (``--lora-budget``, default: the generated-target size of DISC at the checkpoint's
 preset).
@@ -51,7 +51,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from disc_modules.adapt import (  # noqa: E402
+from disc_modules.baselines.lora import LoRAConfig  # noqa: E402
+from disc_modules.experiments.adapt import (  # noqa: E402
     INITS,
     AdaptConfig,
     AdaptedPolicy,
@@ -60,25 +61,27 @@ from disc_modules.adapt import (  # noqa: E402
     least_similar_instruction,
     select_demos,
 )
-from disc_modules.adapt_lora import LORA_INIT, adapt_lora, lora_bc_loss  # noqa: E402
-from disc_modules.baselines.lora import LoRAConfig  # noqa: E402
-from disc_modules.cli import arg, parse_dataclass  # noqa: E402
-from disc_modules.console import plain_logs  # noqa: E402
-from disc_modules.data.chunks import add_action_chunks  # noqa: E402
-from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
-from disc_modules.envs.metaworld import (  # noqa: E402
+from disc_modules.experiments.adapt_lora import LORA_INIT, adapt_lora, lora_bc_loss  # noqa: E402
+from disc_modules.experiments.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.experiments.console import plain_logs  # noqa: E402
+from disc_modules.experiments.data.chunks import add_action_chunks  # noqa: E402
+from disc_modules.experiments.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
+from disc_modules.experiments.envs.metaworld import (  # noqa: E402
     MetaWorldConfig,
     check_tasks,
     metaworld_tasks,
     task_instruction,
 )
-from disc_modules.envs.torchrl_metaworld import heldout_configuration_env_fns  # noqa: E402
-from disc_modules.evaluate import (  # noqa: E402
+from disc_modules.experiments.envs.torchrl_metaworld import heldout_configuration_env_fns  # noqa: E402
+from disc_modules.experiments.evaluate import (  # noqa: E402
     EvalConfig,
     evaluate_tasks,
     keep_thread_count,
     make_task_env,
 )
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import success_curve_chart, write_json_and_markdown  # noqa: E402
+from disc_modules.experiments.stats import run_interval, success_interval  # noqa: E402
 from disc_modules.guards import (  # noqa: E402
     UsageError,
     atomic_write_text,
@@ -90,9 +93,6 @@ from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_buil
 from disc_modules.keys import EPISODE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import HYPERNETWORK_POLICIES  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import success_curve_chart, write_json_and_markdown  # noqa: E402
-from disc_modules.stats import run_interval, success_interval  # noqa: E402
 
 
 @dataclass
@@ -442,7 +442,7 @@ def summarize_cells(args: Args, cells: dict[tuple, dict]) -> dict:
     """Mean success per init, K and step with 95% intervals.
 
     ``ci95`` resamples adaptation runs (seeds) within each task, then episodes within
-    each run (:func:`disc_modules.stats.run_interval`); ``ci95_episodes`` resamples the
+    each run (:func:`disc_modules.experiments.stats.run_interval`); ``ci95_episodes`` resamples the
     pooled episodes as if they were independent (narrower when runs differ).
     """
     summary: dict = {}

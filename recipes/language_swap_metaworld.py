@@ -4,7 +4,7 @@
 
 ML45 has task pairs that share their objects and differ in what to do with them
 (drawer-open / drawer-close, door-lock / door-unlock, ...,
-:data:`disc_modules.manifold.SAME_SCENE_PAIRS`); the initial state tells the two
+:data:`disc_modules.experiments.manifold.SAME_SCENE_PAIRS`); the initial state tells the two
 apart. For each pair (A, B) the policy runs in A's env twice on the same
 configurations: with A's instruction (the normal evaluation) and with B's
 (swapped). Success is A's success flag in both. A policy that follows the
@@ -25,17 +25,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from disc_modules.cli import arg, parse_dataclass  # noqa: E402
-from disc_modules.console import plain_logs  # noqa: E402
-from disc_modules.envs.metaworld import config_seed, task_instruction  # noqa: E402
-from disc_modules.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
-from disc_modules.evaluate import EvalConfig, evaluate_tasks  # noqa: E402
+from disc_modules.experiments.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.experiments.console import plain_logs  # noqa: E402
+from disc_modules.experiments.envs.metaworld import config_seed, task_instruction  # noqa: E402
+from disc_modules.experiments.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
+from disc_modules.experiments.evaluate import EvalConfig, evaluate_tasks  # noqa: E402
+from disc_modules.experiments.manifold import SAME_SCENE_PAIRS  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
+from disc_modules.experiments.stats import success_interval  # noqa: E402
 from disc_modules.guards import UsageError, check_results_path  # noqa: E402
 from disc_modules.io import PolicyFileError, file_sha256, load_policy  # noqa: E402
-from disc_modules.manifold import SAME_SCENE_PAIRS  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.report import write_json_and_markdown  # noqa: E402
-from disc_modules.stats import success_interval  # noqa: E402
 
 
 @dataclass

@@ -6,7 +6,7 @@ Reads the cells of the paraphrase study (``recipes/paraphrases_metaworld.py``, o
 per training seed, plus the ``cpu_g4`` T = 1 summary) and tabulates, per policy and
 training (canonical only, or the 50 paraphrases per task): success on canonical
 instructions, on the same-style held-out paraphrases, and on the novel strings that differ
-from training by construction (``disc_modules/data/novel_wording.py``); the novel-minus-
+from training by construction (``disc_modules/experiments/data/novel_wording.py``); the novel-minus-
 canonical gap and WIN-only DISC minus the policy on novel wording, each paired on the same
 configurations seed by seed; success per novel category; and a bar plot. Cells not run
 yet are left out (the table names the seeds behind each number). Nothing is run here:
@@ -26,11 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from paraphrases_pooled import NAMES, TRAINED_LABEL  # noqa: E402
 
-from disc_modules.cli import arg, parse_dataclass  # noqa: E402
-from disc_modules.data.novel_wording import CATEGORIES, category_success  # noqa: E402
+from disc_modules.experiments.cli import arg, parse_dataclass  # noqa: E402
+from disc_modules.experiments.data.novel_wording import CATEGORIES, category_success  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.stats import paired_seeds_difference, pooled_interval  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.stats import paired_seeds_difference, pooled_interval  # noqa: E402
 
 EVALUATIONS = ("canonical", "heldout", "novel")
 #: the paraphrase study's trainings, paraphrase-trained first; labels and policy names as

@@ -26,7 +26,7 @@ cell                       trained on              evaluated on
 =========================  ======================  ==============================
 
 The novel strings differ from training by construction (held-out templates, verbs and
-nouns; ``disc_modules/data/novel_wording.py``); the table also gives their success per
+nouns; ``disc_modules/experiments/data/novel_wording.py``); the table also gives their success per
 category (verb, object noun, structure, added clause). A held-out or novel cell evaluates its training cell's exported policy (``--eval-only``); for a
 ``--reuse``d training cell, the policy file that run recorded.
 The table gives success with a 95% bootstrap interval over the 900 episodes and
@@ -49,20 +49,20 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-from disc_modules.cli import (  # noqa: E402
+from disc_modules.experiments.cli import (  # noqa: E402
     TRAINING_SETTINGS,
     arg,
     parse_dataclass,
     same_recipe_settings,
 )
-from disc_modules.console import plain_logs  # noqa: E402
-from disc_modules.data.novel_wording import CATEGORIES, category_success  # noqa: E402
+from disc_modules.experiments.console import plain_logs  # noqa: E402
+from disc_modules.experiments.data.novel_wording import CATEGORIES, category_success  # noqa: E402
+from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
+from disc_modules.experiments.records import recorded_policy_file, recorded_preset  # noqa: E402
+from disc_modules.experiments.stats import paired_difference, success_interval  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
 from disc_modules.io import PolicyFileError  # noqa: E402
 from disc_modules.presets import runner_device  # noqa: E402
-from disc_modules.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.records import recorded_policy_file, recorded_preset  # noqa: E402
-from disc_modules.stats import paired_difference, success_interval  # noqa: E402
 
 RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
 
@@ -339,7 +339,7 @@ def main(argv=None) -> dict:
         "with a 95% bootstrap interval over the 900 episodes (one training seed: evaluation "
         "noise only); differences are paired on the same configurations. Held-out: 10 "
         "paraphrases per task never seen in training, episode k uses string k mod 10 "
-        "(`disc_modules/data/metaworld_paraphrases.json`). `-`: not run yet."
+        "(`disc_modules/experiments/data/metaworld_paraphrases.json`). `-`: not run yet."
         + (
             f" Diffusion Policy samples with {args.dp_inference_steps} DDIM steps."
             if "dp" in args.variants
@@ -352,7 +352,7 @@ def main(argv=None) -> dict:
         *rows,
         "",
         "Novel wording: 8 strings per task that differ from training by construction (held-out "
-        "templates, verbs and nouns; `disc_modules/data/novel_wording.py`), two per category; "
+        "templates, verbs and nouns; `disc_modules/experiments/data/novel_wording.py`), two per category; "
         "success in % per category (225 episodes each):",
         "",
         "| variant | trained on | " + " | ".join(CATEGORIES) + " |",

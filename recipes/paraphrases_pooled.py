@@ -11,10 +11,10 @@ Each ``--summaries`` file is the summary ``recipes/paraphrases_metaworld.py`` wr
 one training seed; it names every cell's results file (reused ones included), so the
 pooled numbers come from exactly the files each seed's table was made from. Per
 variant and cell the episodes of all seeds are pooled (95% bootstrap over them:
-:func:`disc_modules.stats.pooled_interval`); every difference pairs run ``k`` of one
+:func:`disc_modules.experiments.stats.pooled_interval`); every difference pairs run ``k`` of one
 side with run ``k`` of the other on the same configurations
-(:func:`disc_modules.stats.paired_seeds_difference`), the same numbers
-``python -m disc_modules.stats --runs ... --against ...`` gives for those files.
+(:func:`disc_modules.experiments.stats.paired_seeds_difference`), the same numbers
+``python -m disc_modules.experiments.stats --runs ... --against ...`` gives for those files.
 
 A variant uses the seeds whose summaries hold the cells it needs; the table names
 them, so a policy with fewer seeds is visible as such, never silently mixed in.
@@ -27,11 +27,11 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from disc_modules.cli import arg, parse_dataclass
+from disc_modules.experiments.cli import arg, parse_dataclass
+from disc_modules.experiments.provenance import provenance, provenance_line
+from disc_modules.experiments.report import write_json_and_markdown
+from disc_modules.experiments.stats import excludes_zero, paired_seeds_difference, pooled_interval
 from disc_modules.guards import UsageError, check_results_path
-from disc_modules.provenance import provenance, provenance_line
-from disc_modules.report import write_json_and_markdown
-from disc_modules.stats import excludes_zero, paired_seeds_difference, pooled_interval
 
 __all__ = ["Args", "CELLS", "SeedTables", "main", "plot_pooled"]
 

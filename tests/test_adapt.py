@@ -1,4 +1,4 @@
-"""Few-shot adaptation (disc_modules.adapt, recipes/fewshot_metaworld.py)."""
+"""Few-shot adaptation (disc_modules.experiments.adapt, recipes/fewshot_metaworld.py)."""
 
 import importlib.util
 import json
@@ -12,7 +12,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from disc_modules.adapt import (
+from disc_modules.ensemble import TemporalEnsemble
+from disc_modules.experiments.adapt import (
     AdaptConfig,
     AdaptedPolicy,
     adapt,
@@ -21,8 +22,7 @@ from disc_modules.adapt import (
     least_similar_instruction,
     select_demos,
 )
-from disc_modules.ensemble import TemporalEnsemble
-from disc_modules.envs.metaworld import config_seed
+from disc_modules.experiments.envs.metaworld import config_seed
 from disc_modules.keys import (
     ACTION_CHUNK_KEY,
     ACTION_IS_PAD_KEY,
@@ -106,7 +106,7 @@ def test_loss_is_the_trainers_bc_loss(text_encoder):
     (how the trainer builds it: l2 on the chunk, padded steps masked)."""
     from torchrl.objectives import BCLoss
 
-    from disc_modules.console import BCLOSS_ANNOTATION_WARNING
+    from disc_modules.experiments.console import BCLOSS_ANNOTATION_WARNING
 
     policy = tiny_policy(text_encoder).eval()
     demos = task_demos()
@@ -252,7 +252,7 @@ def _checkpoint(text_encoder, path: Path, policy: str = "disc") -> Path:
 
 
 def test_recipe_refuses_before_any_work(text_encoder, tmp_path):
-    from disc_modules.cli import parse_dataclass
+    from disc_modules.experiments.cli import parse_dataclass
     from disc_modules.guards import UsageError
 
     recipe = _recipe()
@@ -385,12 +385,14 @@ def test_recipe_evaluates_all_configurations_of_a_cell_in_one_batched_round(tmp_
         started.append(seed)
         return CountdownEnv(3 if seed % 2 == 0 else None)  # even seeds succeed
 
-    monkeypatch.setattr("disc_modules.envs.torchrl_metaworld.make_torchrl_env", fake_env)
+    monkeypatch.setattr(
+        "disc_modules.experiments.envs.torchrl_metaworld.make_torchrl_env", fake_env
+    )
     # the fakes are TorchRL envs, stepped in a SerialEnv (no MetaWorldBatchEnv of them)
-    from disc_modules.envs.torchrl_metaworld import MetaWorldEnvFactory
+    from disc_modules.experiments.envs.torchrl_metaworld import MetaWorldEnvFactory
 
     monkeypatch.setattr(MetaWorldEnvFactory, "batchable", staticmethod(lambda factories: False))
-    from disc_modules.cli import parse_dataclass
+    from disc_modules.experiments.cli import parse_dataclass
 
     args = parse_dataclass(
         recipe.Args, ["--eval-episodes", "4", "--chunk-mode", "first", "--out-dir", str(tmp_path)]

@@ -1,12 +1,12 @@
-"""LoRA adaptation of the entangled baselines (disc_modules.adapt_lora)."""
+"""LoRA adaptation of the entangled baselines (disc_modules.experiments.adapt_lora)."""
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from disc_modules.adapt import AdaptConfig
-from disc_modules.adapt_lora import adapt_lora, lora_bc_loss, lora_copy
 from disc_modules.baselines.lora import LoRAConfig, LoRAUpdate
+from disc_modules.experiments.adapt import AdaptConfig
+from disc_modules.experiments.adapt_lora import adapt_lora, lora_bc_loss, lora_copy
 from disc_modules.keys import ACTION_CHUNK_KEY, INSTRUCTION_KEY, STATE_KEY
 from disc_modules.policies import build_policy
 from disc_modules.presets import metaworld_obs_config

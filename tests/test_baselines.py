@@ -1,12 +1,12 @@
 import pytest
 import torch
 
-from disc_modules.envs.metaworld import config_seed
-from disc_modules.envs.torchrl_metaworld import make_torchrl_env
+from disc_modules.experiments.envs.metaworld import config_seed
+from disc_modules.experiments.envs.torchrl_metaworld import make_torchrl_env
+from disc_modules.experiments.train.trainer import BCTrainer, TrainConfig, make_replay_buffer
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY
 from disc_modules.policies import POLICIES, build_policy, count_trainable, match_width
 from disc_modules.presets import metaworld_obs_config
-from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer
 from tests.test_train import toy_data
 
 TINY_WIDTH = {"disc": 16, "hyperzero": 16, "hypogen": 8, "film": 32, "octo": 32, "dp": 8}

@@ -227,8 +227,8 @@ def test_near_misses_reads_distances_from_rollouts_and_summarises_the_failed_one
     spec = importlib.util.spec_from_file_location("_near", ROOT / "benchmarks" / "near_misses.py")
     near = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(near)
-    from disc_modules.envs.metaworld import MetaWorldConfig, config_seed, make_gym_env
-    from disc_modules.envs.torchrl_metaworld import make_torchrl_env
+    from disc_modules.experiments.envs.metaworld import MetaWorldConfig, config_seed, make_gym_env
+    from disc_modules.experiments.envs.torchrl_metaworld import make_torchrl_env
 
     seed = config_seed("reach", 0, "eval")
     (expert,) = near.expert_episodes("reach", [seed], 200)
@@ -261,7 +261,7 @@ def test_near_misses_reads_distances_from_rollouts_and_summarises_the_failed_one
     # the offset is summarised over every episode, failed or not
     offsets = [expert["gripper_to_hand"], stopped["gripper_to_hand"], stopped["gripper_to_hand"]]
     assert summary["median_gripper_to_hand"] == pytest.approx(sorted(offsets)[1])
-    from disc_modules.provenance import provenance
+    from disc_modules.experiments.provenance import provenance
 
     record = {**provenance(), "episodes": 3, "ensemble_decay": -0.5,
               "tasks": {"reach": {"disc": summary}}}  # fmt: skip
@@ -273,7 +273,7 @@ def test_env_reuse_times_fresh_and_reused_envs_and_refuses_differing_outcomes():
     import functools
     import importlib.util
 
-    from disc_modules.evaluate import EvalConfig
+    from disc_modules.experiments.evaluate import EvalConfig
     from tests.test_eval import CountdownEnv, PidRecorder
 
     spec = importlib.util.spec_from_file_location(

@@ -21,10 +21,10 @@ ENTRY_POINTS = [
         for m in (
             "presets",
             "policies",
-            "stats",
-            "manifold",
-            "envs.shared_scene_render",
-            "data.export_lerobot",
+            "experiments.stats",
+            "experiments.manifold",
+            "experiments.envs.shared_scene_render",
+            "experiments.data.export_lerobot",
         )
     ),
 ]
@@ -97,7 +97,7 @@ def test_recipe_help_documents_every_flag(path, capsys):
     """In this process (the recipes parse their flags from an ``Args`` dataclass)."""
     import importlib.util
 
-    from disc_modules.cli import parse_dataclass
+    from disc_modules.experiments.cli import parse_dataclass
 
     name = f"_help_{path.stem}"
     if name not in sys.modules:
@@ -142,7 +142,7 @@ def test_help_runs_and_every_flag_is_documented(cmd):
 
 def test_stage_lines_print_at_each_fraction_and_after_a_resume(capsys):
     """Runs without a bar (runner log files) get a plain line per 10% of a stage."""
-    from disc_modules.console import StageLines
+    from disc_modules.experiments.console import StageLines
 
     lines = StageLines(30, "train step")
     for _ in range(30):
@@ -164,7 +164,7 @@ def test_progress_bar_is_plain_and_timed_off_a_terminal(monkeypatch):
     """A log file gets a line at most every 10 s and one at the end, not tqdm's updates."""
     import io
 
-    from disc_modules import console
+    from disc_modules.experiments import console
 
     clock = [0.0]
     monkeypatch.setattr(console.time, "monotonic", lambda: clock[0])
@@ -206,7 +206,7 @@ def test_an_optional_choice_left_out_is_the_default_and_none_is_not_offered():
     """``--step-gate``: not given means the preset's gate; the page lists only real choices."""
     import dataclasses
 
-    from disc_modules.cli import arg, parse_dataclass
+    from disc_modules.experiments.cli import arg, parse_dataclass
 
     @dataclasses.dataclass
     class Args:

@@ -14,6 +14,7 @@ from tensordict import TensorDict
 
 from disc_modules import AugmentConfig, ConfigError, DISCConfig, DISCPolicy
 from disc_modules.configuration import PRESET_NAMES
+from disc_modules.experiments.make_release import SOURCES
 from disc_modules.io import PolicyFileError
 from disc_modules.keys import ACTION_CHUNK_KEY, INSTRUCTION_KEY, STATE_KEY
 from disc_modules.presets import (
@@ -23,7 +24,6 @@ from disc_modules.presets import (
     metaworld_obs_config,
 )
 from disc_modules.release import RELEASES, release_dir
-from disc_modules.release.make_release import SOURCES
 
 ROOT = Path(__file__).resolve().parent.parent
 OBS = {
@@ -170,7 +170,7 @@ def test_configuration_imports_only_core_modules():
     banned = ("data", "envs", "train", "evaluate", "adapt", "stats", "report", "provenance")
     bad = [m for m in loaded if m.split(".")[1:2] and m.split(".")[1].startswith(banned)]
     assert "disc_modules.configuration" in loaded and not bad, bad
-    assert not any(m.startswith(("disc_modules.cli", "recipes")) for m in loaded)
+    assert not any(m.startswith(("disc_modules.experiments.cli", "recipes")) for m in loaded)
 
 
 # -------------------------------------------------------------------- from_config

@@ -51,8 +51,8 @@ def test_the_same_policy_acts_alike_on_cpu_and_cuda(text_encoder):
 @pytest.mark.parametrize("name", ["disc", "film", "octo", "dp"])
 def test_a_bf16_autocast_training_step_on_cuda_pixels(text_encoder, name, tmp_path):
     """The trainer's step (bf16 autocast on CUDA) on two cameras: finite loss, weights move."""
+    from disc_modules.experiments.train.trainer import BCTrainer, TrainConfig
     from disc_modules.policies import build_policy
-    from disc_modules.train.trainer import BCTrainer, TrainConfig
 
     obs_cfg = libero_obs_config()
     widths = {"disc": 16, "film": 32, "octo": 32, "dp": 8}

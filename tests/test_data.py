@@ -5,10 +5,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-import disc_modules.data.metaworld_demos as demos_mod
-from disc_modules.data.chunks import add_action_chunks
-from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos
-from disc_modules.data.sampler import TaskGroupedSampler
+import disc_modules.experiments.data.metaworld_demos as demos_mod
+from disc_modules.experiments.data.chunks import add_action_chunks
+from disc_modules.experiments.data.metaworld_demos import DemoConfig, collect_demos, load_demos
+from disc_modules.experiments.data.sampler import TaskGroupedSampler
 from disc_modules.keys import (
     ACTION_CHUNK_KEY,
     ACTION_IS_PAD_KEY,
@@ -112,7 +112,7 @@ def test_load_without_manifest_says_what_to_do(tmp_path):
 
 @pytest.mark.slow
 def test_pixel_demos_have_upright_camera_images(tmp_path):
-    from disc_modules.envs.metaworld import MetaWorldConfig
+    from disc_modules.experiments.envs.metaworld import MetaWorldConfig
     from disc_modules.keys import IMAGE_KEY
 
     cfg = DemoConfig(
@@ -135,7 +135,12 @@ class _Payload:
 def test_store_with_pickled_entry_is_refused(tmp_path):
     from tensordict import NonTensorData
 
-    from disc_modules.data.storage import open_store, read_store, record_task, write_task
+    from disc_modules.experiments.data.storage import (
+        open_store,
+        read_store,
+        record_task,
+        write_task,
+    )
 
     manifest = open_store(tmp_path, {"demos_per_task": 1})
     td = TensorDict(
@@ -149,7 +154,7 @@ def test_store_with_pickled_entry_is_refused(tmp_path):
 
 
 def test_peg_insert_expert_is_versioned_and_store_recollects_it(tmp_path):
-    from disc_modules.envs.metaworld import expert_policy, expert_version
+    from disc_modules.experiments.envs.metaworld import expert_policy, expert_version
 
     assert (
         expert_version("peg-insert-side") != "metaworld" and expert_version("reach") == "metaworld"
@@ -169,7 +174,7 @@ def test_peg_insert_expert_is_versioned_and_store_recollects_it(tmp_path):
 def test_peg_insert_expert_succeeds_on_demo_seeds():
     import numpy as np
 
-    from disc_modules.envs.metaworld import config_seed, expert_policy, make_gym_env
+    from disc_modules.experiments.envs.metaworld import config_seed, expert_policy, make_gym_env
 
     env, expert, wins = make_gym_env("peg-insert-side"), expert_policy("peg-insert-side"), 0
     for k in range(8):

@@ -6,8 +6,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import PromptGroupSampler
 from torchrl.envs.transforms import ActionChunkTransform
 
-from disc_modules.data.chunks import add_action_chunks
-from disc_modules.data.sampler import TaskGroupedSampler
+from disc_modules.experiments.data.chunks import add_action_chunks
+from disc_modules.experiments.data.sampler import TaskGroupedSampler
 from disc_modules.keys import (
     ACTION_CHUNK_KEY,
     ACTION_IS_PAD_KEY,

@@ -12,16 +12,16 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from disc_modules.data.metaworld_demos import collect_task, load_demos
-from disc_modules.data.storage import (
+from disc_modules.experiments.data.metaworld_demos import collect_task, load_demos
+from disc_modules.experiments.data.storage import (
     add_done_flags,
     open_store,
     read_store,
     record_task,
     write_task,
 )
-from disc_modules.envs.expert_actor import ScriptedExpertActor
-from disc_modules.envs.metaworld import (
+from disc_modules.experiments.envs.expert_actor import ScriptedExpertActor
+from disc_modules.experiments.envs.metaworld import (
     MetaWorldConfig,
     config_seed,
     expert_policy,

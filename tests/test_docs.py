@@ -65,3 +65,32 @@ def test_the_number_checker_sees_a_wrong_number(tmp_path):
 def test_numbers_next_to_a_results_link_are_in_that_file(path):
     """A success rate quoted beside a link to results/*.md appears in the linked file."""
     assert quoted_numbers_missing_from_results(path.read_text()) == []
+
+
+def _broken_links(path: Path) -> list[str]:
+    """Relative links of a Markdown file (``[text](target)``) whose file does not exist."""
+    text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)  # code is not a link
+    broken = []
+    for target in re.findall(r"\]\(([^)\s]+)\)", text):
+        if re.match(r"[a-z]+:|#|mailto:", target):
+            continue  # a URL or an anchor on the same page
+        if not (path.parent / target.split("#")[0]).exists():
+            broken.append(target)
+    return broken
+
+
+MARKDOWN = [*DOCS, *sorted((ROOT / "docs" / "api").glob("*.md")), ROOT / "results" / "README.md"]
+
+
+@pytest.mark.parametrize("path", [p for p in MARKDOWN if p.exists()], ids=lambda p: p.name)
+def test_relative_links_resolve(path):
+    """Every relative link of the README and the docs points to a file of the repository
+    (mkdocs checks only links between pages under docs/; see mkdocs.yml)."""
+    assert not _broken_links(path), _broken_links(path)
+
+
+def test_the_link_checker_sees_a_broken_link(tmp_path):
+    (tmp_path / "there.md").write_text("x")
+    page = tmp_path / "page.md"
+    page.write_text("[ok](there.md#a) [url](https://x.org) [gone](missing.md)\n```\n[c](no.md)\n```")
+    assert _broken_links(page) == ["missing.md"]

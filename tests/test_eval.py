@@ -16,9 +16,9 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import check_env_specs
 
 from disc_modules.ensemble import TemporalEnsemble
-from disc_modules.envs.metaworld import config_seed, expert_policy, task_category
-from disc_modules.envs.torchrl_metaworld import make_torchrl_env
-from disc_modules.evaluate import (
+from disc_modules.experiments.envs.metaworld import config_seed, expert_policy, task_category
+from disc_modules.experiments.envs.torchrl_metaworld import make_torchrl_env
+from disc_modules.experiments.evaluate import (
     EvalConfig,
     evaluate_tasks,
     keep_thread_count,
@@ -190,7 +190,7 @@ def test_task_env_builds_each_env_once_and_fresh_ones_after_close():
     """TorchRL's SerialEnv builds every env twice (once for its specs); ours once."""
     from torchrl.envs import SerialEnv
 
-    from disc_modules.evaluate import make_task_env
+    from disc_modules.experiments.evaluate import make_task_env
 
     built = []
 
@@ -217,7 +217,7 @@ def test_task_env_builds_each_env_once_and_fresh_ones_after_close():
 
 def test_evaluation_on_a_caller_built_env_reuses_it_and_leaves_it_open():
     """``env=``: no env is built, the same one serves many calls, and it stays open."""
-    from disc_modules.evaluate import make_task_env
+    from disc_modules.experiments.evaluate import make_task_env
 
     built = []
 
@@ -308,7 +308,7 @@ def test_envs_per_task_return_each_configurations_outcome_in_order(copies, worke
     outcomes and lengths as one env per task, from E times fewer rounds of E times
     bigger policy calls; the last round's extra episodes (7 is no multiple of 2 or 3)
     are dropped."""
-    from disc_modules.evaluate import configurations_of
+    from disc_modules.experiments.evaluate import configurations_of
 
     schedules = {  # per task: episode k's length (None: a failure, to the step limit)
         "a": [2, None, 3, 1, None, 4, 2],
@@ -342,7 +342,7 @@ def test_envs_per_task_return_each_configurations_outcome_in_order(copies, worke
 
 
 def test_envs_per_task_refuse_a_factory_count_that_does_not_match():
-    from disc_modules.evaluate import configurations_of
+    from disc_modules.experiments.evaluate import configurations_of
 
     fns = [functools.partial(CountdownEnv, 2)] * 4
     cfg = EvalConfig(episodes_per_task=3, max_steps=4, chunk_mode="first", envs_per_task=3)
@@ -361,8 +361,8 @@ def test_evaluation_env_fns_keep_each_episodes_scene_and_wording_for_any_copy_co
     """The library's factories (bc_metaworld.py's --eval-envs-per-task): the canonical set
     leaves the instruction to the env (its style), a paraphrase set is split like the
     seeds, and bad copy counts or set names are refused before any env is built."""
-    from disc_modules.data.paraphrases import instruction_set
-    from disc_modules.envs.torchrl_metaworld import evaluation_env_fns
+    from disc_modules.experiments.data.paraphrases import instruction_set
+    from disc_modules.experiments.envs.torchrl_metaworld import evaluation_env_fns
 
     def episodes(copies, instructions):
         fns = evaluation_env_fns(

@@ -234,7 +234,7 @@ def test_the_lerobot_plugin_needs_only_the_core():
 
 
 def test_the_core_copy_of_the_shared_scene_state_width_matches_the_env():
-    from disc_modules.envs.shared_scene import STATE_DIM
+    from disc_modules.experiments.envs.shared_scene import STATE_DIM
     from disc_modules.presets import SHARED_SCENE_STATE_DIM
 
     assert SHARED_SCENE_STATE_DIM == STATE_DIM

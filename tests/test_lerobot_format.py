@@ -1,4 +1,4 @@
-"""Demo stores to LeRobot v3.0 datasets and back (disc_modules.data.lerobot_format)."""
+"""Demo stores to LeRobot v3.0 datasets and back (disc_modules.experiments.data.lerobot_format)."""
 
 import json
 import subprocess
@@ -12,8 +12,12 @@ from tensordict import TensorDict
 pytest.importorskip("pyarrow")
 pytest.importorskip("av")
 
-from disc_modules.data.lerobot_format import LeRobotFormatError, export_lerobot, read_lerobot  # noqa: E402
-from disc_modules.data.storage import open_store, read_store, record_task, write_task  # noqa: E402
+from disc_modules.experiments.data.lerobot_format import (  # noqa: E402
+    LeRobotFormatError,
+    export_lerobot,
+    read_lerobot,
+)
+from disc_modules.experiments.data.storage import open_store, read_store, record_task, write_task  # noqa: E402
 from disc_modules.keys import (  # noqa: E402
     ACTION_KEY,
     EPISODE_KEY,
@@ -161,7 +165,7 @@ def test_export_command(tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "disc_modules.data.export_lerobot",
+        "disc_modules.experiments.data.export_lerobot",
         str(store),
         str(tmp_path / "ds"),
     ]

@@ -6,7 +6,11 @@ import torch
 pytest.importorskip("libero.libero", reason="needs the libero extra")
 pytestmark = [pytest.mark.libero, pytest.mark.slow]
 
-from disc_modules.envs.libero import libero_task_names, make_libero_env, quat_to_axis_angle  # noqa: E402
+from disc_modules.experiments.envs.libero import (  # noqa: E402
+    libero_task_names,
+    make_libero_env,
+    quat_to_axis_angle,
+)
 from disc_modules.keys import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY, WRIST_IMAGE_KEY  # noqa: E402
 
 
@@ -33,7 +37,7 @@ def test_one_libero90_task_resets_steps_and_renders(env):
 def test_random_policy_episode_through_the_harness():
     from tensordict.nn import TensorDictModuleBase
 
-    from disc_modules.evaluate import EvalConfig, evaluate_tasks
+    from disc_modules.experiments.evaluate import EvalConfig, evaluate_tasks
     from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY
 
     class RandomChunks(TensorDictModuleBase):

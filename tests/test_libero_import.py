@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from disc_modules.data.chunks import add_action_chunks
-from disc_modules.data.libero_demos import (
+from disc_modules.experiments.data.chunks import add_action_chunks
+from disc_modules.experiments.data.libero_demos import (
     LiberoDataError,
     LiberoImportConfig,
     import_libero,

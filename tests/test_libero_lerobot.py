@@ -6,11 +6,11 @@ import torch
 pytest.importorskip("pyarrow")
 pytest.importorskip("av")
 
-import disc_modules.data.lerobot_format as lerobot_format  # noqa: E402
-from disc_modules.data.lerobot_format import export_lerobot  # noqa: E402
-from disc_modules.data.libero_demos import LiberoDataError, LiberoImportConfig  # noqa: E402
-from disc_modules.data.libero_lerobot import import_lerobot_libero, suite_task_for  # noqa: E402
-from disc_modules.data.storage import read_store  # noqa: E402
+import disc_modules.experiments.data.lerobot_format as lerobot_format  # noqa: E402
+from disc_modules.experiments.data.lerobot_format import export_lerobot  # noqa: E402
+from disc_modules.experiments.data.libero_demos import LiberoDataError, LiberoImportConfig  # noqa: E402
+from disc_modules.experiments.data.libero_lerobot import import_lerobot_libero, suite_task_for  # noqa: E402
+from disc_modules.experiments.data.storage import read_store  # noqa: E402
 from disc_modules.keys import ACTION_KEY, EPISODE_KEY, IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY  # noqa: E402
 from tests.test_lerobot_format import make_store  # noqa: E402
 
@@ -85,7 +85,7 @@ def test_the_recipe_checks_the_dataset_flag_before_any_work(tmp_path):
     import importlib.util
     from pathlib import Path
 
-    from disc_modules.cli import parse_dataclass
+    from disc_modules.experiments.cli import parse_dataclass
     from disc_modules.guards import UsageError
 
     path = Path(__file__).resolve().parents[1] / "recipes" / "bc_libero.py"

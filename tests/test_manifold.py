@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from disc_modules.manifold import _within_between, main, manifold_summary
+from disc_modules.experiments.manifold import _within_between, main, manifold_summary
 
 
 def test_paraphrase_spread_separates_clusters_from_noise():

@@ -4,9 +4,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from disc_modules.data.chunks import add_action_chunks
-from disc_modules.data.memmap_store import is_memory_mapped, memmap_store
-from disc_modules.data.storage import open_store, read_store, record_task, write_task
+from disc_modules.experiments.data.chunks import add_action_chunks
+from disc_modules.experiments.data.memmap_store import is_memory_mapped, memmap_store
+from disc_modules.experiments.data.storage import open_store, read_store, record_task, write_task
+from disc_modules.experiments.train.trainer import make_replay_buffer
 from disc_modules.keys import (
     ACTION_CHUNK_KEY,
     ACTION_KEY,
@@ -16,7 +17,6 @@ from disc_modules.keys import (
     STATE_KEY,
     TASK_ID_KEY,
 )
-from disc_modules.train.trainer import make_replay_buffer
 
 
 def _task(n_episodes: int, length: int, seed: int, image_side: int = 8) -> TensorDict:
@@ -81,7 +81,7 @@ def test_tasks_of_another_layout_are_refused_by_name(store, tmp_path):
 
 
 def test_an_interrupted_copy_leaves_nothing_that_reads_as_data(store, tmp_path, monkeypatch):
-    import disc_modules.data.memmap_store as mod
+    import disc_modules.experiments.data.memmap_store as mod
 
     calls = []
 

@@ -4,14 +4,14 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from disc_modules.envs.metaworld import MetaWorldConfig, config_seed, metaworld_tasks
-from disc_modules.envs.metaworld_batch import MetaWorldBatchEnv
-from disc_modules.envs.torchrl_metaworld import (
+from disc_modules.experiments.envs.metaworld import MetaWorldConfig, config_seed, metaworld_tasks
+from disc_modules.experiments.envs.metaworld_batch import MetaWorldBatchEnv
+from disc_modules.experiments.envs.torchrl_metaworld import (
     MetaWorldEnvFactory,
     SeededMetaWorld,
     evaluation_env_fns,
 )
-from disc_modules.evaluate import (
+from disc_modules.experiments.evaluate import (
     BuiltOnceSerialEnv,
     EvalConfig,
     evaluate_tasks,

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from disc_modules.data import novel_wording as nw
-from disc_modules.data.paraphrases import instruction_set, load_paraphrases
+from disc_modules.experiments.data import novel_wording as nw
+from disc_modules.experiments.data.paraphrases import instruction_set, load_paraphrases
 
 PARAPHRASES = {
     "open-box": {

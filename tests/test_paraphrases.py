@@ -1,4 +1,4 @@
-"""The Meta-World instruction paraphrases (``disc_modules/data/metaworld_paraphrases.json``)."""
+"""The Meta-World instruction paraphrases (``disc_modules/experiments/data/metaworld_paraphrases.json``)."""
 
 import json
 import re
@@ -16,7 +16,7 @@ def normalise_instruction(text: str) -> str:
 
 
 def _load(name: str) -> dict:
-    return json.loads(resources.files("disc_modules.data").joinpath(name).read_text())
+    return json.loads(resources.files("disc_modules.experiments.data").joinpath(name).read_text())
 
 
 @pytest.fixture(scope="module")
@@ -101,8 +101,8 @@ def test_strings_are_short_nonempty_ascii(paraphrases):
 
 # ---------------------------------------------------------------- the feature
 def test_instruction_sets_and_bad_names():
-    from disc_modules.data.paraphrases import instruction_set
-    from disc_modules.envs.metaworld import task_instruction
+    from disc_modules.experiments.data.paraphrases import instruction_set
+    from disc_modules.experiments.envs.metaworld import task_instruction
 
     assert instruction_set("drawer-open", "canonical") == [task_instruction("drawer-open")]
     assert len(instruction_set("drawer-open", "train")) == 50
@@ -112,7 +112,7 @@ def test_instruction_sets_and_bad_names():
 
 
 def test_env_cycles_the_given_instructions_over_episodes():
-    from disc_modules.envs.torchrl_metaworld import make_torchrl_env
+    from disc_modules.experiments.envs.torchrl_metaworld import make_torchrl_env
     from disc_modules.keys import INSTRUCTION_KEY
 
     pool = ["open the drawer please", "pull the drawer open"]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from disc_modules.stats import paired_seeds_difference, pooled_interval
+from disc_modules.experiments.stats import paired_seeds_difference, pooled_interval
 
 ROOT = Path(__file__).resolve().parent.parent
 

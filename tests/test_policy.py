@@ -282,7 +282,7 @@ def test_matched_sizes_are_computed_once_and_handed_out_as_copies():
 
 
 def test_a_record_names_its_resolved_preset_and_older_ones_meant_cpu_by_auto():
-    from disc_modules.records import recorded_preset
+    from disc_modules.experiments.records import recorded_preset
 
     assert recorded_preset({"preset": "cpu_g4", "args": {"preset": "auto"}}) == "cpu_g4"
     legacy = {"args": {"preset": "auto", "device": "auto"}, "machine": {"cuda": None}}

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from disc_modules.cli import parse_dataclass
+from disc_modules.experiments.cli import parse_dataclass
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -103,8 +103,8 @@ def test_ablation_reads_a_resumed_runs_last_diagnostics_from_its_logs(tmp_path):
 
 
 def test_a_bad_device_is_refused_by_name_before_any_work():
+    from disc_modules.experiments.train.trainer import resolve_device
     from disc_modules.guards import UsageError
-    from disc_modules.train.trainer import resolve_device
 
     assert resolve_device("cpu").type == "cpu"
     with pytest.raises(UsageError, match="'gpu' is not a device: use auto, cpu, cuda"):
@@ -451,7 +451,7 @@ def test_eval_envs_per_task_split_each_tasks_configurations_and_wording_among_it
 ):
     """E copies of a task run, between them, episode k's configuration seed and held-out
     string exactly once each, as one env per task would; bad values are refused."""
-    import disc_modules.envs.torchrl_metaworld as tmw
+    import disc_modules.experiments.envs.torchrl_metaworld as tmw
     from disc_modules.guards import UsageError
 
     recipe = _recipe("bc_metaworld")
@@ -585,7 +585,7 @@ def test_a_run_or_result_of_auto_before_cpu_g4_is_not_taken_for_cpu_g4(tmp_path)
 def test_every_runner_reads_device_auto_as_the_device_it_resolves_to():
     """One rule for all runners: a record made with `--device cpu` on a CPU box is the run
     `--device auto` makes there (and a CUDA record is not), while other settings still count."""
-    from disc_modules.cli import device_type, recipe_args, same_recipe_settings
+    from disc_modules.experiments.cli import device_type, recipe_args, same_recipe_settings
 
     recipe = ROOT / "recipes" / "bc_metaworld.py"
     here = "cuda" if torch.cuda.is_available() else "cpu"
@@ -733,7 +733,7 @@ def test_a_warm_up_of_steps_or_more_is_capped_said_and_recorded(tmp_path, capsys
     record and the runners compare) hold the warm-up that runs."""
     from dataclasses import asdict
 
-    from disc_modules.cli import recipe_args
+    from disc_modules.experiments.cli import recipe_args
 
     recipe = _recipe("bc_metaworld")
     args = parse_dataclass(recipe.Args, ["--steps", "300"])
@@ -752,7 +752,7 @@ def test_a_warm_up_of_steps_or_more_is_capped_said_and_recorded(tmp_path, capsys
 
 
 def test_train_config_defaults_are_the_recipe_defaults():
-    from disc_modules.train.trainer import TrainConfig
+    from disc_modules.experiments.train.trainer import TrainConfig
 
     recipe = _recipe("bc_metaworld")
     args = parse_dataclass(recipe.Args, [])

@@ -19,6 +19,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tensordict import NonTensorData, TensorDict
 
+from disc_modules.experiments.records import recorded_policy_file
 from disc_modules.guards import (
     UnsafeFileError,
     UsageError,
@@ -29,7 +30,6 @@ from disc_modules.guards import (
 from disc_modules.io import PolicyFileError, file_sha256, load_policy, save_policy
 from disc_modules.keys import INSTRUCTION_KEY, PARAMS_KEY, STATE_KEY, TASK_TOKENS_KEY
 from disc_modules.presets import build_disc_policy, metaworld_obs_config
-from disc_modules.records import recorded_policy_file
 from tests.conftest import task_batch
 from tests.test_train import make_trainer
 
@@ -422,7 +422,7 @@ def test_masked_text_positions_cannot_leak_into_the_parameters(text_encoder):
 def test_provenance_names_the_files_that_differed_from_the_commit(monkeypatch):
     import subprocess as sp
 
-    from disc_modules import provenance as prov
+    from disc_modules.experiments import provenance as prov
 
     real_run = sp.run
 
@@ -443,16 +443,16 @@ def test_provenance_names_the_files_that_differed_from_the_commit(monkeypatch):
 
 
 def test_provenance_records_a_command_to_retype_in_the_checkout(tmp_path):
-    from disc_modules.provenance import _invocation
+    from disc_modules.experiments.provenance import _invocation
 
     repo = Path(__file__).resolve().parent.parent
     cases = {
-        # `python -m disc_modules.stats`: sys.argv[0] is the module's file
-        (str(repo / "disc_modules" / "stats.py"), "--runs", "a.json"): [
-            "-m", "disc_modules.stats", "--runs", "a.json"
+        # `python -m disc_modules.experiments.stats`: sys.argv[0] is the module's file
+        (str(repo / "disc_modules" / "experiments" / "stats.py"), "--runs", "a.json"): [
+            "-m", "disc_modules.experiments.stats", "--runs", "a.json"
         ],
-        (str(repo / "disc_modules" / "train" / "__main__.py"), "-h"): [
-            "-m", "disc_modules.train", "-h"
+        (str(repo / "disc_modules" / "experiments" / "train" / "__main__.py"), "-h"): [
+            "-m", "disc_modules.experiments.train", "-h"
         ],
         # a recipe started by absolute path (the comparison runner's children)
         (str(repo / "recipes" / "bc_metaworld.py"), "--seed", "1"): [

@@ -20,16 +20,16 @@ import pytest
 import torch
 from tensordict import NonTensorData, TensorDict
 
-import disc_modules.data.metaworld_demos as demos_mod
-from disc_modules.data import storage
-from disc_modules.data.libero_demos import (
+import disc_modules.experiments.data.metaworld_demos as demos_mod
+from disc_modules.experiments.data import storage
+from disc_modules.experiments.data.libero_demos import (
     LiberoDataError,
     LiberoImportConfig,
     import_libero,
     load_libero,
 )
-from disc_modules.data.metaworld_demos import DemoConfig, collect_demos, load_demos
-from disc_modules.data.storage import (
+from disc_modules.experiments.data.metaworld_demos import DemoConfig, collect_demos, load_demos
+from disc_modules.experiments.data.storage import (
     StoreLockedError,
     open_store,
     read_store,
@@ -181,7 +181,7 @@ def test_second_locker_waits_with_a_log_line_or_raises_after_timeout(tmp_path, c
     assert time.monotonic() - t0 >= 0.3
     # the default: wait (logging who holds the lock) until the other writer is done
     threading.Timer(0.3, release.set).start()
-    with caplog.at_level("WARNING", logger="disc_modules.data.storage"):
+    with caplog.at_level("WARNING", logger="disc_modules.experiments.data.storage"):
         with store_lock(tmp_path, poll_s=0.05):
             holder.join(5)
             assert not holder.is_alive()
@@ -560,7 +560,7 @@ def test_foreign_or_corrupt_entries_are_refused_naming_the_file(tmp_path):
 
 def test_no_load_path_of_the_data_package_unpickles():
     for name in ("storage.py", "metaworld_demos.py", "libero_demos.py"):
-        text = (ROOT / "disc_modules" / "data" / name).read_text()
+        text = (ROOT / "disc_modules" / "experiments" / "data" / name).read_text()
         assert "torch.load(" not in text and "np.load(" not in text and "pickle.load" not in text
         assert "allow_pickle=True" not in text
         for line in text.splitlines():

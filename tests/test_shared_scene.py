@@ -13,7 +13,7 @@ pytest.importorskip("metaworld")
 
 from tensordict.nn import TensorDictModuleBase  # noqa: E402
 
-from disc_modules.envs.shared_scene import (  # noqa: E402
+from disc_modules.experiments.envs.shared_scene import (  # noqa: E402
     BLOCKS,
     BOWLS,
     INSIDE_HALF_WIDTH,
@@ -72,7 +72,7 @@ def test_task_names_and_bad_names():
 
 
 def test_recipe_task_checks_know_the_shared_scene():
-    from disc_modules.envs.metaworld import (
+    from disc_modules.experiments.envs.metaworld import (
         check_tasks,
         config_seed,
         metaworld_tasks,
@@ -157,8 +157,8 @@ def test_expert_succeeds(task):
 
 
 def test_torchrl_env_keys_and_pixels():
-    from disc_modules.envs.metaworld import MetaWorldConfig
-    from disc_modules.envs.torchrl_metaworld import make_torchrl_env
+    from disc_modules.experiments.envs.metaworld import MetaWorldConfig
+    from disc_modules.experiments.envs.torchrl_metaworld import make_torchrl_env
     from disc_modules.keys import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 
     env = make_torchrl_env(
@@ -181,7 +181,7 @@ class _ExpertByInstruction(TensorDictModuleBase):
 
     def __init__(self, fixed_task=None):
         super().__init__()
-        from disc_modules.envs.metaworld import task_instruction
+        from disc_modules.experiments.envs.metaworld import task_instruction
         from disc_modules.keys import ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
 
         self.fixed = fixed_task
@@ -202,8 +202,8 @@ class _ExpertByInstruction(TensorDictModuleBase):
 
 
 def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader(tmp_path):
-    from disc_modules.confusion import confusion_markdown, instruction_confusion
-    from disc_modules.envs.metaworld import MetaWorldConfig
+    from disc_modules.experiments.confusion import confusion_markdown, instruction_confusion
+    from disc_modules.experiments.envs.metaworld import MetaWorldConfig
 
     def run(policy):
         with warnings.catch_warnings():
@@ -228,7 +228,7 @@ def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader(tmp_pa
     assert "| blue-block-in-white-bowl |" in confusion_markdown(reader)
     assert len(reader["labels"]) == len(BLOCKS) * len(BOWLS) + 1
     # pooled over runs (seeds): counts add, the diagonal is redone
-    from disc_modules.confusion import mean_confusion, plot_confusions
+    from disc_modules.experiments.confusion import mean_confusion, plot_confusions
 
     pooled = mean_confusion([follower, reader])
     assert np.asarray(pooled["counts"]).sum() == 18
@@ -240,7 +240,7 @@ def test_confusion_diagonal_for_a_follower_and_stripes_for_a_scene_reader(tmp_pa
 
 def test_the_camera_flag_picks_the_camera():
     """gymnasium resolves a camera name only at construction: make_gym_env sets the id."""
-    from disc_modules.envs.metaworld import MetaWorldConfig, make_gym_env, render_image
+    from disc_modules.experiments.envs.metaworld import MetaWorldConfig, make_gym_env, render_image
 
     frames = []
     for task in ("reach", "red-block-in-yellow-bowl"):
@@ -311,7 +311,7 @@ def test_recipe_pixels_smoke(tmp_path):
 def test_registered_with_gymnasium_and_seeded_by_reset():
     import gymnasium as gym
 
-    from disc_modules.envs.shared_scene import GYM_ID
+    from disc_modules.experiments.envs.shared_scene import GYM_ID
 
     env = gym.make(GYM_ID, task="green-block-in-white-bowl")
     try:

@@ -1,6 +1,6 @@
 import pytest
 
-from disc_modules.stats import (
+from disc_modules.experiments.stats import (
     paired_difference,
     paired_run_difference,
     run_interval,
@@ -69,7 +69,7 @@ def test_paired_run_difference_pairs_episode_by_episode():
 def test_seeds_are_paired_run_by_run_and_pooled(tmp_path):
     import json
 
-    from disc_modules.stats import main, paired_seeds_difference
+    from disc_modules.experiments.stats import main, paired_seeds_difference
 
     a = [_record({"reach": [1, 1, 1, 1]}), _record({"reach": [1, 1, 0, 1]})]
     b = [_record({"reach": [1, 0, 1, 0]}), _record({"reach": [0, 0, 0, 1]})]

@@ -2,8 +2,8 @@
 
 import pytest
 
-import disc_modules.envs.suites as suites
-from disc_modules.envs.metaworld import (
+import disc_modules.experiments.envs.suites as suites
+from disc_modules.experiments.envs.metaworld import (
     METAWORLD_SUITE,
     SHARED_SCENE_SUITE,
     config_seed,
@@ -13,7 +13,7 @@ from disc_modules.envs.metaworld import (
     task_category,
     task_instruction,
 )
-from disc_modules.envs.suites import TaskSuite, register_suite
+from disc_modules.experiments.envs.suites import TaskSuite, register_suite
 
 pytestmark = pytest.mark.metaworld
 

@@ -2,12 +2,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from disc_modules.data.chunks import add_action_chunks
+from disc_modules.experiments.data.chunks import add_action_chunks
+from disc_modules.experiments.train.trainer import BCTrainer, TrainConfig, make_replay_buffer
 from disc_modules.hyper import HyperConfig
 from disc_modules.keys import ACTION_KEY, EPISODE_KEY, STATE_KEY, TASK_ID_KEY
 from disc_modules.policy import TargetMLPConfig
 from disc_modules.presets import Preset, build_disc_policy, metaworld_obs_config
-from disc_modules.train.trainer import BCTrainer, TrainConfig, make_replay_buffer
 
 TINY = Preset(
     HyperConfig(d_model=16, num_heads=2, win_layers=1, num_steps=1, win_self_attention=False),
@@ -159,7 +159,7 @@ def test_a_finished_run_resumed_keeps_its_training_stats(text_encoder, tmp_path)
     train_stats.json keeps the last loss window and names the run that trained it."""
     import json
 
-    from disc_modules.train.trainer import fit_and_save
+    from disc_modules.experiments.train.trainer import fit_and_save
 
     def run(command: str):
         torch.manual_seed(0)

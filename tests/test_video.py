@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from disc_modules.video import write_mp4
+from disc_modules.experiments.video import write_mp4
 
 av = pytest.importorskip("av")
 

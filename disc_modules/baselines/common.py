@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -31,7 +33,49 @@ class EntangledPolicy(TensorDictModuleBase):
     Args:
         obs_encoder: shared observation encoder.
         text_encoder: frozen text encoder (outside the module tree).
-        action_dim, horizon: the action chunk shape.
+        action_dim: A, the action width.
+        horizon: H, the action chunk length.
+
+    Examples:
+        A subclass supplies :meth:`predict`; the base reads the instruction and the
+        observation, runs the text encoder once per distinct instruction and writes
+        the chunk and its first action.
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.baselines.common import EntangledPolicy, masked_mean
+        >>> from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
+        >>> from disc_modules.language import FrozenTextEncoder
+        >>> from disc_modules.presets import metaworld_obs_config
+        >>> from disc_modules.vision import ObservationEncoder
+        >>> class LinearPolicy(EntangledPolicy):
+        ...     def __init__(self, obs_encoder, text_encoder, action_dim, horizon):
+        ...         super().__init__(obs_encoder, text_encoder, action_dim, horizon)
+        ...         width = obs_encoder.feature_dim + self.task_dim
+        ...         self.head = nn.Linear(width, horizon * action_dim)
+        ...
+        ...     def predict(self, tokens, mask, features):
+        ...         x = torch.cat([features, masked_mean(tokens, mask)], -1)
+        ...         return self.head(x).unflatten(-1, (self.horizon, self.action_dim))
+        >>> obs_encoder = ObservationEncoder(metaworld_obs_config())
+        >>> policy = LinearPolicy(obs_encoder, FrozenTextEncoder.from_config(), 4, horizon=2)
+        >>> policy.in_keys, policy.out_keys
+        (['language_instruction', ('observation', 'state')], [('vla_action', 'chunk'), 'action'])
+        >>> td = TensorDict(
+        ...     {
+        ...         INSTRUCTION_KEY: ["open the drawer", "push the puck", "open the drawer"],
+        ...         STATE_KEY: torch.zeros(3, 39),
+        ...     },
+        ...     batch_size=[3],
+        ... )
+        >>> tokens, mask, inverse, features = policy.distinct_inputs(td)
+        >>> tokens.shape, inverse.tolist(), features.shape
+        (torch.Size([2, 32, 384]), [0, 1, 0], torch.Size([3, 39]))
+        >>> with torch.no_grad():
+        ...     td = policy(td)
+        >>> td[ACTION_CHUNK_KEY].shape, td[ACTION_KEY].shape
+        (torch.Size([3, 2, 4]), torch.Size([3, 4]))
     """
 
     def __init__(
@@ -53,6 +97,52 @@ class EntangledPolicy(TensorDictModuleBase):
         self.instruction_key = instruction_key
         self.in_keys = [instruction_key, *obs_encoder.in_keys]
         self.out_keys = [action_chunk_key, action_key]
+        #: the registered config that rebuilds this policy (disc_modules.policy_configs;
+        #: None when assembled from parts)
+        self.policy_config = None
+
+    # ------------------------------------------------------ save / load
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` (the policy's registered config) and ``model.safetensors``.
+
+        The same format and guarantees as :meth:`DISCPolicy.save_pretrained
+        <disc_modules.policy.DISCPolicy.save_pretrained>` (atomic writes, the text
+        encoder's fingerprint in the weights' metadata).
+
+        Raises:
+            ValueError: the policy was not built from a registered config
+                (:func:`disc_modules.policy_configs.policy_from_config`), or it has
+                LoRA-parametrized weights.
+        """
+        from disc_modules.pretrained import write_pretrained
+
+        return write_pretrained(self, directory, _build_baseline)
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | Path, text_encoder: FrozenTextEncoder | None = None
+    ) -> EntangledPolicy:
+        """Load a policy of this class saved by :meth:`save_pretrained`, in eval mode.
+
+        Args:
+            directory: the save_pretrained directory.
+            text_encoder: the encoder it was trained with (``None``: the packaged
+                MiniLM, allowed only when it was trained with it).
+
+        Raises:
+            disc_modules.io.PolicyFileError: an invalid directory, another policy than
+                ``cls``, another text encoder, or tensors that do not fit the config.
+        """
+        from disc_modules.policy_file import PolicyFileError
+        from disc_modules.pretrained import read_pretrained
+
+        policy = read_pretrained(Path(directory), text_encoder, _build_baseline)
+        if not isinstance(policy, cls):
+            raise PolicyFileError(
+                f"{directory} holds a {type(policy).__name__}, not a {cls.__name__}; load it "
+                "with disc_modules.load_pretrained."
+            )
+        return policy.eval()
 
     @property
     def device(self) -> torch.device:
@@ -100,3 +190,15 @@ class EntangledPolicy(TensorDictModuleBase):
         tensordict.set(self.out_keys[0], chunk)
         tensordict.set(self.out_keys[1], chunk[..., 0, :])
         return tensordict
+
+
+def _build_baseline(config, text_encoder: FrozenTextEncoder):
+    """A new policy of a baseline config (each has ``build``); DISC's config has none."""
+    if not hasattr(config, "build"):
+        from disc_modules.policy_file import PolicyFileError
+
+        raise PolicyFileError(
+            f"the directory holds a {config.policy!r} policy; load it with "
+            "disc_modules.load_pretrained or DISCPolicy.from_pretrained."
+        )
+    return config.build(text_encoder)

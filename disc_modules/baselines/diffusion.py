@@ -59,6 +59,15 @@ class DiffusionConfig:
         mask_padding: leave the chunk steps past an episode's end out of the
             loss (default: supervise them with the repeated last action; see
             :class:`DiffusionChunkLoss`).
+
+    Examples:
+        >>> from disc_modules.baselines import DiffusionConfig
+        >>> from disc_modules.baselines.diffusion import ddim_timesteps
+        >>> cfg = DiffusionConfig(down_dims=(8, 16), time_embed_dim=16, inference_steps=5)
+        >>> cfg.train_steps, cfg.clip_sample, cfg.mask_padding
+        (100, True, False)
+        >>> ddim_timesteps(cfg.train_steps, cfg.inference_steps).tolist()
+        [99, 79, 59, 39, 19]
     """
 
     down_dims: tuple[int, ...] = (128, 256, 512)
@@ -205,8 +214,40 @@ class DiffusionPolicy(EntangledPolicy):
     Args:
         obs_encoder: shared observation encoder.
         text_encoder: frozen text encoder.
-        action_dim, horizon: the action chunk shape ``(H, A)``.
+        action_dim: A, the action width.
+        horizon: H, the chunk length (the chunk is ``(H, A)``).
         config: :class:`DiffusionConfig`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules.baselines import DiffusionConfig, DiffusionPolicy
+        >>> from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
+        >>> from disc_modules.language import FrozenTextEncoder
+        >>> from disc_modules.presets import metaworld_obs_config
+        >>> from disc_modules.vision import ObservationEncoder
+        >>> policy = DiffusionPolicy(
+        ...     ObservationEncoder(metaworld_obs_config()),
+        ...     FrozenTextEncoder.from_config(),
+        ...     action_dim=4,
+        ...     horizon=3,
+        ...     config=DiffusionConfig(down_dims=(8, 16), time_embed_dim=16, inference_steps=2),
+        ... ).eval()
+        >>> policy.padded_horizon  # 3 rounded up to a multiple of 2 ** (2 - 1)
+        4
+        >>> instructions = ["open the drawer", "push the puck"]
+        >>> td = TensorDict(
+        ...     {INSTRUCTION_KEY: instructions, STATE_KEY: torch.zeros(2, 39)}, batch_size=[2]
+        ... )
+        >>> with torch.no_grad():
+        ...     _ = torch.manual_seed(1)
+        ...     chunk = policy(td.clone())[ACTION_CHUNK_KEY]
+        ...     _ = torch.manual_seed(1)
+        ...     again = policy(td.clone())[ACTION_CHUNK_KEY]
+        >>> chunk.shape, policy(td)[ACTION_KEY].shape
+        (torch.Size([2, 3, 4]), torch.Size([2, 4]))
+        >>> torch.equal(chunk, again), bool(chunk.abs().max() <= 1.0)  # seeded, clipped
+        (True, True)
     """
 
     def __init__(
@@ -317,6 +358,40 @@ class DiffusionChunkLoss(LossModule):
     back in at every DDIM step, through the convolutions, so an untrained
     output there corrupts the steps that matter; ``config.mask_padding``
     restores the masked loss.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules.baselines import DiffusionChunkLoss, DiffusionConfig, DiffusionPolicy
+        >>> from disc_modules.keys import (
+        ...     ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, STATE_KEY
+        ... )
+        >>> from disc_modules.language import FrozenTextEncoder
+        >>> from disc_modules.presets import metaworld_obs_config
+        >>> from disc_modules.vision import ObservationEncoder
+        >>> policy = DiffusionPolicy(
+        ...     ObservationEncoder(metaworld_obs_config()),
+        ...     FrozenTextEncoder.from_config(),
+        ...     action_dim=4,
+        ...     horizon=3,
+        ...     config=DiffusionConfig(down_dims=(8, 16), time_embed_dim=16),
+        ... )
+        >>> loss_fn = DiffusionChunkLoss(policy)  # or policy.make_loss()
+        >>> batch = TensorDict(
+        ...     {
+        ...         INSTRUCTION_KEY: ["open the drawer", "push the puck"],
+        ...         STATE_KEY: torch.zeros(2, 39),
+        ...         ACTION_CHUNK_KEY: torch.zeros(2, 3, 4),
+        ...         ACTION_IS_PAD_KEY: torch.tensor([[False, False, True]] * 2),
+        ...     },
+        ...     batch_size=[2],
+        ... )
+        >>> losses = loss_fn(batch)
+        >>> list(losses.keys()), losses["loss_bc"].shape
+        (['loss_bc'], torch.Size([]))
+        >>> losses["loss_bc"].backward()
+        >>> policy.unet.out[-1].weight.grad.shape
+        torch.Size([4, 8, 1])
     """
 
     def __init__(self, policy: DiffusionPolicy):

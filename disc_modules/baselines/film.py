@@ -17,6 +17,13 @@ class FiLMConfig:
     """Attributes:
     hidden: trunk width (the size knob).
     depth: FiLM-modulated hidden layers.
+
+    Examples:
+        >>> from disc_modules.baselines import FiLMConfig
+        >>> FiLMConfig()
+        FiLMConfig(hidden=512, depth=4)
+        >>> FiLMConfig(hidden=32, depth=2).hidden
+        32
     """
 
     hidden: int = 512
@@ -27,6 +34,36 @@ class FiLMPolicy(EntangledPolicy):
     """``h <- relu(W h) * (1 + gamma_l(e)) + beta_l(e)``; shared trunk, language only scales/shifts.
 
     ``e`` is the masked mean of the frozen text tokens.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules.baselines import FiLMConfig, FiLMPolicy
+        >>> from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
+        >>> from disc_modules.language import FrozenTextEncoder
+        >>> from disc_modules.presets import metaworld_obs_config
+        >>> from disc_modules.vision import ObservationEncoder
+        >>> policy = FiLMPolicy(
+        ...     ObservationEncoder(metaworld_obs_config()),
+        ...     FrozenTextEncoder.from_config(),
+        ...     action_dim=4,
+        ...     horizon=2,
+        ...     config=FiLMConfig(hidden=32, depth=2),
+        ... )
+        >>> instructions = ["open the drawer", "push the puck"]
+        >>> td = TensorDict(
+        ...     {INSTRUCTION_KEY: instructions, STATE_KEY: torch.ones(2, 39)}, batch_size=[2]
+        ... )
+        >>> with torch.no_grad():
+        ...     td = policy(td)
+        >>> td[ACTION_CHUNK_KEY].shape, td[ACTION_KEY].shape
+        (torch.Size([2, 2, 4]), torch.Size([2, 4]))
+
+        The FiLM heads start at zero: before training, the instruction changes nothing.
+
+        >>> chunk = td[ACTION_CHUNK_KEY]
+        >>> torch.allclose(chunk[0], chunk[1], atol=1e-6)  # equal up to rounding
+        True
     """
 
     def __init__(

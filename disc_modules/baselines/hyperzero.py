@@ -23,6 +23,13 @@ class HyperZeroConfig:
     hidden: MLP width (paper: 48; the size knob).
     depth: MLP layers (paper: 5).
     rank: rank of each generated weight update ``U V`` (keeps the heads affordable).
+
+    Examples:
+        >>> from disc_modules.baselines import HyperZeroConfig
+        >>> HyperZeroConfig()
+        HyperZeroConfig(hidden=48, depth=5, rank=16)
+        >>> HyperZeroConfig(hidden=16, depth=2, rank=4).hidden
+        16
     """
 
     hidden: int = 48
@@ -35,6 +42,32 @@ class HyperZero(TensorDictModuleBase):
 
     One low-rank head per target layer; ``W0, b0`` are learned shared weights
     (the target's initialisation). Drop-in for :class:`~disc_modules.HyperPolicy`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.baselines import HyperZero, HyperZeroConfig
+        >>> from disc_modules.keys import PARAMS_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(39, 16), nn.ReLU(), nn.Linear(16, 8))
+        >>> spec = TargetSpec.from_module(target)
+        >>> hyper = HyperZero(spec, task_dim=12, config=HyperZeroConfig(hidden=16, depth=2, rank=4))
+        >>> mask = torch.ones(2, 5, dtype=torch.bool)
+        >>> tasks = TensorDict(
+        ...     {TASK_TOKENS_KEY: torch.randn(2, 5, 12), TASK_MASK_KEY: mask}, batch_size=[2]
+        ... )
+        >>> params = hyper(tasks)[PARAMS_KEY]  # one parameter set per instruction
+        >>> params["0", "weight"].shape, params["2", "bias"].shape
+        (torch.Size([2, 16, 39]), torch.Size([2, 8]))
+        >>> task_index = torch.tensor([0, 0, 0, 1, 1, 1])  # the instruction of each observation
+        >>> spec.apply(params, torch.randn(6, 39), task_index).shape
+        torch.Size([6, 8])
+
+        The heads start near zero, so the first parameters are close to the shared ones:
+
+        >>> torch.allclose(params["0", "weight"][0], hyper.base.get(("0", "weight")), atol=1e-3)
+        True
     """
 
     def __init__(self, spec: TargetSpec, task_dim: int, config: HyperZeroConfig | None = None):

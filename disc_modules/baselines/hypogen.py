@@ -24,6 +24,13 @@ class HyPoGenConfig:
     latent: width of each layer's latent vector (paper: 32; the size knob).
     blocks: refinement blocks (paper: 3).
     rank: rank of each block's weight update.
+
+    Examples:
+        >>> from disc_modules.baselines import HyPoGenConfig
+        >>> HyPoGenConfig()
+        HyPoGenConfig(latent=32, blocks=3, rank=8)
+        >>> HyPoGenConfig(latent=8, blocks=2, rank=2).blocks
+        2
     """
 
     latent: int = 32
@@ -35,6 +42,27 @@ class HyPoGen(TensorDictModuleBase):
     """No WIN: ``theta_0`` is one learned shared parameter set. Each block updates every
     layer's latent ``z_i`` from the instruction, its neighbours' latents and a
     summary of the current weights, then decodes a low-rank step ``U(z_i) V(z_i)``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.baselines import HyPoGen, HyPoGenConfig
+        >>> from disc_modules.keys import PARAMS_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(39, 16), nn.ReLU(), nn.Linear(16, 8))
+        >>> spec = TargetSpec.from_module(target)
+        >>> hyper = HyPoGen(spec, task_dim=12, config=HyPoGenConfig(latent=8, blocks=2, rank=2))
+        >>> mask = torch.tensor([[True] * 5, [True, True, True, False, False]])
+        >>> tasks = TensorDict(
+        ...     {TASK_TOKENS_KEY: torch.randn(2, 5, 12), TASK_MASK_KEY: mask}, batch_size=[2]
+        ... )
+        >>> params = hyper(tasks)[PARAMS_KEY]  # one parameter set per instruction
+        >>> sorted((k, tuple(v.shape)) for k, v in params.items(True, True))
+        [(('0', 'bias'), (2, 16)), (('0', 'weight'), (2, 16, 39)),
+         (('2', 'bias'), (2, 8)), (('2', 'weight'), (2, 8, 16))]
+        >>> spec.apply(params, torch.randn(4, 39), task_index=torch.tensor([0, 1, 1, 0])).shape
+        torch.Size([4, 8])
     """
 
     def __init__(self, spec: TargetSpec, task_dim: int, config: HyPoGenConfig | None = None):

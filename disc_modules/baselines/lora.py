@@ -38,6 +38,19 @@ class LoRAConfig:
     alpha: update scale numerator (the update is ``alpha / r * B @ A``); default ``r``.
     exclude: module-name prefixes left untouched (default: the shared observation
         encoder, which DISC does not regenerate either).
+
+    Examples:
+        >>> from torch import nn
+        >>> from disc_modules.baselines import LoRAConfig, add_lora
+        >>> LoRAConfig(rank=4)
+        LoRAConfig(budget=None, rank=4, alpha=None, exclude=('obs_encoder',))
+        >>> net = nn.Sequential(nn.Linear(8, 16), nn.ReLU(), nn.Linear(16, 4))
+        >>> add_lora(net, LoRAConfig(budget=176)).rank  # 44 adapter parameters per rank
+        4
+        >>> add_lora(nn.Linear(8, 4), LoRAConfig())
+        Traceback (most recent call last):
+          ...
+        ValueError: LoRAConfig needs exactly one of budget= (trainable count) or rank=.
     """
 
     budget: int | None = None
@@ -52,6 +65,16 @@ class LoRAReport:
     rank: the rank used.
     trainable: trainable parameters after adaptation (the adapters only).
     targets: ``"module.weight"`` names that were adapted.
+
+    Examples:
+        >>> from torch import nn
+        >>> from disc_modules.baselines import LoRAConfig, add_lora
+        >>> net = nn.Sequential(nn.Linear(8, 16), nn.ReLU(), nn.Linear(16, 4))
+        >>> report = add_lora(net, LoRAConfig(rank=2))
+        >>> report
+        LoRAReport(rank=2, trainable=88, targets=['0.weight', '2.weight'])
+        >>> report.trainable == sum(p.numel() for p in net.parameters() if p.requires_grad)
+        True
     """
 
     rank: int
@@ -66,6 +89,21 @@ class LoRAUpdate(nn.Module):
         shape: the adapted weight's shape ``(out, ...)``.
         rank: ``r``.
         scale: ``alpha / r``.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from torch.nn.utils import parametrize
+        >>> from disc_modules.baselines.lora import LoRAUpdate
+        >>> layer = nn.Linear(8, 16)
+        >>> update = LoRAUpdate(layer.weight.shape, rank=2, scale=1.0)
+        >>> update.lora_a.shape, update.lora_b.shape
+        (torch.Size([2, 8]), torch.Size([16, 2]))
+        >>> torch.equal(update(layer.weight), layer.weight)  # B starts at zero
+        True
+        >>> _ = parametrize.register_parametrization(layer, "weight", update)
+        >>> layer(torch.zeros(3, 8)).shape
+        torch.Size([3, 16])
     """
 
     def __init__(self, shape: torch.Size, rank: int, scale: float):

@@ -11,7 +11,24 @@ __all__ = ["LowRankDecoder", "SharedBase"]
 
 
 class SharedBase(nn.Module):
-    """Learned shared parameters, initialised from the target's own initialisation."""
+    """Learned shared parameters, initialised from the target's own initialisation.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from disc_modules.baselines.low_rank import SharedBase
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(39, 16), nn.ReLU(), nn.Linear(16, 8))
+        >>> spec = TargetSpec.from_module(target)
+        >>> base = SharedBase(spec)
+        >>> sorted(base.params.keys())
+        ['0/bias', '0/weight', '2/bias', '2/weight']
+        >>> w = base.get(("0", "weight"))
+        >>> w.shape, w.requires_grad
+        (torch.Size([16, 39]), True)
+        >>> torch.equal(w, spec.init_params(1)["0", "weight"][0])
+        True
+    """
 
     def __init__(self, spec: TargetSpec):
         super().__init__()
@@ -31,6 +48,20 @@ class LowRankDecoder(nn.Module):
         spec: the target layout.
         in_dim: width of the code ``z``.
         rank: r.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from disc_modules.baselines.low_rank import LowRankDecoder
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(39, 16), nn.ReLU(), nn.Linear(16, 8))
+        >>> spec = TargetSpec.from_module(target)
+        >>> decoder = LowRankDecoder(spec, in_dim=10, rank=2)
+        >>> dw, db = decoder(0, torch.randn(3, 10))  # layer "0" for a batch of 3 codes
+        >>> dw.shape, db.shape
+        (torch.Size([3, 16, 39]), torch.Size([3, 16]))
+        >>> torch.linalg.matrix_rank(dw).tolist()
+        [2, 2, 2]
     """
 
     def __init__(self, spec: TargetSpec, in_dim: int, rank: int):

@@ -42,6 +42,19 @@ class OctoConfig:
         stream runs once per distinct instruction) or ``"full"`` (every token attends
         to every token: the only variant before December 2026, which the committed
         shared-scene Octo-style results ran).
+
+    Raises:
+        ValueError: ``attention`` is not one of :data:`OCTO_ATTENTION`.
+
+    Examples:
+        >>> from disc_modules.baselines import OctoConfig
+        >>> cfg = OctoConfig(d_model=32, num_layers=1, num_heads=2, obs_tokens=2)
+        >>> cfg.attention, cfg.drop_unused_tokens
+        ('block_causal', True)
+        >>> OctoConfig(attention="causal")
+        Traceback (most recent call last):
+          ...
+        ValueError: OctoConfig.attention='causal': choose one of ('block_causal', 'full').
     """
 
     d_model: int = 512
@@ -63,6 +76,41 @@ class OctoStylePolicy(EntangledPolicy):
 
     Language and observations share every transformer weight (concatenation
     conditioning, as Octo); padded language tokens are masked.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules.baselines import OctoConfig, OctoStylePolicy
+        >>> from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
+        >>> from disc_modules.language import FrozenTextEncoder
+        >>> from disc_modules.presets import metaworld_obs_config
+        >>> from disc_modules.vision import ObservationEncoder
+        >>> policy = OctoStylePolicy(
+        ...     ObservationEncoder(metaworld_obs_config()),
+        ...     FrozenTextEncoder.from_config(),
+        ...     action_dim=4,
+        ...     horizon=2,
+        ...     config=OctoConfig(d_model=32, num_layers=1, num_heads=2, obs_tokens=2),
+        ... ).eval()
+        >>> td = TensorDict(
+        ...     {
+        ...         INSTRUCTION_KEY: ["open the drawer", "push the puck", "open the drawer"],
+        ...         STATE_KEY: torch.randn(3, 39),
+        ...     },
+        ...     batch_size=[3],
+        ... )
+        >>> with torch.no_grad():
+        ...     chunk = policy(td.clone())[ACTION_CHUNK_KEY]
+        >>> chunk.shape, policy(td)[ACTION_KEY].shape
+        (torch.Size([3, 2, 4]), torch.Size([3, 4]))
+
+        Cutting the padded text-token columns changes the cost, not the output:
+
+        >>> policy.config.drop_unused_tokens = False
+        >>> with torch.no_grad():
+        ...     padded = policy(td.clone())[ACTION_CHUNK_KEY]
+        >>> torch.allclose(chunk, padded, atol=1e-6)
+        True
     """
 
     def __init__(

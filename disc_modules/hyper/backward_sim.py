@@ -45,11 +45,38 @@ class BackwardSimulator(TensorDictModuleBase):
 
     Args:
         spec: the target layout.
-        d_model, num_heads, ffn_mult, dropout: attention settings.
+        d_model: token width.
+        num_heads: attention heads.
+        ffn_mult: feed-forward width in multiples of ``d_model``.
+        dropout: attention and feed-forward dropout.
 
     Keyword Args:
         param_tokens_key, activations_key, task_embed_key, task_mask_key: inputs.
         pseudo_grads_key: output ``{i: (B, out_i, d)}`` for each layer ``i``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.hyper import BackwardSimulator, ForwardSimulator, ParamTokenizer
+        >>> from disc_modules.keys import PARAMS_KEY, PSEUDO_GRADS_KEY
+        >>> from disc_modules.keys import TASK_EMBED_KEY, TASK_MASK_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> td = TensorDict(
+        ...     {
+        ...         PARAMS_KEY: spec.init_params(batch_size=2),
+        ...         TASK_EMBED_KEY: torch.randn(2, 5, 16),
+        ...         TASK_MASK_KEY: torch.ones(2, 5, dtype=torch.bool),
+        ...     },
+        ...     batch_size=[2],
+        ... )
+        >>> td = ParamTokenizer(spec, 16)(td)  # row tokens omega_i
+        >>> td = ForwardSimulator(spec, 16, 2)(td)  # neuron tokens tau_i
+        >>> grads = BackwardSimulator(spec, d_model=16, num_heads=2)(td)[PSEUDO_GRADS_KEY]
+        >>> sorted((i, tuple(g.shape)) for i, g in grads.items())  # a pseudo-gradient per row
+        [('0', (2, 8, 16)), ('1', (2, 2, 16))]
     """
 
     def __init__(

@@ -33,6 +33,36 @@ class UpdateMonitor:
     Args:
         hyper: the hypernetwork to watch.
         params_key: where its blocks keep the parameters.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.hyper import HyperPolicy
+        >>> from disc_modules.hyper.diagnostics import UpdateMonitor
+        >>> from disc_modules.keys import TASK_MASK_KEY, TASK_TOKENS_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> hyper = HyperPolicy.build(spec, task_dim=8, d_model=16, num_heads=2, win_layers=1)
+        >>> monitor = UpdateMonitor(hyper)
+        >>> tasks = TensorDict(
+        ...     {
+        ...         TASK_TOKENS_KEY: torch.randn(3, 4, 8),
+        ...         TASK_MASK_KEY: torch.ones(3, 4, dtype=torch.bool),
+        ...     },
+        ...     batch_size=[3],
+        ... )
+        >>> _ = hyper(tasks.clone())
+        >>> monitor.pop()  # not active: nothing recorded
+        {}
+        >>> monitor.active = True
+        >>> _ = hyper(tasks.clone())
+        >>> records = monitor.pop()
+        >>> sorted(records)
+        ['update_ratio/step0/layer0', 'update_ratio/step0/layer1', 'win_spread/layer0', 'win_spread/layer1']
+        >>> all(value > 0 for value in records.values()), monitor.pop()
+        (True, {})
     """
 
     def __init__(self, hyper, params_key=PARAMS_KEY):

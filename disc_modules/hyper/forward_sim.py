@@ -39,6 +39,28 @@ class ForwardSimulator(TensorDictModuleBase):
         task_embed_key, task_mask_key: task embedding and mask.
         activations_key: output ``{"0": (B, in_0, d), "i": (B, out_{i-1}, d)}``
             for ``i = 1..n_layers`` (``"i"`` is ``z_i``, the output of layer ``i-1``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.hyper import ForwardSimulator
+        >>> from disc_modules.keys import ACTIVATIONS_KEY, PARAM_TOKENS_KEY
+        >>> from disc_modules.keys import TASK_EMBED_KEY, TASK_MASK_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> td = TensorDict(
+        ...     {
+        ...         PARAM_TOKENS_KEY: {"0": torch.randn(2, 8, 16), "1": torch.randn(2, 2, 16)},
+        ...         TASK_EMBED_KEY: torch.randn(2, 5, 16),
+        ...         TASK_MASK_KEY: torch.ones(2, 5, dtype=torch.bool),
+        ...     },
+        ...     batch_size=[2],
+        ... )
+        >>> acts = ForwardSimulator(spec, d_model=16, num_heads=2)(td)[ACTIVATIONS_KEY]
+        >>> [(z, tuple(tau.shape)) for z, tau in acts.items()]  # a token per neuron of z_0..z_2
+        [('0', (2, 3, 16)), ('1', (2, 8, 16)), ('2', (2, 2, 16))]
     """
 
     def __init__(

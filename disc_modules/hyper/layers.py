@@ -32,6 +32,25 @@ class CrossAttention(nn.Module):
             by the backward simulator's chain rule); gets its own LayerNorm and
             projection.
         dropout: attention / FFN dropout.
+
+    Examples:
+        >>> import torch
+        >>> from disc_modules.hyper import CrossAttention
+        >>> attn = CrossAttention(d_model=16, num_heads=2)
+        >>> query, key = torch.randn(2, 5, 16), torch.randn(2, 7, 16)
+        >>> mask = torch.ones(2, 7, dtype=torch.bool)
+        >>> mask[1, 4:] = False  # the second sequence has 4 real tokens, then padding
+        >>> out = attn(query, key, key_mask=mask)
+        >>> out.shape
+        torch.Size([2, 5, 16])
+        >>> padded = key.clone()
+        >>> padded[1, 4:] = 100.0  # whatever the padding holds
+        >>> torch.allclose(attn(query, padded, key_mask=mask), out)
+        True
+        >>> CrossAttention(16, 2, separate_value=True)(query, key)
+        Traceback (most recent call last):
+          ...
+        ValueError: This CrossAttention was built with separate_value=True: pass value.
     """
 
     def __init__(
@@ -132,6 +151,20 @@ class RowEncoder(nn.Module):
         layout: the layer's token layout.
         d_model: token width.
         rows_per_token: rows per token ``g`` (1: one token per output neuron, the paper's).
+
+    Examples:
+        >>> from torch import nn
+        >>> from disc_modules.hyper import RowEncoder
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 10), nn.ReLU(), nn.Linear(10, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> rows = spec.to_rows(spec.init_params(batch_size=2))[0]  # layer 0: 10 rows of 3 + 1
+        >>> rows.shape
+        torch.Size([2, 10, 1, 4])
+        >>> RowEncoder(spec.layers[0], d_model=16)(rows).shape  # a token per row
+        torch.Size([2, 10, 16])
+        >>> RowEncoder(spec.layers[0], d_model=16, rows_per_token=4)(rows).shape  # ceil(10 / 4)
+        torch.Size([2, 3, 16])
     """
 
     def __init__(self, layout: LinearLayout, d_model: int, rows_per_token: int = 1):
@@ -187,6 +220,23 @@ class RowDecoder(nn.Module):
         init_scale: multiplies the output projection's default init (small
             values make the first generated parameters close to the base).
         rows_per_token: rows per token ``g``.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from disc_modules.hyper import RowDecoder
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 10), nn.ReLU(), nn.Linear(10, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> layer = spec.layers[0]  # 10 rows of 3 weights + a bias
+        >>> RowDecoder(layer, d_model=16)(torch.randn(2, 10, 16)).shape
+        torch.Size([2, 10, 1, 4])
+        >>> grouped = RowDecoder(layer, d_model=16, rows_per_token=4)
+        >>> grouped(torch.randn(2, 3, 16)).shape  # 12 decoded rows, the 2 past 10 dropped
+        torch.Size([2, 10, 1, 4])
+        >>> silent = RowDecoder(layer, d_model=16, init_scale=0.0)  # starts at zero updates
+        >>> silent(torch.randn(2, 10, 16)).abs().max().item()
+        0.0
     """
 
     def __init__(

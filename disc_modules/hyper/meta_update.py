@@ -46,6 +46,37 @@ class MetaUpdate(TensorDictModuleBase):
         pseudo_grads_key: input ``{i: (B, ceil(out_i / g), d)}``.
         params_key: parameters read and overwritten with the updated ones.
         step_size_key: input ``(B,)`` schedule value ``eta_t`` (optional).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.hyper import MetaUpdate
+        >>> from disc_modules.keys import PARAMS_KEY, PSEUDO_GRADS_KEY, STEP_SIZE_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> meta = MetaUpdate(spec, d_model=16)
+        >>> meta.layer_gates().tolist()  # sigmoid(0) per layer: half of eta_t to start
+        [0.5, 0.5]
+        >>> theta = spec.init_params(batch_size=2)
+        >>> td = TensorDict(
+        ...     {
+        ...         PARAMS_KEY: theta.clone(),
+        ...         PSEUDO_GRADS_KEY: {"0": torch.randn(2, 8, 16), "1": torch.randn(2, 2, 16)},
+        ...     },
+        ...     batch_size=[2],
+        ... )
+        >>> updated = meta(td)[PARAMS_KEY]  # eta = default_step_size: no STEP_SIZE_KEY given
+        >>> updated["0", "weight"].shape, bool((updated == theta).all())
+        (torch.Size([2, 8, 3]), False)
+        >>> td[PARAMS_KEY], td[STEP_SIZE_KEY] = theta.clone(), torch.zeros(2)
+        >>> bool((meta(td)[PARAMS_KEY] == theta).all())  # eta_t = 0: theta stays
+        True
+        >>> MetaUpdate(spec, 16, gate="tanh")
+        Traceback (most recent call last):
+          ...
+        ValueError: gate must be one of ('sigmoid', 'exp'), got 'tanh'.
     """
 
     def __init__(

@@ -49,6 +49,21 @@ class HyperConfig:
             paper's). The simulators then attend over ``g`` times fewer tokens
             per layer (``g^2`` less attention); each token's rows get their own
             slot projections (see :class:`~disc_modules.hyper.layers.RowEncoder`).
+
+    Examples:
+        >>> from torch import nn
+        >>> from disc_modules.hyper import HyperConfig, HyperPolicy
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> config = HyperConfig(d_model=16, num_heads=2, win_layers=1, num_steps=2)
+        >>> hyper = HyperPolicy.from_config(spec, config)
+        >>> hyper.num_steps, [step.step_size for step in hyper.steps]  # the cosine schedule
+        (2, [0.01, 0.0001])
+        >>> HyperPolicy.from_config(spec, HyperConfig(d_model=18, num_heads=4))
+        Traceback (most recent call last):
+          ...
+        ValueError: d_model=18 is not divisible by num_heads=4.
     """
 
     task_dim: int = 384
@@ -73,6 +88,21 @@ class TaskProjection(TensorDictModule):
     ``(B, L, task_dim) -> (B, L, d)``; as the authors' 512 -> 256 -> 128 projection.
     Padding positions (mask ``False``) are zeroed first, so whatever they hold (even
     NaN) cannot reach the parameters through the attention's zero weights.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules.hyper import TaskProjection
+        >>> from disc_modules.keys import TASK_EMBED_KEY, TASK_MASK_KEY, TASK_TOKENS_KEY
+        >>> tokens = torch.randn(1, 3, 384)  # MiniLM features of a 3-token instruction
+        >>> tokens[0, 2] = float("nan")  # ... whose last token is padding
+        >>> td = TensorDict(
+        ...     {TASK_TOKENS_KEY: tokens, TASK_MASK_KEY: torch.tensor([[True, True, False]])},
+        ...     batch_size=[1],
+        ... )
+        >>> embed = TaskProjection(task_dim=384, d_model=16)(td)[TASK_EMBED_KEY]
+        >>> embed.shape, bool(embed.isfinite().all())
+        (torch.Size([1, 3, 16]), True)
     """
 
     def __init__(
@@ -107,6 +137,30 @@ class TaskInputCheck(TensorDictModuleBase):
 
     Keyword Args:
         task_tokens_key, task_mask_key: the inputs checked.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from disc_modules.hyper import TaskInputCheck
+        >>> from disc_modules.keys import TASK_MASK_KEY, TASK_TOKENS_KEY
+        >>> td = TensorDict(
+        ...     {
+        ...         TASK_TOKENS_KEY: torch.randn(2, 4, 384),
+        ...         TASK_MASK_KEY: torch.ones(2, 4, dtype=torch.bool),
+        ...     },
+        ...     batch_size=[2],
+        ... )
+        >>> TaskInputCheck(task_dim=384)(td) is td  # well-formed: passed on, nothing written
+        True
+        >>> TaskInputCheck(task_dim=512)(td)
+        Traceback (most recent call last):
+          ...
+        ValueError: task_tokens have width 384 but the hypernetwork was built with task_dim=512; build it with the text encoder's feature size (e.g. HyperPolicy.build(spec, task_dim=encoder.feature_dim)).
+        >>> td[TASK_MASK_KEY][1] = False  # the second instruction is all padding
+        >>> TaskInputCheck(task_dim=384)(td)
+        Traceback (most recent call last):
+          ...
+        ValueError: Every instruction needs at least one unmasked token; got an all-padding row.
     """
 
     def __init__(

@@ -48,6 +48,23 @@ class ParamTokenizer(TensorDictModuleBase):
     Keyword Args:
         params_key: input parameter TensorDict.
         param_tokens_key: output ``{i: (B, ceil(out_i / g), d)}``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.hyper import ParamTokenizer
+        >>> from disc_modules.keys import PARAM_TOKENS_KEY, PARAMS_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> td = TensorDict({PARAMS_KEY: spec.init_params(batch_size=2)}, batch_size=[2])
+        >>> tokens = ParamTokenizer(spec, d_model=16)(td)[PARAM_TOKENS_KEY]
+        >>> tokens["0"].shape, tokens["1"].shape  # a token per row of each layer
+        (torch.Size([2, 8, 16]), torch.Size([2, 2, 16]))
+        >>> grouped = ParamTokenizer(spec, d_model=16, rows_per_token=4)(td)[PARAM_TOKENS_KEY]
+        >>> grouped["0"].shape, grouped["1"].shape  # ceil(8 / 4) and ceil(2 / 4) tokens
+        (torch.Size([2, 2, 16]), torch.Size([2, 1, 16]))
     """
 
     def __init__(
@@ -93,6 +110,21 @@ class StepSize(TensorDictModuleBase):
         step_size_key: output key.
         reference_key: an input with batch ``[B]`` whose size and device the
             output copies (the current parameters).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.hyper import StepSize
+        >>> from disc_modules.keys import PARAMS_KEY, STEP_SIZE_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> spec = TargetSpec.from_module(nn.Linear(3, 2))
+        >>> td = TensorDict({PARAMS_KEY: spec.init_params(batch_size=3)}, batch_size=[3])
+        >>> eta = StepSize(1e-3)
+        >>> eta.value, eta.in_keys, eta.out_keys
+        (0.001, [('disc', 'params')], [('disc', 'step_size')])
+        >>> eta(td)[STEP_SIZE_KEY]  # one value per task
+        tensor([0.0010, 0.0010, 0.0010])
     """
 
     def __init__(
@@ -132,6 +164,35 @@ class RefinementStep(TensorDictSequential):
         backward_sim: :class:`BackwardSimulator` (-> pseudo-gradients).
         meta_update: :class:`MetaUpdate` (-> updated params).
         step_size: schedule value ``eta_t`` of this step.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.hyper import RefinementStep
+        >>> from disc_modules.keys import PARAMS_KEY, STEP_SIZE_KEY, TASK_EMBED_KEY, TASK_MASK_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> step = RefinementStep.build(spec, d_model=16, num_heads=2, step_size=1e-2)
+        >>> list(step.module.keys())
+        ['step_size', 'tokenizer', 'forward_sim', 'backward_sim', 'meta_update']
+        >>> td = TensorDict(
+        ...     {
+        ...         PARAMS_KEY: spec.init_params(batch_size=2),  # theta^(t) of 2 tasks
+        ...         TASK_EMBED_KEY: torch.randn(2, 5, 16),
+        ...         TASK_MASK_KEY: torch.ones(2, 5, dtype=torch.bool),
+        ...     },
+        ...     batch_size=[2],
+        ... )
+        >>> out = step(td)  # theta^(t+1), written over theta^(t)
+        >>> out[PARAMS_KEY]["0", "weight"].shape, out[STEP_SIZE_KEY]
+        (torch.Size([2, 8, 3]), tensor([0.0100, 0.0100]))
+        >>> later = RefinementStep(  # a later step sharing the blocks, at a smaller step size
+        ...     step.tokenizer, step.forward_sim, step.backward_sim, step.meta_update, 1e-3
+        ... )
+        >>> later.meta_update is step.meta_update, later.step_size
+        (True, 0.001)
     """
 
     def __init__(

@@ -45,6 +45,32 @@ class WeightInitNetwork(TensorDictModuleBase):
         task_embed_key: input ``(B, L, d)`` task embedding.
         task_mask_key: input ``(B, L)`` bool mask.
         params_key: output parameter TensorDict, batch ``[B]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.hyper import WeightInitNetwork
+        >>> from disc_modules.keys import PARAMS_KEY, TASK_EMBED_KEY, TASK_MASK_KEY
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> win = WeightInitNetwork(spec, d_model=16, num_heads=2, num_layers=1)
+        >>> tasks = TensorDict(  # 2 instructions of 5 tokens, already projected to d = 16
+        ...     {
+        ...         TASK_EMBED_KEY: torch.randn(2, 5, 16),
+        ...         TASK_MASK_KEY: torch.ones(2, 5, dtype=torch.bool),
+        ...     },
+        ...     batch_size=[2],
+        ... )
+        >>> params = win(tasks)[PARAMS_KEY]  # one parameter set per instruction
+        >>> params["0", "weight"].shape, params["2", "bias"].shape
+        (torch.Size([2, 8, 3]), torch.Size([2, 2]))
+        >>> spec.apply(params, torch.randn(2, 3)).shape  # row k runs with task k's parameters
+        torch.Size([2, 2])
+        >>> base = WeightInitNetwork(spec, 16, 2, num_layers=1, init_scale=0.0)(tasks)[PARAMS_KEY]
+        >>> torch.equal(base["0", "weight"][0], base["0", "weight"][1])  # theta0 = the base
+        True
     """
 
     def __init__(

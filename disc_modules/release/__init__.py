@@ -4,7 +4,7 @@ Each release is a :meth:`~disc_modules.policy.DISCPolicy.save_pretrained` direct
 beside this file (``config.json``, ``model.safetensors``) with a ``README.md`` card
 saying what it scores, on what, and the command, commit and seeds that trained it.
 They are converted from committed ``results/`` policy files by
-``python -m disc_modules.release.make_release``.
+``python -m disc_modules.experiments.make_release``.
 
 Examples:
     >>> from disc_modules.release import RELEASES, release_dir

@@ -160,6 +160,29 @@ class TargetApply(TensorDictModuleBase):
         features_key: ``(N, in_features)`` observation features.
         task_index_key: ``(N,)`` task row of each feature row (optional).
         out_key: ``(N, out_features)`` output.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torch import nn
+        >>> from disc_modules.keys import OBS_FEATURES_KEY, PARAMS_KEY, TASK_INDEX_KEY
+        >>> from disc_modules.target import TargetApply, TargetSpec
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        >>> spec = TargetSpec.from_module(target)
+        >>> params = spec.init_params(batch_size=2)  # K = 2 tasks
+        >>> params["2", "weight"] = torch.zeros(2, 2, 8)  # each task outputs its last bias
+        >>> params["2", "bias"] = torch.tensor([[0.0, 0.0], [1.0, -1.0]])
+        >>> td = TensorDict(
+        ...     {
+        ...         PARAMS_KEY: params,
+        ...         OBS_FEATURES_KEY: torch.randn(3, 3),  # N = 3 feature rows
+        ...         TASK_INDEX_KEY: torch.tensor([0, 1, 1]),  # the task of each row
+        ...     }
+        ... )
+        >>> TargetApply(spec)(td)["disc", "target_out"]
+        tensor([[ 0.,  0.],
+                [ 1., -1.],
+                [ 1., -1.]])
     """
 
     def __init__(

@@ -54,7 +54,20 @@ _ELEMENTWISE = (
 
 
 class UnsupportedTargetError(TypeError):
-    """The target module holds parameters outside ``nn.Linear`` layers."""
+    """The target module holds parameters outside ``nn.Linear`` layers.
+
+    Examples:
+        >>> from torch import nn
+        >>> from disc_modules.target import TargetSpec
+        >>> TargetSpec.from_module(nn.Sequential(nn.Linear(4, 8), nn.LayerNorm(8)))
+        Traceback (most recent call last):
+          ...
+        disc_modules.target.layout.UnsupportedTargetError: Target parameter '1.weight' belongs to LayerNorm ('1'); TargetSpec supports targets whose parameters all live in nn.Linear layers. Move that layer out of the target (e.g. into the shared observation encoder) or replace it with nn.Linear.
+        >>> TargetSpec.from_module(nn.Sequential(nn.Linear(4, 8), nn.BatchNorm1d(8, affine=False)))
+        Traceback (most recent call last):
+          ...
+        disc_modules.target.layout.UnsupportedTargetError: Target has buffers ['1.running_mean', '1.running_var', '1.num_batches_tracked']; generated targets must be stateless (no BatchNorm).
+    """
 
 
 class TargetSpec:
@@ -70,6 +83,25 @@ class TargetSpec:
         module: the target network.
         layers: its ``nn.Linear`` layouts in registration order.
         max_row_chunk: longest row a single token holds.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from disc_modules.target import TargetSpec
+        >>> target = nn.Sequential(nn.Linear(39, 64), nn.ReLU(), nn.Linear(64, 4))
+        >>> spec = TargetSpec.from_module(target)
+        >>> spec
+        TargetSpec([0:39->64, 2:64->4], params=2820, tokens=68)
+        >>> params = spec.init_params(batch_size=3)  # the module's own weights, 3 times
+        >>> params["0", "weight"].shape, params.batch_size
+        (torch.Size([3, 64, 39]), torch.Size([3]))
+        >>> rows = spec.to_rows(params)  # (K, out, chunks, chunk_size): a row is weights + bias
+        >>> [tuple(r.shape) for r in rows]
+        [(3, 64, 1, 40), (3, 4, 1, 65)]
+        >>> bool((spec.from_rows(rows) == params).all())
+        True
+        >>> spec.apply(params, torch.randn(5, 39), torch.tensor([0, 1, 1, 2, 0])).shape
+        torch.Size([5, 4])
     """
 
     def __init__(self, module: nn.Module, layers: tuple[LinearLayout, ...], max_row_chunk: int):

@@ -23,6 +23,20 @@ class LinearLayout:
         bias: whether the layer has a bias (appended to each row).
         num_chunks: tokens per row (``ceil(row_len / max_row_chunk)``).
         chunk_size: values per token; ``num_chunks * chunk_size >= row_len``.
+
+    Examples:
+        >>> from torch import nn
+        >>> from disc_modules.target import LinearLayout, TargetSpec
+        >>> target = nn.Sequential(nn.Linear(600, 8), nn.ReLU(), nn.Linear(8, 2, bias=False))
+        >>> first, last = TargetSpec.from_module(target).layers
+        >>> first  # rows of 600 weights + a bias: two tokens of 301 values each
+        LinearLayout(name='0', in_features=600, out_features=8, bias=True, num_chunks=2, chunk_size=301)
+        >>> first.row_len, first.num_tokens, first.num_params, first.key
+        (601, 16, 4808, ('0',))
+        >>> last.row_len, last.num_tokens
+        (8, 2)
+        >>> LinearLayout("head.fc", 16, 4, True, num_chunks=1, chunk_size=17).key
+        ('head', 'fc')
     """
 
     name: str

@@ -89,3 +89,25 @@ def test_unsupported_layouts_raise_clear_errors(change, message):
 def test_bad_settings_raise(field, value):
     with pytest.raises(ValueError, match=field):
         tiny_config(**{field: value})
+
+
+def test_the_plugin_config_is_a_view_of_the_library_config():
+    """The policy is built from the library's DISCConfig; a bad value is refused by it."""
+    from disc_modules import ConfigError
+
+    from lerobot_policy_disc.modeling_disc import library_config
+
+    config = tiny_config(num_steps=0, ensemble_decay=-0.5)
+    library = library_config(config)
+    assert library.hyper.num_steps == 0 and library.hyper.d_model == config.d_model
+    assert (library.action_dim, library.horizon, library.ensemble_decay) == (
+        3,
+        config.horizon,
+        -0.5,
+    )
+    assert library.obs.state_dim == 6 and library.target.hidden == config.target_hidden
+    assert DISCPolicy(config).model.config == library
+    with pytest.raises(
+        ConfigError, match=r"^hyper\.d_model: 30 is not divisible by hyper\.num_heads"
+    ):
+        library_config(tiny_config(d_model=30, num_heads=4))

@@ -3,7 +3,7 @@
 import pytest
 import torch
 from conftest import ACTION_DIM, HORIZON, STATE_DIM, tiny_config
-from disc_modules.data.storage import read_store
+from disc_modules.experiments.data.storage import read_store
 from disc_modules.keys import IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
 from lerobot.configs import FeatureType
 from lerobot.utils.feature_utils import dataset_to_policy_features

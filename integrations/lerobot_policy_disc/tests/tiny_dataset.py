@@ -9,8 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from disc_modules.data.lerobot_format import export_lerobot
-from disc_modules.data.storage import open_store, record_task, write_task
+from disc_modules.experiments.data.lerobot_format import export_lerobot
+from disc_modules.experiments.data.storage import open_store, record_task, write_task
 from disc_modules.keys import (
     ACTION_KEY,
     EPISODE_KEY,

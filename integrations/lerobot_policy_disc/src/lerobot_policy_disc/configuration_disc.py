@@ -1,9 +1,13 @@
 """``DISCConfig``: the LeRobot configuration of a DISC policy (``--policy.type=disc``).
 
-The sizes come from one of the library's presets (:data:`disc_modules.presets.PRESETS`),
-optionally overridden field by field; the observation layout comes from the
-dataset's (or the environment's) features, which LeRobot writes into
-``input_features`` / ``output_features`` before the policy is built.
+This is LeRobot's command-line view of the library's own :class:`disc_modules.DISCConfig`,
+not a second definition of the model: the policy is built from
+:func:`lerobot_policy_disc.modeling_disc.library_config`, which maps these fields onto a
+library config (the preset by ``DISCConfig.from_preset``, ``d_model`` ... onto
+``hyper.*``, ``target_*`` onto ``target.*``, ``text_*`` onto ``text.*``) and lets the
+library validate it. The observation layout comes from the dataset's (or the
+environment's) features, which LeRobot writes into ``input_features`` /
+``output_features`` before the policy is built.
 
 Supported feature layouts:
 

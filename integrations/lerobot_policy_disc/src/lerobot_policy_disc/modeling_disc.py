@@ -16,14 +16,15 @@ import dataclasses
 
 import torch
 import torch.nn.functional as F
+from disc_modules import DISCConfig as LibraryConfig
 from disc_modules.augment import AugmentConfig
+from disc_modules.configuration import PACKAGED_TEXT_DIM, preset_sizes
 from disc_modules.ensemble import TemporalEnsemble
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
 from disc_modules.optim import param_groups
 from disc_modules.policy import DISCPolicy as LibraryDISCPolicy
 from disc_modules.policy import unique_instructions
-from disc_modules.presets import PRESETS, Preset, build_disc_policy
 from disc_modules.vision import ObsEncoderConfig
 from lerobot.configs import NormalizationMode
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -38,6 +39,7 @@ __all__ = [
     "LEROBOT_EPS",
     "DISCPolicy",
     "build_library_policy",
+    "library_config",
     "camera_key",
     "load_text_encoder",
 ]
@@ -77,16 +79,26 @@ def camera_key(name: str) -> NestedKey:
     )
 
 
-def build_library_policy(config: DISCConfig, text_encoder: FrozenTextEncoder) -> LibraryDISCPolicy:
-    """The :class:`disc_modules.policy.DISCPolicy` a config describes.
+def library_config(config: DISCConfig, task_dim: int = PACKAGED_TEXT_DIM) -> LibraryConfig:
+    """The library's :class:`disc_modules.DISCConfig` this plugin config describes.
+
+    The plugin's fields are LeRobot's command-line view of the library config, not a
+    second definition: the preset (``DISCConfig.from_preset``), the hypernetwork
+    overrides (``hyper.d_model``, ...), the target (``target.hidden``, ...), the text
+    encoder (``text.model``, ``text.max_length``), the ensembling decay, and an
+    observation encoder read from the features. The library validates the result, so a
+    bad value is refused with the library field's name.
 
     Args:
-        config: a :class:`DISCConfig` whose features are set (``validate_features`` passed).
-        text_encoder: the frozen text encoder.
+        config: a plugin config whose features are set (``validate_features`` passed).
+        task_dim: the text encoder's token width (384 for the packaged MiniLM).
+
+    Raises:
+        disc_modules.ConfigError: a value the library refuses (named by its field).
     """
-    base = PRESETS[config.preset]
+    base_target = preset_sizes(config.preset)[1]
     target = dataclasses.replace(
-        base.target,
+        base_target,
         **{
             field: value
             for field, value in (
@@ -111,8 +123,29 @@ def build_library_policy(config: DISCConfig, text_encoder: FrozenTextEncoder) ->
         pretrained_weights=config.pretrained_backbone_weights,
         augment=AugmentConfig() if config.image_augment else None,
     )
-    return build_disc_policy(
-        Preset(base.hyper, target), text_encoder, obs, config.action_dim, config.horizon, **hyper
+    return LibraryConfig.from_preset(
+        config.preset,
+        action_dim=config.action_dim,
+        obs=obs,
+        horizon=config.horizon,
+        text=TextEncoderConfig(model=config.text_encoder_path, max_length=config.text_max_length),
+        target=target,
+        ensemble_decay=config.ensemble_decay,
+        task_dim=task_dim,
+        **hyper,
+    )
+
+
+def build_library_policy(config: DISCConfig, text_encoder: FrozenTextEncoder) -> LibraryDISCPolicy:
+    """The :class:`disc_modules.policy.DISCPolicy` a config describes: built from
+    :func:`library_config` by ``DISCPolicy.from_config``.
+
+    Args:
+        config: a :class:`DISCConfig` whose features are set (``validate_features`` passed).
+        text_encoder: the frozen text encoder.
+    """
+    return LibraryDISCPolicy.from_config(
+        library_config(config, text_encoder.feature_dim), text_encoder
     )
 
 
