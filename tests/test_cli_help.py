@@ -25,6 +25,7 @@ ENTRY_POINTS = [
             "experiments.manifold",
             "experiments.envs.shared_scene_render",
             "experiments.data.export_lerobot",
+            "experiments.study",
         )
     ),
 ]

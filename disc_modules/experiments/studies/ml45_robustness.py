@@ -1,0 +1,133 @@
+"""Robustness to wording on ML45 state: WIN-only DISC trained on the 50 paraphrases per
+task with mean-pooled sentence features, evaluated on canonical, same-style held-out and
+novel wording (docs/wording.md), against the token-feature DISC and the baselines of the
+paraphrase study on the same novel wording.
+"""
+
+from __future__ import annotations
+
+from disc_modules.experiments.study import Comparison, RunSpec, Study
+
+SEEDS = (0, 1, 2)
+#: the paraphrase study's records, per training seed (read, not run, here)
+PARAPHRASE_RECORDS = {
+    0: "results/metaworld_ml45_state_paraphrases",
+    1: "results/metaworld_ml45_state_paraphrases_seed1",
+    2: "results/metaworld_ml45_state_paraphrases_seed2",
+}
+
+#: the training cell: the paraphrase study's WIN-only DISC (cpu preset, 10,000 steps),
+#: paraphrase-trained, with mean-pooled sentence features
+TRAIN = {
+    "preset": "cpu",
+    "device": "cpu",
+    "eval_episodes": 20,
+    "progress": False,
+    "steps": 10000,
+    "warmup_steps": 500,
+    "num_steps": 0,
+    "threads": 1,
+    "paraphrases": "train",
+    "text_pooling": "mean",
+}
+
+
+#: Octo-style (the strongest baseline on novel wording with token features) trained the
+#: same way, to see whether pooling helps a baseline as much: its paraphrase-study cell
+#: (matched width 104) with mean-pooled features
+OCTO_SEEDS = (0, 1)
+OCTO = {
+    **TRAIN,
+    "num_steps": None,
+    "policy": "octo",
+    "width": 104,
+}
+
+
+def _cells():
+    yield from _disc_cells()
+    for seed in OCTO_SEEDS:
+        out = f"runs/ml45_robust/octo_pm_seed{seed}"
+        yield RunSpec(f"octo_pm_seed{seed}", "bc_metaworld", {**OCTO, "seed": seed, "out_dir": out})
+        yield RunSpec(
+            f"octo_pm_novel_seed{seed}",
+            "bc_metaworld",
+            {
+                "eval_only": True,
+                "checkpoint": f"{out}/policy.safetensors",
+                "instructions": "novel",
+                "eval_episodes": 20,
+                "progress": False,
+                "out_dir": f"{out}_novel",
+                "threads": 1,
+            },
+            needs=(f"octo_pm_seed{seed}",),
+        )
+
+
+def _disc_cells():
+    for seed in SEEDS:
+        out = f"runs/ml45_robust/pm_seed{seed}"
+        yield RunSpec(f"pm_seed{seed}", "bc_metaworld", {**TRAIN, "seed": seed, "out_dir": out})
+        for wording in ("heldout", "novel"):
+            yield RunSpec(
+                f"pm_{wording}_seed{seed}",
+                "bc_metaworld",
+                {
+                    "eval_only": True,
+                    "checkpoint": f"{out}/policy.safetensors",
+                    "instructions": wording,
+                    "eval_episodes": 20,
+                    "progress": False,
+                    "out_dir": f"{out}_{wording}",
+                    "threads": 1,
+                },
+                needs=(f"pm_seed{seed}",),
+            )
+
+
+def _paraphrase(variant: str, seeds=SEEDS, evaluated: str = "novel") -> tuple[str, ...]:
+    suffix = "" if evaluated == "canonical" else f"_{evaluated}"
+    return tuple(
+        f"{PARAPHRASE_RECORDS[s]}/{variant}_trained_paraphrases{suffix}.json" for s in seeds
+    )
+
+
+def _pm(wording: str, seeds=SEEDS) -> tuple[str, ...]:
+    return tuple(
+        f"pm_{wording}_seed{s}" if wording != "canonical" else f"pm_seed{s}" for s in seeds
+    )
+
+
+STUDY = Study(
+    name="ml45_robustness",
+    question="On ML45 (state), does paraphrase training with mean-pooled sentence features "
+    "keep DISC within 5 points of its canonical success on wording written in another "
+    "style, and level with the baselines there?",
+    cells=tuple(_cells()),
+    comparisons=(
+        Comparison("novel_vs_canonical", _pm("novel"), _pm("canonical"),
+                   ("novel wording", "canonical"), headline=True),
+        Comparison("heldout_vs_canonical", _pm("heldout"), _pm("canonical"),
+                   ("same-style held-out", "canonical")),
+        Comparison("vs_tokens_novel", _pm("novel"), _paraphrase("win_only"),
+                   ("mean pooling, novel", "token features, novel")),
+        Comparison("vs_tokens_canonical", _pm("canonical"), _paraphrase("win_only", evaluated="canonical"),
+                   ("mean pooling, canonical", "token features, canonical")),
+        Comparison("vs_hypogen_novel", _pm("novel"), _paraphrase("hypogen"),
+                   ("DISC mean pooling, novel", "HyPoGen, novel")),
+        Comparison("vs_octo_novel", _pm("novel"), _paraphrase("octo"),
+                   ("DISC mean pooling, novel", "Octo-style, novel")),
+        Comparison("vs_film_novel", _pm("novel", (1,)), _paraphrase("film", (1,)),
+                   ("DISC mean pooling, novel", "FiLM, novel")),
+        Comparison("vs_octo_pooled_novel", _pm("novel", OCTO_SEEDS),
+                   tuple(f"octo_pm_novel_seed{s}" for s in OCTO_SEEDS),
+                   ("DISC mean pooling, novel", "Octo-style mean pooling, novel")),
+        Comparison("octo_pooled_vs_tokens_novel", tuple(f"octo_pm_novel_seed{s}" for s in OCTO_SEEDS),
+                   _paraphrase("octo", OCTO_SEEDS),
+                   ("Octo-style mean pooling, novel", "Octo-style token features, novel")),
+        Comparison("octo_pooled_vs_tokens_canonical", tuple(f"octo_pm_seed{s}" for s in OCTO_SEEDS),
+                   _paraphrase("octo", OCTO_SEEDS, evaluated="canonical"),
+                   ("Octo-style mean pooling, canonical", "Octo-style token features, canonical")),
+    ),
+)  # fmt: skip

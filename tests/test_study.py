@@ -1,0 +1,182 @@
+"""The study runner: run specs, the one reuse rule, run_or_reuse, the study pages.
+
+A fake recipe (a dataclass of settings that writes a results record the way the real
+recipes do) stands in for bc_metaworld, so a run takes a second.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from disc_modules.experiments.studies import STUDIES, load_study
+from disc_modules.experiments.study import RunSpec, SpecError, Study, run_or_reuse, spec
+from disc_modules.experiments.study.study import Comparison
+
+ROOT = Path(__file__).resolve().parent.parent
+
+FAKE_RECIPE = """
+import json, sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from disc_modules.experiments.cli import arg, parse_dataclass
+
+
+@dataclass
+class Args:
+    steps: int = arg(100, "training steps")
+    seed: int = arg(0, "seed")
+    threads: int = arg(1, "threads")
+    device: str = arg("cpu", "device")
+    eval_only: bool = arg(False, "evaluate only")
+    checkpoint: str | None = arg(None, "policy file")
+    out_dir: str = arg("runs/fake", "outputs")
+    results: str = arg("r.json", "results")
+    overwrite: bool = arg(False, "replace")
+
+
+def main():
+    args = parse_dataclass(Args, sys.argv[1:])
+    out = Path(args.results)
+    if out.exists() and not args.overwrite:
+        sys.exit("exists")
+    Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+    with open(Path(args.out_dir) / "calls", "a") as f:
+        f.write("x")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"args": asdict(args), "checkpoint_sha256": "abc"}))
+
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+@pytest.fixture
+def fake(tmp_path, monkeypatch):
+    """The fake recipe registered as ``fake``; returns the folder runs write into."""
+    recipe = tmp_path / "fake_recipe.py"
+    recipe.write_text(FAKE_RECIPE)
+    monkeypatch.setitem(spec.RECIPES, "fake", recipe)
+    monkeypatch.setattr(spec, "ROOT", tmp_path)
+    from disc_modules.experiments.study import run as run_module
+
+    monkeypatch.setattr(run_module, "ROOT", tmp_path)
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))
+    return tmp_path
+
+
+def _quiet(*_):
+    pass
+
+
+def test_a_spec_names_an_unknown_recipe_or_setting(fake):
+    with pytest.raises(SpecError, match="unknown recipe 'nope'"):
+        RunSpec("a", "nope")
+    with pytest.raises(SpecError, match="fake has no setting 'stpes'"):
+        RunSpec("a", "fake", {"stpes": 3})
+
+
+def test_only_result_settings_decide_reuse(fake):
+    cell = RunSpec("a", "fake", {"steps": 5, "seed": 1, "threads": 2, "out_dir": "x"})
+    record = {
+        "args": {"steps": 5, "seed": 1, "threads": 8, "out_dir": "elsewhere", "device": "cpu"}
+    }
+    assert cell.matches(record)  # threads, paths: speed and outputs only
+    assert cell.differences({"args": {**record["args"], "seed": 2}}) == ["seed: 2 there, 1 here"]
+    # a setting the record lacks is at its default (the recipe gained it later)
+    assert RunSpec("b", "fake", {"steps": 100}).matches({"args": {}})
+    assert cell.differences({}) == ["the record holds no settings ('args')"]
+
+
+def test_an_evaluation_is_identified_by_its_policy_file_not_its_training_settings(fake):
+    cell = RunSpec("e", "fake", {"eval_only": True, "checkpoint": "p.safetensors"})
+    # the recipe records the evaluated file's seed and steps: they do not count
+    assert cell.matches({"args": {"eval_only": True, "seed": 7, "steps": 3, "checkpoint": "q"}})
+
+
+def test_run_or_reuse_runs_once_then_reuses_and_never_overwrites_unasked(fake):
+    cell = RunSpec("a", "fake", {"steps": 5, "out_dir": str(fake / "out")})
+    path = fake / "results" / "a.json"
+    lines = []
+    first = run_or_reuse(cell, path, log_dir=fake / "logs", say=lines.append)
+    again = run_or_reuse(cell, path, log_dir=fake / "logs", say=lines.append)
+    assert first == again and (fake / "out" / "calls").read_text() == "x"  # ran once
+    assert any("reused" in line for line in lines)
+    other = RunSpec("a", "fake", {"steps": 6, "out_dir": str(fake / "out")})
+    with pytest.raises(SpecError, match=r"exists but is another run \(steps: 5 there, 6 here\)"):
+        run_or_reuse(other, path, log_dir=fake / "logs", say=_quiet)
+    record = run_or_reuse(other, path, log_dir=fake / "logs", overwrite=True, say=_quiet)
+    assert record["args"]["steps"] == 6 and (fake / "out" / "calls").read_text() == "xx"
+
+
+def test_a_dry_run_runs_nothing(fake):
+    cell = RunSpec("a", "fake", {"out_dir": str(fake / "out")})
+    lines = []
+    assert run_or_reuse(cell, fake / "a.json", log_dir=fake, dry_run=True, say=lines.append) is None
+    assert "would run: python fake_recipe.py" in lines[0] and not (fake / "out").exists()
+
+
+def test_an_evaluation_of_a_retrained_policy_is_not_reused(fake):
+    cell = RunSpec("e", "fake", {"eval_only": True}, needs=("t",))
+    path = fake / "e.json"
+    path.write_text(json.dumps({"args": {"eval_only": True}, "checkpoint_sha256": "old"}))
+    with pytest.raises(SpecError, match="another policy file than cell 't' trained"):
+        run_or_reuse(
+            cell, path, log_dir=fake, needed={"t": {"checkpoint_sha256": "new"}}, say=_quiet
+        )
+
+
+def test_a_study_checks_its_cells_and_tabulates_what_has_run(fake, monkeypatch):
+    with pytest.raises(SpecError, match="needs 'later', which is not an earlier cell"):
+        Study("s", "q?", (RunSpec("a", "fake", needs=("later",)), RunSpec("later", "fake")))
+    study = Study(
+        "s",
+        "q?",
+        (RunSpec("a", "fake"),),
+        (Comparison("c", ("a",), ("a",), ("x", "y")),),
+    )
+    page, summary = study.render()
+    assert "not run yet (2 of 2 records missing)" in page and summary["headline"] is None
+
+
+def test_the_launcher_hands_the_command_to_submitit(fake):
+    pytest.importorskip("submitit")
+    cell = RunSpec("a", "fake", {"out_dir": str(fake / "out")})
+    record = run_or_reuse(
+        cell, fake / "a.json", log_dir=fake / "logs", launcher="submitit", say=_quiet
+    )
+    assert record["args"]["out_dir"] == str(fake / "out")
+    assert (fake / "logs" / "submitit").is_dir()
+
+
+@pytest.mark.parametrize("name", STUDIES)
+def test_the_committed_study_pages_are_what_the_generator_writes(name):
+    study = load_study(name)
+    page = study.folder / "README.md"
+    if not page.is_file():
+        pytest.skip(f"{name} not tabulated yet")
+    assert page.read_text() == study.render(say=_quiet)[0], (
+        f"results/{name}/README.md is stale: run python -m disc_modules.experiments.study table {name}"
+    )
+
+
+def test_the_command_names_an_unknown_study():
+    done = subprocess.run(
+        [sys.executable, "-m", "disc_modules.experiments.study", "run", "nope"],
+        capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 2 and "unknown study 'nope'; the studies are:" in done.stderr
+
+
+def test_the_results_index_is_what_the_generator_writes():
+    from disc_modules.experiments.study.study import RESULTS, render_results_index
+
+    expected = render_results_index([load_study(n) for n in STUDIES])
+    assert (RESULTS / "README.md").read_text() == expected, (
+        "results/README.md is stale: run python -m disc_modules.experiments.study table STUDY"
+    )
