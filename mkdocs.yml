@@ -16,7 +16,10 @@ theme:
 nav:
   - Home: index.md
   - Guides:
-      - Architecture: architecture.md
+      - Architecture:
+          - Overview: architecture.md
+          - Four parameter rows per token: architecture/cpu_g4.md
+          - Does the refinement do anything?: architecture/refinement.md
       - Compose a hypernetwork: compose.md
       - Reuse the blocks: reuse_blocks.md
       - Configuration: configuration.md
@@ -26,7 +29,10 @@ nav:
       - LIBERO: libero.md
       - LeRobot: lerobot.md
       - Guarantees: guarantees.md
-      - Benchmarks: benchmarks.md
+      - Benchmarks:
+          - Overview: benchmarks.md
+          - Numbers on this machine: benchmarks/cpu.md
+      - Studies (experiments as data): studies.md
   - API reference:
       - Overview: api/index.md
       - Configs: api/configuration.md
@@ -38,10 +44,28 @@ nav:
       - Baselines: api/baselines.md
       - Policy files and releases: api/files.md
   - Results:
-      - Meta-World: metaworld.md
-      - Shared scene: shared_scene.md
+      - Meta-World:
+          - Overview: metaworld.md
+          - Results on this machine: metaworld/results.md
+          - Paraphrased instructions: metaworld/paraphrases.md
+          - "Paraphrases: three seeds, Octo-style, Diffusion Policy": metaworld/paraphrases_baselines.md
+          - Parameter manifold and same-scene pairs: metaworld/manifold.md
+          - Plots and few-shot against FiLM + LoRA: metaworld/fewshot.md
+          - Few-shot against the other policies: metaworld/fewshot_baselines.md
+          - Why some tasks failed: metaworld/failures.md
+      - Shared scene:
+          - Overview: shared_scene.md
+          - Results on this machine: shared_scene/results.md
+          - The cpu preset at the current code: shared_scene/cpu_preset.md
+          - WIN-only DISC and Diffusion Policy: shared_scene/win_only.md
       - Wording: wording.md
-      - All results: results.md
+      - All results:
+          - Overview: results.md
+          - "ML45: recipe, baselines, refinement": measurements/ml45.md
+          - "ML45: paraphrases, manifold, language swap": measurements/paraphrases.md
+          - "ML45: few-shot adaptation": measurements/fewshot.md
+          - Shared scene: measurements/shared_scene.md
+          - Speed and memory: measurements/cost.md
 plugins:
   - search
   - mkdocstrings:

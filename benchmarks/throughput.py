@@ -215,15 +215,24 @@ def measure_one(name: str, args) -> dict:
     width = args.widths.get(family)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        policy = build_policy(
-            "disc" if family == "target" else family,
-            text,
-            obs_cfg,
-            action_dim,
-            8,
-            args.preset,
-            width,
-        ).to(device)
+        if family == "disc" and args.num_steps is not None:  # a --refinement-steps row
+            from disc_modules.policy_configs import policy_config, policy_from_config
+
+            config = policy_config(
+                "disc", action_dim=action_dim, obs=obs_cfg, preset=args.preset, width=width,
+                num_steps=args.num_steps,
+            )  # fmt: skip
+            policy = policy_from_config(config, text).to(device)
+        else:
+            policy = build_policy(
+                "disc" if family == "target" else family,
+                text,
+                obs_cfg,
+                action_dim,
+                8,
+                args.preset,
+                width,
+            ).to(device)
     row: dict = {
         "trainable_params": count_trainable(policy),
         "matmul_n": matmul_n,
@@ -392,6 +401,11 @@ def main(argv=None) -> dict:
         help="also measure disc/grouped_k8 at these presets, as rows disc/grouped_k8[PRESET]",
     )  # fmt: skip
     parser.add_argument(
+        "--refinement-steps", nargs="*", type=int, default=[], metavar="T",
+        help="also measure disc/grouped_k8 with T refinement steps (0 = WIN only) at --preset "
+        "and at each --compare-presets, as rows disc/grouped_k8[PRESET,T=T]",
+    )  # fmt: skip
+    parser.add_argument(
         "--profile", action="store_true", help="record each training row's top ops by self time"
     )
     parser.add_argument(
@@ -417,6 +431,7 @@ def main(argv=None) -> dict:
         help="torch CPU threads per configuration (default: all)",
     )
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--num-steps", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--widths-json", default=None, help=argparse.SUPPRESS)
     raw = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(raw)
@@ -463,6 +478,16 @@ def main(argv=None) -> dict:
             **run_child("disc/grouped_k8", args, with_preset(preset)),
             "preset": preset,
         }
+    for preset in [args.preset, *args.compare_presets]:
+        for steps in args.refinement_steps:
+            print(f"[throughput] disc/grouped_k8 at preset {preset}, T = {steps}", flush=True)
+            rows[f"disc/grouped_k8[{preset},T={steps}]"] = {
+                **run_child(
+                    "disc/grouped_k8", args, [*with_preset(preset), "--num-steps", str(steps)]
+                ),
+                "preset": preset,
+                "num_steps": steps,
+            }
     if args.baseline_rev:
         tree = baseline_checkout(args.baseline_rev)
         base_preset = args.baseline_preset or args.preset

@@ -120,6 +120,15 @@ def test_every_throughput_configuration_measures(capsys):
         row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert row["samples_per_s"] > 0 and row["trainable_params"] > 0, name
         assert row["gflop_per_step"] > 0 and 0 < row["fraction_of_matmul_rate"], name
+    # a --refinement-steps row: the grouped step with T refinement steps (0 = WIN only)
+    flops = {}
+    for steps in (0, 1):
+        module.main(["--tiny", "--device", "cpu", "--one", "disc/grouped_k8", "--widths-json",
+                     widths, "--num-steps", str(steps)])  # fmt: skip
+        flops[steps] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])[
+            "gflop_per_step"
+        ]
+    assert 0 < flops[0] < flops[1]  # a refinement step adds work
 
 
 def test_throughput_dtype_is_bf16_autocast_on_cuda_only_and_recorded_per_row(capsys):

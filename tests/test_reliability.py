@@ -443,9 +443,10 @@ def test_provenance_names_the_files_that_differed_from_the_commit(monkeypatch):
 
 
 def test_provenance_records_a_command_to_retype_in_the_checkout(tmp_path):
-    from disc_modules.experiments.provenance import _invocation
+    from disc_modules.experiments.provenance import REPO, _invocation
 
     repo = Path(__file__).resolve().parent.parent
+    assert REPO == repo  # commands are written relative to the checkout's root
     cases = {
         # `python -m disc_modules.experiments.stats`: sys.argv[0] is the module's file
         (str(repo / "disc_modules" / "experiments" / "stats.py"), "--runs", "a.json"): [

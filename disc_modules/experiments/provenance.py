@@ -15,6 +15,10 @@ import torch
 __all__ = ["provenance", "provenance_line"]
 
 
+#: the checkout this code runs from (disc_modules/experiments/provenance.py -> the root)
+REPO = Path(__file__).resolve().parents[2]
+
+
 def provenance() -> dict:
     """The command line (as :func:`_invocation` writes it), git commit, machine and time.
 
@@ -22,7 +26,7 @@ def provenance() -> dict:
     started, and ``git_dirty_files`` names them (so a reader can tell a results file
     edited beside the run from changed code).
     """
-    repo = Path(__file__).resolve().parent.parent  # the checkout this code runs from
+    repo = REPO  # the checkout this code runs from
 
     def git(*args: str) -> str:
         try:
