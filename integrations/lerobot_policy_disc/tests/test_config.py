@@ -23,8 +23,8 @@ def test_chunk_and_presets():
     assert config.action_delta_indices == [0, 1, 2, 3, 4]
     assert config.observation_delta_indices is None and config.reward_delta_indices is None
     optim = config.get_optimizer_preset()
-    assert optim.lr == 1e-4 and optim.weight_decay == 1e-4
-    assert config.get_scheduler_preset().num_warmup_steps == 0
+    assert optim.lr == 5e-4 and optim.weight_decay == 1e-4 and optim.grad_clip_norm == 1.0
+    assert config.get_scheduler_preset().num_warmup_steps == 500
     config.validate_features()
 
 
@@ -111,3 +111,18 @@ def test_the_plugin_config_is_a_view_of_the_library_config():
         ConfigError, match=r"^hyper\.d_model: 30 is not divisible by hyper\.num_heads"
     ):
         library_config(tiny_config(d_model=30, num_heads=4))
+
+
+def test_the_defaults_are_the_librarys():
+    """One rule for every entry point: the plugin trains and acts with the library's
+    measured defaults (TrainConfig's optimiser and schedule, DISCConfig's ensembling)."""
+    from disc_modules import DISCConfig as LibraryConfig
+    from disc_modules.experiments.train.trainer import TrainConfig
+
+    config = tiny_config()
+    library = TrainConfig()
+    assert config.optimizer_lr == library.lr
+    assert config.optimizer_weight_decay == library.weight_decay
+    assert config.optimizer_grad_clip_norm == library.grad_clip
+    assert config.scheduler_warmup_steps == library.warmup_steps
+    assert config.ensemble_decay == LibraryConfig.from_preset("cpu", action_dim=3).ensemble_decay

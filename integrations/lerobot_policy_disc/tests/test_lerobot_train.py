@@ -39,6 +39,7 @@ def test_lerobot_train_learns_and_checkpoints(tmp_path):
         "--policy.push_to_hub=false",
         "--policy.horizon=4",
         "--policy.optimizer_lr=3e-3",
+        "--policy.scheduler_warmup_steps=10",  # the default 500 is for 10,000-step runs
         *policy_args,
         # any repo id: with a local root LeRobot reads the folder and never asks the Hub
         "--dataset.repo_id=local/disc_tiny",

@@ -87,13 +87,15 @@ class DISCConfig(PreTrainedConfig):
             training (the library's LIBERO setting).
         chunk_mode: one of :data:`CHUNK_MODES`.
         ensemble_decay: the temporal ensembling weight exponent ``m`` (weights
-            ``exp(-m * i)``, ``i = 0`` the oldest chunk; the library's default 0.01).
+            ``exp(-m * i)``, ``i = 0`` the oldest chunk; the library's default -0.5,
+            which weights the newest chunk; the authors' 0.01 averages Meta-World's cyclic
+            handle experts to zero).
         normalization_mapping: LeRobot normalisation per feature type. By
             default states are standardised (as the library does), actions are
             left as they are (the library regresses raw actions) and images
             reach the model in ``[0, 1]`` (its encoder applies ImageNet statistics).
         optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm: AdamW
-            preset (the library's: 1e-4, 1e-4, no clipping = 0). Biases, norm
+            preset (the library trainer's: 5e-4, 1e-4, clipping at 1.0; 0 = off). Biases, norm
             scales, embeddings and queries get no weight decay, as in the library.
         scheduler_warmup_steps: linear warm-up before the cosine decay to zero
             over the run (the library's schedule).
@@ -122,7 +124,9 @@ class DISCConfig(PreTrainedConfig):
     image_augment: bool = False
 
     chunk_mode: str = "ensemble"
-    ensemble_decay: float = 0.01
+    # the library's defaults (disc_modules.DISCConfig.ensemble_decay; TrainConfig's lr,
+    # warm-up and clipping, the recipes' measured settings): one rule for every entry point
+    ensemble_decay: float = -0.5
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -132,10 +136,10 @@ class DISCConfig(PreTrainedConfig):
         }
     )
 
-    optimizer_lr: float = 1e-4
+    optimizer_lr: float = 5e-4
     optimizer_weight_decay: float = 1e-4
-    optimizer_grad_clip_norm: float = 0.0
-    scheduler_warmup_steps: int = 0
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 500
 
     def __post_init__(self) -> None:
         super().__post_init__()
