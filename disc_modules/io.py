@@ -37,6 +37,7 @@ from disc_modules.policy_file import (
     policy_revision,
     read_build,
 )
+from disc_modules.pretrained import config_of
 
 __all__ = [
     "save_policy",
@@ -66,6 +67,9 @@ def save_policy(policy, path: str | Path, build: dict) -> Path:
     meta["policy_revision"] = policy_revision(build.get("policy", "disc"), meta)
     if getattr(policy, "text_encoder", None) is not None:
         meta["text_encoder"] = policy.text_encoder.fingerprint
+    config = config_of(policy)
+    if config is not None:  # the config that rebuilds it; loading prefers it to the fields
+        meta["config"] = {"policy": config.policy, **config.to_dict()}
     tmp = path.with_name(f".{path.name}.tmp")
     path.parent.mkdir(parents=True, exist_ok=True)
     save_model(policy, str(tmp), metadata={_BUILD_KEY: json.dumps(meta)})

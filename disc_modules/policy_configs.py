@@ -560,8 +560,9 @@ def config_from_build(build: dict, text_encoder: FrozenTextEncoder):
             ``hyper.task_dim``; the config's ``text`` names it).
 
     Returns:
-        A :class:`~disc_modules.configuration.DISCConfig` or baseline config that builds
-        the same modules as the record did (DISC: the preset's sizes with the recorded
+        The config the record carries (``"config"``, written by ``save_policy`` since
+        configs exist), or else a :class:`~disc_modules.configuration.DISCConfig` or
+        baseline config that builds the same modules as the record did (DISC: the preset's sizes with the recorded
         overrides; a baseline: its family config at the recorded width). An Octo file
         from before Octo's block attention rules (revision 1, no ``octo_attention``
         entry) was trained with full attention and gets ``octo.attention="full"``.
@@ -569,6 +570,9 @@ def config_from_build(build: dict, text_encoder: FrozenTextEncoder):
     Raises:
         ConfigError: a record whose settings make no valid config.
     """
+    recorded = pf.recorded_config(build)
+    if recorded is not None:  # files written since configs are recorded carry their own
+        return recorded
     name = build.get("policy", "disc")
     text = text_config_of(text_encoder)
     obs = pf._obs_config(build)

@@ -83,6 +83,7 @@ _BUILD_FIELDS = {
     "obs_config", "instruction_style", "paraphrases", "text_encoder", "octo_attention",
     "text_pooling",
     "policy_revision", "train_seed",
+    "config",  # the policy's registered config (files written since it exists)
 }  # fmt: skip
 #: no integer setting of a policy of this library comes near this; a larger one is crafted
 _MAX_INT = 1 << 16
@@ -158,6 +159,8 @@ def read_build(path: str | Path) -> dict:
         raise PolicyFileError(f"{path}: unknown build settings {sorted(unknown)}.")
     if build.get("policy", "disc") not in POLICIES:
         raise PolicyFileError(f"{path}: unknown policy {build.get('policy')!r}.")
+    if "config" in build:
+        _check_recorded_config(build, path)
     if build.get("preset") not in PRESET_NAMES:
         raise PolicyFileError(f"{path}: unknown preset {build.get('preset')!r}.")
     overrides = build.get("hyper_overrides") or {}
@@ -343,6 +346,41 @@ def load_checked(
     return policy
 
 
+def _check_recorded_config(build: dict, path) -> None:
+    """A file's recorded config must parse (validated, as config.json is) and name the
+    file's policy."""
+    from disc_modules.configuration import ConfigError, config_from_dict
+
+    try:
+        config = config_from_dict(build["config"])
+    except ConfigError as err:
+        raise PolicyFileError(f"{path}: its recorded config: {err}") from None
+    if config.policy != build.get("policy", "disc"):
+        raise PolicyFileError(
+            f"{path}: its recorded config describes a {config.policy!r} policy, the file a "
+            f"{build.get('policy', 'disc')!r} one; the file is corrupt or was edited."
+        )
+    for key in ("action_dim", "horizon"):
+        if key in build and getattr(config, key) != build[key]:
+            raise PolicyFileError(
+                f"{path}: its recorded config has {key} = {getattr(config, key)}, the file "
+                f"{build[key]}; the file is corrupt or was edited."
+            )
+
+
+def recorded_config(build: dict):
+    """The registered config a build record carries (``None``: written before configs
+    were recorded), its ``obs.pretrained_weights`` cleared: every weight is in the file."""
+    from dataclasses import replace
+
+    from disc_modules.configuration import config_from_dict
+
+    if "config" not in build:
+        return None
+    config = config_from_dict(build["config"])
+    return replace(config, obs=replace(config.obs, pretrained_weights=None))
+
+
 def disc_config_from_build(build: dict, text_encoder: FrozenTextEncoder) -> DISCConfig:
     """The :class:`~disc_modules.configuration.DISCConfig` of a DISC build record: the
     preset's sizes with the recorded ``hyper_overrides``, ``hyper.task_dim`` the
@@ -351,6 +389,9 @@ def disc_config_from_build(build: dict, text_encoder: FrozenTextEncoder) -> DISC
     """
     from dataclasses import replace
 
+    config = recorded_config(build)
+    if config is not None:
+        return config
     hyper, target = preset_sizes(build["preset"])
     overrides = dict(build.get("hyper_overrides") or {})
     hyper = replace(hyper, **overrides, task_dim=text_encoder.feature_dim)

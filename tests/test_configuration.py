@@ -364,6 +364,17 @@ def test_a_save_policy_file_written_now_loads_as_the_release(text_encoder, tmp_p
     }
     path = save_policy(new, tmp_path / "policy.safetensors", build)
     old = DISCPolicy.from_pretrained(path, text_encoder)
-    assert old.config == replace(new.config, name="disc") and not old.training
+    assert old.config == new.config and not old.training  # the file records its config
     td = observations(new.config)
     assert torch.equal(chunk_of(old, td), chunk_of(new, td))
+    # a file of before configs were recorded: rebuilt from its build fields (migrated)
+    from safetensors.torch import load_file, save_file
+
+    from disc_modules.io import read_build
+
+    record = read_build(path)
+    del record["config"]
+    save_file(load_file(str(path)), str(path), metadata={"disc_build": json.dumps(record)})
+    earlier = DISCPolicy.from_pretrained(path, text_encoder)
+    assert earlier.config == replace(new.config, name="disc")
+    assert torch.equal(chunk_of(earlier, td), chunk_of(new, td))

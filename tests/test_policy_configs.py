@@ -35,6 +35,17 @@ def _config(name: str):
     return policy_config(name, action_dim=4, preset="cpu", width=WIDTHS[name])
 
 
+def _drop_recorded_config(path) -> None:
+    """Make ``path`` a policy file of before configs were recorded (build fields only)."""
+    from safetensors.torch import load_file, save_file
+
+    from disc_modules.io import read_build
+
+    record = read_build(path)
+    del record["config"]
+    save_file(load_file(str(path)), str(path), metadata={"disc_build": json.dumps(record)})
+
+
 def _batch() -> TensorDict:
     return TensorDict(
         {INSTRUCTION_KEY: ["open the drawer", "press the button"], STATE_KEY: torch.randn(2, 39)},
@@ -143,6 +154,7 @@ def test_an_earlier_policy_file_migrates_to_its_config(name, text_encoder, tmp_p
     path = save_policy(
         policy, tmp_path / "policy.safetensors", {**build, "action_dim": 4, "horizon": 8}
     )
+    _drop_recorded_config(path)  # a file of before configs were recorded: migrated
     loaded = load_pretrained(path, text_encoder)
     assert type(loaded) is type(policy)
     assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in policy.state_dict().items())
@@ -160,3 +172,37 @@ def test_an_octo_file_from_before_block_attention_migrates_to_full_attention(tex
     assert config_from_build(
         {**build, "octo_attention": "block_causal"}, text_encoder
     ).octo.attention == ("block_causal")
+
+
+def test_a_policy_file_carries_the_config_that_rebuilds_it(text_encoder, tmp_path):
+    """save_policy records the policy's config; loading builds from it, so a policy the
+    build fields cannot describe (a target other than the preset's) round-trips too."""
+    from dataclasses import replace
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    from disc_modules.io import read_build
+
+    config = _config("disc")
+    config = replace(config, target=replace(config.target, hidden=48))
+    policy = policy_from_config(config, text_encoder)
+    build = {"policy": "disc", "preset": "cpu", "width": None, "hyper_overrides": {},
+             "action_dim": 4, "horizon": 8}  # fmt: skip
+    path = save_policy(policy, tmp_path / "policy.safetensors", build)
+    assert read_build(path)["config"]["target"]["hidden"] == 48
+    loaded = load_pretrained(path, text_encoder)
+    assert loaded.policy_config == config
+    assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in policy.state_dict().items())
+    # a recorded config naming another policy than the file is refused
+    with safe_open(str(path), "pt") as f:
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    record = json.loads(meta["disc_build"])
+    record["config"] = {"policy": "film", "action_dim": 4}
+    save_file(tensors, str(tmp_path / "edited.safetensors"), {"disc_build": json.dumps(record)})
+    with pytest.raises(PolicyFileError, match="describes a 'film' policy, the file a 'disc' one"):
+        read_build(tmp_path / "edited.safetensors")
+    record["config"] = {"policy": "disc", "action_dim": 0}
+    save_file(tensors, str(tmp_path / "bad.safetensors"), {"disc_build": json.dumps(record)})
+    with pytest.raises(PolicyFileError, match="its recorded config: action_dim: must be >= 1"):
+        read_build(tmp_path / "bad.safetensors")

@@ -144,8 +144,11 @@ def _tiny_policy(text_encoder):
     return build_disc_policy("cpu", text_encoder, metaworld_obs_config(), 4, 2, **_SMALL)
 
 
-def _saved(encoder, tmp_path, **meta_changes):
-    """A tiny DISC policy file, its build metadata edited by ``meta_changes``."""
+def _saved(encoder, tmp_path, keep_config: bool = False, **meta_changes):
+    """A tiny DISC policy file, its build metadata edited by ``meta_changes``
+    (``a__b__c=v`` sets ``meta[a][b][c]``). An edited file drops its recorded config
+    unless ``keep_config`` (a file of before configs were recorded: the build fields
+    are what it is built from)."""
     policy = _tiny_policy(encoder)
     path = save_policy(policy, tmp_path / "p.safetensors", _BUILD)
     if meta_changes:
@@ -153,12 +156,14 @@ def _saved(encoder, tmp_path, **meta_changes):
 
         with safe_open(str(path), "pt") as f:
             meta = json.loads(f.metadata()["disc_build"])
+        if not keep_config:
+            meta.pop("config")
         for dotted, value in meta_changes.items():
-            node, *rest = dotted.split("__")
-            if rest:
-                meta[node][rest[0]] = value
-            else:
-                meta[node] = value
+            *nodes, leaf = dotted.split("__")
+            node = meta
+            for name in nodes:
+                node = node[name]
+            node[leaf] = value
         save_file(load_file(str(path)), str(path), metadata={"disc_build": json.dumps(meta)})
     return policy, path
 
@@ -207,6 +212,15 @@ def test_crafted_sizes_are_refused_before_anything_is_allocated(
         load_policy(path, text_encoder)
     _, path = _saved(text_encoder, tmp_path, hyper_overrides__evil=1)
     with pytest.raises(PolicyFileError, match="HyperConfig"):
+        load_policy(path, text_encoder)
+    # the same crafted sizes in the config a file records
+    built_on.clear()
+    _, path = _saved(text_encoder, tmp_path, keep_config=True, config__hyper__d_model=4096)
+    with pytest.raises(PolicyFileError, match="do not fit"):
+        load_policy(path, text_encoder)
+    assert built_on == ["meta"]
+    _, path = _saved(text_encoder, tmp_path, keep_config=True, config__hyper__d_model=10**9)
+    with pytest.raises(PolicyFileError, match=r"recorded config: hyper\.d_model: .* out of range"):
         load_policy(path, text_encoder)
 
 

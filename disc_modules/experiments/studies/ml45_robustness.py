@@ -35,7 +35,7 @@ TRAIN = {
 #: Octo-style (the strongest baseline on novel wording with token features) trained the
 #: same way, to see whether pooling helps a baseline as much: its paraphrase-study cell
 #: (matched width 104) with mean-pooled features
-OCTO_SEEDS = (0, 1)
+OCTO_SEEDS = (0,)  # one seed so far: seed 1 is the next cell to add
 OCTO = {
     **TRAIN,
     "num_steps": None,
