@@ -180,3 +180,14 @@ def test_the_results_index_is_what_the_generator_writes():
     assert (RESULTS / "README.md").read_text() == expected, (
         "results/README.md is stale: run python -m disc_modules.experiments.study table STUDY"
     )
+
+
+@pytest.mark.parametrize("name", STUDIES)
+def test_a_study_summary_records_how_it_was_made(name):
+    path = load_study(name).folder / "summary.json"
+    if not path.is_file():
+        pytest.skip(f"{name} not tabulated yet")
+    summary = json.loads(path.read_text())
+    assert summary["command"] == f"python -m disc_modules.experiments.study table {name}"
+    for key in ("git_commit", "machine", "utc_time"):
+        assert summary[key], key
