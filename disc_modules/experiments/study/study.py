@@ -140,9 +140,10 @@ class Study:
         from disc_modules.experiments.provenance import provenance
         from disc_modules.guards import atomic_write_text
 
+        info = provenance()  # before anything is written: the tree as the table read it
         self.folder.mkdir(parents=True, exist_ok=True)
         page, summary = self.render(write=True, say=say)
-        summary = {**provenance(), **summary}
+        summary = {**info, **summary}
         atomic_write_text(self.folder / "README.md", page)
         atomic_write_text(self.folder / "summary.json", json.dumps(summary, indent=2) + "\n")
         return summary
