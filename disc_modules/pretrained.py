@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from disc_modules import policy_file as pf
-from disc_modules.configuration import ConfigError, DISCConfig, config_from_json
+from disc_modules.configuration import ConfigError, config_from_json
 from disc_modules.guards import _file_mode, atomic_write_text
 from disc_modules.language import FrozenTextEncoder
 
@@ -63,11 +63,11 @@ _MAX_CONFIG_BYTES = 1 << 20
 
 
 def config_of(policy: nn.Module):
-    """The registered config that rebuilds ``policy`` (``None``: assembled from parts)."""
-    config = getattr(policy, "policy_config", None)
-    if config is None and isinstance(getattr(policy, "config", None), DISCConfig):
-        config = policy.config
-    return config
+    """The registered config that rebuilds ``policy`` (``None``: assembled from parts).
+
+    ``DISCPolicy.policy_config`` is its ``config`` for DISC; the baselines hold theirs.
+    """
+    return getattr(policy, "policy_config", None)
 
 
 def write_pretrained(policy: nn.Module, directory: str | Path, build: Build) -> Path:
