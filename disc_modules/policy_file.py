@@ -81,7 +81,7 @@ _BUILD_KEY = "disc_build"
 _BUILD_FIELDS = {
     "policy", "preset", "width", "hyper_overrides", "action_dim", "horizon", "text_model",
     "obs_config", "instruction_style", "paraphrases", "text_encoder", "octo_attention",
-    "text_pooling",
+    "text_pooling", "word_dropout",
     "policy_revision", "train_seed",
     "config",  # the policy's registered config (files written since it exists)
 }  # fmt: skip

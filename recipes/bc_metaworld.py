@@ -31,6 +31,7 @@ import torch  # noqa: E402
 from disc_modules.experiments.cli import arg, device_type, parse_dataclass  # noqa: E402
 from disc_modules.experiments.console import plain_logs  # noqa: E402
 from disc_modules.experiments.data.chunks import add_action_chunks  # noqa: E402
+from disc_modules.experiments.data.instruction_augment import augment_pool  # noqa: E402
 from disc_modules.experiments.data.metaworld_demos import DemoConfig, collect_demos, load_demos  # noqa: E402
 from disc_modules.experiments.data.paraphrases import INSTRUCTION_SETS, instruction_set  # noqa: E402
 from disc_modules.experiments.envs.metaworld import (  # noqa: E402
@@ -135,6 +136,12 @@ class Args:
         "(one drawn per task and batch; disc_modules/experiments/data/metaworld_paraphrases.json)",
         choices=["none", "train"],
     )
+    word_dropout: float = arg(
+        0.0,
+        "instruction augmentation: every training string gets 4 seeded variants with each "
+        "word dropped at this rate, added to the pool a batch draws from "
+        "(disc_modules/experiments/data/instruction_augment.py); 0 = off",
+    )
     instructions: str = arg(
         "canonical",
         "instructions at evaluation: canonical, the training paraphrases, the 10 held-out "
@@ -221,6 +228,8 @@ class Args:
 
 # Args fields that change DISC's hypernetwork from its preset (HyperConfig fields); an
 # --eval-only run takes them from the policy file
+#: word-dropout variants per training string (``--word-dropout``)
+WORD_DROPOUT_COPIES = 4
 HYPER_OVERRIDE_FLAGS = ("num_steps", "share_steps", "step_gate", "rows_per_token", "win_layers")
 
 
@@ -264,6 +273,7 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
         "text_pooling": args.text_pooling,
         "instruction_style": args.instruction_style,
         "paraphrases": args.paraphrases,
+        "word_dropout": args.word_dropout,
         "train_seed": args.seed,  # an --eval-only run of the file records this seed
     }
     return policy, build
@@ -306,6 +316,11 @@ def train(
     instructions = demos.instructions
     if args.paraphrases == "train":
         instructions = [instruction_set(t, "train") for t in demos.tasks]
+    if args.word_dropout:
+        pools = [[p] if isinstance(p, str) else p for p in instructions]
+        instructions = [
+            augment_pool(p, args.word_dropout, WORD_DROPOUT_COPIES, args.seed) for p in pools
+        ]
     policy, build = make_policy(args, text, device)
     config = train_config_from(args, device)
     path = fit_and_save(policy, data, instructions, config, args.out_dir, build)
@@ -369,6 +384,7 @@ def write_results(
         "instructions": {
             "trained_on": "training paraphrases" if args.paraphrases == "train" else "canonical",
             "evaluated_on": args.instructions,
+            "word_dropout": args.word_dropout,
         },
         "args": asdict(args),
         "eval_seconds": result["seconds"],
@@ -503,6 +519,8 @@ def check_args(args: Args, argv=None) -> None:
         raise UsageError(f"--video-tasks {bad_video} are not among --tasks.")
     if args.data_dir and Path(args.data_dir).exists() and not Path(args.data_dir).is_dir():
         raise UsageError(f"--data-dir {args.data_dir} is a file; pass a directory for the demos.")
+    if not 0.0 <= args.word_dropout < 1.0:
+        raise UsageError(f"--word-dropout must be in [0, 1), got {args.word_dropout}.")
     if args.dp_inference_steps is not None and args.dp_inference_steps < 1:
         raise UsageError("--dp-inference-steps must be >= 1.")
     if args.eval_only:
@@ -519,6 +537,7 @@ def check_args(args: Args, argv=None) -> None:
             ("paraphrases", "paraphrases", "none"),
             ("text_model", "text_model", None),
             ("text_pooling", "text_pooling", "tokens"),
+            ("word_dropout", "word_dropout", 0.0),
         ):
             stored = build.get(key, default)
             if _given("--" + flag.replace("_", "-"), argv) and getattr(args, flag) != stored:

@@ -35,7 +35,7 @@ TRAIN = {
 #: Octo-style (the strongest baseline on novel wording with token features) trained the
 #: same way, to see whether pooling helps a baseline as much: its paraphrase-study cell
 #: (matched width 104) with mean-pooled features
-OCTO_SEEDS = (0,)  # one seed so far: seed 1 is the next cell to add
+OCTO_SEEDS = (0, 1, 2)
 OCTO = {
     **TRAIN,
     "num_steps": None,
@@ -44,8 +44,15 @@ OCTO = {
 }
 
 
+#: the DISC cell with word dropout (every training string plus 4 variants with each word
+#: dropped at 0.2: disc_modules/experiments/data/instruction_augment.py)
+WORD_DROPOUT = {**TRAIN, "word_dropout": 0.2}
+WD_SEEDS = (0, 1, 2)
+
+
 def _cells():
     yield from _disc_cells()
+    yield from _disc_cells("wd", WORD_DROPOUT, WD_SEEDS)
     for seed in OCTO_SEEDS:
         out = f"runs/ml45_robust/octo_pm_seed{seed}"
         yield RunSpec(f"octo_pm_seed{seed}", "bc_metaworld", {**OCTO, "seed": seed, "out_dir": out})
@@ -65,13 +72,15 @@ def _cells():
         )
 
 
-def _disc_cells():
-    for seed in SEEDS:
-        out = f"runs/ml45_robust/pm_seed{seed}"
-        yield RunSpec(f"pm_seed{seed}", "bc_metaworld", {**TRAIN, "seed": seed, "out_dir": out})
+def _disc_cells(prefix: str = "pm", train: dict = TRAIN, seeds=SEEDS):
+    for seed in seeds:
+        out = f"runs/ml45_robust/{prefix}_seed{seed}"
+        yield RunSpec(
+            f"{prefix}_seed{seed}", "bc_metaworld", {**train, "seed": seed, "out_dir": out}
+        )
         for wording in ("heldout", "novel"):
             yield RunSpec(
-                f"pm_{wording}_seed{seed}",
+                f"{prefix}_{wording}_seed{seed}",
                 "bc_metaworld",
                 {
                     "eval_only": True,
@@ -82,7 +91,7 @@ def _disc_cells():
                     "out_dir": f"{out}_{wording}",
                     "threads": 1,
                 },
-                needs=(f"pm_seed{seed}",),
+                needs=(f"{prefix}_seed{seed}",),
             )
 
 

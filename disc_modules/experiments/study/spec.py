@@ -79,6 +79,7 @@ FIXED_BY_POLICY_FILE = frozenset(
         "text_model",
         "text_pooling",
         "paraphrases",
+        "word_dropout",
         "steps",
         "batch_size",
         "lr",
