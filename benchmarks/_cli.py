@@ -67,9 +67,9 @@ def load_any(checkpoint: str):
     ``save_pretrained`` directory or release name (:meth:`DISCPolicy.from_pretrained`)."""
     from pathlib import Path
 
-    from disc_modules.io import load_policy
+    from disc_modules.experiments.migrate import load_any_policy
     from disc_modules.policy import DISCPolicy
 
     if Path(checkpoint).is_file():
-        return load_policy(checkpoint)
+        return load_any_policy(checkpoint)
     return DISCPolicy.from_pretrained(checkpoint)

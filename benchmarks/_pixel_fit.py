@@ -122,9 +122,8 @@ def main(argv=None) -> dict:
         logger="csv",
         progress=False,
     )
-    build = {"policy": "disc", "preset": args.preset, "width": args.width, "hyper_overrides": {},
-             "action_dim": 7, "horizon": 8, "text_model": None, "train_seed": 0}  # fmt: skip
-    fit_and_save(policy, demos.data, demos.instructions, config, out / "run", build)
+    labels = {"preset": args.preset, "width": args.width, "train_seed": 0}
+    fit_and_save(policy, demos.data, demos.instructions, config, out / "run", labels)
     losses = logged_losses(out / "run")
     first, last = losses[0][1], losses[-1][1]
     record = {

@@ -91,7 +91,7 @@ def main(argv=None) -> dict:
     from disc_modules.baselines.diffusion import DiffusionPolicy
     from disc_modules.experiments.data.chunks import add_action_chunks
     from disc_modules.experiments.data.metaworld_demos import load_demos
-    from disc_modules.io import load_policy
+    from disc_modules.experiments.migrate import load_any_policy
     from disc_modules.keys import ACTION_CHUNK_KEY, TASK_ID_KEY
     from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
 
@@ -104,7 +104,7 @@ def main(argv=None) -> dict:
     first = batch.get(ACTION_CHUNK_KEY)[:, 0]
     rows = {}
     for name, path in checkpoints.items():
-        policy = load_policy(path, text).eval()
+        policy = load_any_policy(path, text).eval()
         torch.manual_seed(args.seed)  # Diffusion Policy's initial noise
         row = {"checkpoint": path, **chunk_errors(policy, batch, instructions)}
         if isinstance(policy, DiffusionPolicy):

@@ -90,7 +90,7 @@ def main(argv=None) -> dict:
     apply_run_options(parser, args)
     from torchrl.envs import SerialEnv
 
-    from disc_modules.io import load_policy
+    from disc_modules.experiments.migrate import load_any_policy
 
     started = provenance()
     fns = heldout_configuration_env_fns(args.task, args.episodes)
@@ -98,7 +98,7 @@ def main(argv=None) -> dict:
         "torchrl_serial_env": [time_build(SerialEnv, fns) for _ in range(args.repeats)],
         "built_once_serial_env": [time_build(BuiltOnceSerialEnv, fns) for _ in range(args.repeats)],
     }
-    policy = load_policy(args.checkpoint).eval()
+    policy = load_any_policy(args.checkpoint).eval()
     config = EvalConfig(episodes_per_task=1, chunk_mode="ensemble")
     repeat = time_repeats(policy, fns, args.repeats, config)
     median = {

@@ -53,9 +53,9 @@ def build(policy: str, checkpoint: str | None, dp_steps: int):
 
     text = FrozenTextEncoder.from_config(TextEncoderConfig())
     if checkpoint:
-        from disc_modules.io import load_policy
+        from disc_modules.experiments.migrate import load_any_policy
 
-        model = load_policy(checkpoint, text)
+        model = load_any_policy(checkpoint, text)
     else:
         from disc_modules.experiments.envs.shared_scene import STATE_DIM
         from disc_modules.policies import build_policy, matched_sizes

@@ -100,10 +100,10 @@ def main(argv=None) -> dict:
         parser.error("--batch, --inference-steps and --lora-budget must be >= 1")
     apply_run_options(parser, args)
     from disc_modules.experiments.adapt_lora import check_lora_adaptable, lora_copy
-    from disc_modules.io import load_policy
+    from disc_modules.experiments.migrate import load_any_policy
 
     started = provenance()
-    trained = check_lora_adaptable(load_policy(args.checkpoint).eval())
+    trained = check_lora_adaptable(load_any_policy(args.checkpoint).eval())
     diffusion = hasattr(trained.config, "inference_steps")
     if diffusion:
         trained.config.inference_steps = args.inference_steps

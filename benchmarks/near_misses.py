@@ -204,13 +204,13 @@ def main(argv=None) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     from disc_modules.experiments.envs.metaworld import config_seed
-    from disc_modules.io import load_policy
+    from disc_modules.experiments.migrate import load_any_policy
 
     started = provenance()
     policies = {}
     for item in args.checkpoints:
         name, path = item.split("=", 1)
-        policies[name] = load_policy(path)
+        policies[name] = load_any_policy(path)
         policies[name].eval()
     tasks = {}
     for task in args.tasks:

@@ -411,9 +411,8 @@ class DISCPolicy(TensorDictModuleBase):
                 * a directory written by :meth:`save_pretrained` (``config.json`` +
                   ``model.safetensors``);
                 * a ``.safetensors`` file written by :func:`disc_modules.io.save_policy`
-                  (the format of earlier revisions; loaded by
-                  :func:`~disc_modules.io.load_policy`, and :meth:`save_pretrained`
-                  migrates it);
+                  (what the recipes write; a file of an earlier revision is converted by
+                  :mod:`disc_modules.experiments.migrate`);
                 * a release name (:data:`disc_modules.release.RELEASES`, e.g.
                   ``"metaworld-ml45-state"``), when no such path exists.
             text_encoder: the frozen encoder the policy was trained with. ``None``: the
@@ -466,29 +465,28 @@ class DISCPolicy(TensorDictModuleBase):
     @classmethod
     def _from_policy_file(cls, path: Path, text_encoder: FrozenTextEncoder | None) -> DISCPolicy:
         from disc_modules import policy_file as pf
-        from disc_modules.pretrained import read_earlier_build
+        from disc_modules.pretrained import read_file_build
 
-        build = read_earlier_build(path)
-        name = build.get("policy", "disc")
-        if name != "disc":
+        build = read_file_build(path)
+        name = build["policy"]
+        if name not in ("disc", "hyperzero", "hypogen"):
             raise pf.PolicyFileError(
                 f"{path} holds a {name!r} policy; DISCPolicy.from_pretrained loads DISC "
-                "policies: use disc_modules.io.load_policy."
+                "(and HyperZero, HyPoGen) policies: use disc_modules.load_pretrained."
             )
-        # meta build, shape and encoder checks, as disc_modules.io.load_policy; the
-        # record becomes a DISCConfig (disc_modules.policy_configs.config_from_build)
+        # meta build, shape and encoder checks, as disc_modules.io.load_policy
         policy = pf.load_checked(path, build, text_encoder, _build_from_record)
-        if not isinstance(policy, cls) or policy.config is None:  # pragma: no cover
+        if not isinstance(policy, cls):  # pragma: no cover
             raise pf.PolicyFileError(f"{path} did not rebuild into a DISCPolicy.")
         return policy
 
 
 def _build_from_record(build: dict, text_encoder: FrozenTextEncoder) -> DISCPolicy:
-    from disc_modules.policy_file import disc_config_from_build
+    from disc_modules.policy_file import recorded_config
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # random-init backbones are overwritten by the file
-        return DISCPolicy.from_config(disc_config_from_build(build, text_encoder), text_encoder)
+        return _build_any(recorded_config(build), text_encoder)
 
 
 def _build_any(config, text_encoder: FrozenTextEncoder) -> nn.Module:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import ClassVar
@@ -56,9 +55,9 @@ from disc_modules.configuration import (
     preset_sizes,
     register_policy_config,
 )
-from disc_modules.language import FrozenTextEncoder, TextEncoderConfig, text_config_of
+from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
 from disc_modules.pretrained import (
-    read_earlier_build,
+    read_file_build,
     read_pretrained,
     resolve_pretrained,
     write_pretrained,
@@ -77,8 +76,7 @@ __all__ = [
     "policy_from_config",
     "save_pretrained",
     "load_pretrained",
-    "BUILD_RECORD_FORMAT",
-    "config_from_build",
+    "build_from_record",
 ]
 
 
@@ -541,65 +539,17 @@ def policy_config(
     return cls(**common, **{cls.family_field: family}, **extra)
 
 
-# ------------------------------------------------------- earlier policy files
-#: the build-record format :func:`config_from_build` reads: the ``disc_build`` metadata of
-#: :func:`disc_modules.io.save_policy` files (the recipes' ``policy.safetensors``), which
-#: carries no format number of its own; a new record format gets a new branch here
-BUILD_RECORD_FORMAT = 1
+# ------------------------------------------------------------------ save / load
+def build_from_record(build: dict, text_encoder: FrozenTextEncoder) -> nn.Module:
+    """A new, randomly initialised policy of a policy file's record
+    (:func:`disc_modules.policy_file.read_build`): its recorded config, built."""
+    import warnings
 
-
-def config_from_build(build: dict, text_encoder: FrozenTextEncoder):
-    """The registered config of a ``save_policy`` build record: the one migration from
-    the earlier file format to the configs.
-
-    Args:
-        build: a checked record (:func:`disc_modules.io.read_build`): ``{"policy",
-            "preset", "width", "hyper_overrides", "action_dim", "horizon",
-            "obs_config", ...}``.
-        text_encoder: the encoder the policy is loaded with (its width is DISC's
-            ``hyper.task_dim``; the config's ``text`` names it).
-
-    Returns:
-        The config the record carries (``"config"``, written by ``save_policy`` since
-        configs exist), or else a :class:`~disc_modules.configuration.DISCConfig` or
-        baseline config that builds the same modules as the record did (DISC: the preset's sizes with the recorded
-        overrides; a baseline: its family config at the recorded width). An Octo file
-        from before Octo's block attention rules (revision 1, no ``octo_attention``
-        entry) was trained with full attention and gets ``octo.attention="full"``.
-
-    Raises:
-        ConfigError: a record whose settings make no valid config.
-    """
-    recorded = pf.recorded_config(build)
-    if recorded is not None:  # files written since configs are recorded carry their own
-        return recorded
-    name = build.get("policy", "disc")
-    text = text_config_of(text_encoder)
-    obs = pf._obs_config(build)
-    if name == "disc":
-        return pf.disc_config_from_build(build, text_encoder)
-    config = policy_config(
-        name,
-        action_dim=build["action_dim"],
-        obs=obs,
-        horizon=build["horizon"],
-        preset=build["preset"],
-        width=build.get("width"),
-        text=text,
-    )
-    if name == "octo":
-        config.octo.attention = build.get("octo_attention", "full")
-        config.validate()
-    return config
-
-
-def _policy_of_build(build: dict, text_encoder: FrozenTextEncoder) -> nn.Module:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # random-init backbones are overwritten by the file
-        return policy_from_config(config_from_build(build, text_encoder), text_encoder)
+        return policy_from_config(pf.recorded_config(build), text_encoder)
 
 
-# ------------------------------------------------------------------ save / load
 def _build(config, text_encoder: FrozenTextEncoder) -> nn.Module:
     return policy_from_config(config, text_encoder)
 
@@ -621,8 +571,8 @@ def load_pretrained(path_or_name, text_encoder: FrozenTextEncoder | None = None)
 
     Args:
         path_or_name: a directory written by ``save_pretrained`` (any policy); a
-            ``.safetensors`` file written by :func:`disc_modules.io.save_policy` (the
-            format of earlier revisions); or a release name
+            ``.safetensors`` file written by :func:`disc_modules.io.save_policy` (what
+            the recipes write); or a release name
             (:data:`disc_modules.release.RELEASES`), when no such path exists.
         text_encoder: the frozen encoder the policy was trained with. ``None``: the
             packaged MiniLM, allowed only when the policy was trained with it (a path or
@@ -653,6 +603,6 @@ def load_pretrained(path_or_name, text_encoder: FrozenTextEncoder | None = None)
     path = resolve_pretrained(path_or_name)
     if path.is_dir():
         policy = read_pretrained(path, text_encoder, _build)
-    else:  # the earlier single-file format (disc_modules.io.save_policy), migrated
-        policy = pf.load_checked(path, read_earlier_build(path), text_encoder, _policy_of_build)
+    else:  # a single file (disc_modules.io.save_policy, what the recipes write)
+        policy = pf.load_checked(path, read_file_build(path), text_encoder, build_from_record)
     return policy.eval()

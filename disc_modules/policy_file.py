@@ -1,10 +1,12 @@
-"""The policy file format of :func:`disc_modules.io.save_policy`: its build record and the
-checks every loader runs before it trusts a file.
+"""The policy file format of :func:`disc_modules.io.save_policy`: its record (the
+policy's registered config, its definition revision, the text encoder's fingerprint and
+the labels of the run that wrote it, in the ``disc_build`` metadata, format
+:data:`FILE_FORMAT`) and the checks every loader runs before it trusts a file.
 
 The lowest layer of saving and loading: it builds no policy, so :mod:`disc_modules.policy`
 (``DISCPolicy.save_pretrained`` / ``from_pretrained``) and :mod:`disc_modules.io` (every
 policy of the registry) share it without importing each other's builders. Loading executes
-no code from a file and trusts nothing in it: the build record is checked against a schema
+no code from a file and trusts nothing in it: the record is checked against a schema
 (:func:`read_build`), the policy is first built on the ``meta`` device and its parameter
 shapes compared with the file's tensors before anything is allocated
 (:func:`load_checked`), no path stored in the file is opened, and a text encoder other
@@ -19,30 +21,28 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import fields
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
-from disc_modules.configuration import PRESET_NAMES, DISCConfig, preset_sizes
-from disc_modules.hyper.policy import HyperConfig
-from disc_modules.language import (
-    TEXT_POOLINGS,
-    FrozenTextEncoder,
-    TextEncoderConfig,
-    text_config_of,
-)
-from disc_modules.vision import ObsEncoderConfig
+from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
 
 __all__ = [
     "POLICIES",
     "POLICY_REVISIONS",
     "policy_revision",
+    "config_revision",
     "OCTO_ATTENTION",
+    "FILE_FORMAT",
+    "DERIVED_FIELDS",
     "PolicyFileError",
+    "EarlierFormatError",
+    "read_record",
     "read_build",
+    "check_record",
+    "recorded_config",
     "load_checked",
-    "disc_config_from_build",
 ]
 
 POLICIES = ("disc", "hyperzero", "hypogen", "film", "octo", "dp")
@@ -59,34 +59,40 @@ OCTO_ATTENTION = ("block_causal", "full")
 
 
 def policy_revision(name: str, build: dict | None = None) -> int:
-    """The :data:`POLICY_REVISIONS` entry of policy ``name`` (1 when never bumped).
+    """The :data:`POLICY_REVISIONS` entry of policy ``name`` (1 when never bumped), or the
+    revision a policy file's record carries.
 
     Args:
         name: a :data:`POLICIES` name.
-        build: the build record of the policy file that ran
-            (:func:`disc_modules.io.read_build`): its ``policy_revision`` when recorded;
-            a file written before that field was recorded is inferred from its settings
-            (an Octo-style file trained with full attention, or from before the option,
-            is revision 1).
+        build: the record of the policy file that ran (:func:`read_build`, or
+            :func:`disc_modules.experiments.migrate.read_any_build` for an earlier file,
+            which infers it): its ``policy_revision``.
     """
     if build is not None and "policy_revision" in build:
         return build["policy_revision"]
-    if name == "octo" and build is not None and build.get("octo_attention", "full") == "full":
-        return 1
     return POLICY_REVISIONS.get(name, 1)
 
 
+def config_revision(config) -> int:
+    """The revision of the definition a registered config builds: the current one
+    (:data:`POLICY_REVISIONS`), except an Octo-style config with ``attention="full"``,
+    which builds the definition of before the block attention rules (revision 1)."""
+    if config.policy == "octo" and config.octo.attention == "full":
+        return 1
+    return POLICY_REVISIONS.get(config.policy, 1)
+
+
 _BUILD_KEY = "disc_build"
-#: keys a build record may hold (anything else is refused)
-_BUILD_FIELDS = {
-    "policy", "preset", "width", "hyper_overrides", "action_dim", "horizon", "text_model",
-    "obs_config", "instruction_style", "paraphrases", "text_encoder", "octo_attention",
-    "text_pooling", "word_dropout",
-    "policy_revision", "train_seed",
-    "config",  # the policy's registered config (files written since it exists)
-}  # fmt: skip
-#: no integer setting of a policy of this library comes near this; a larger one is crafted
-_MAX_INT = 1 << 16
+#: the record format :func:`disc_modules.io.save_policy` writes (its ``"format"`` entry).
+#: A record without one is format 1, written by earlier revisions (the preset name,
+#: ``hyper_overrides`` and width the recipes assembled a policy from): the core does not
+#: read it; :mod:`disc_modules.experiments.migrate` converts it.
+FILE_FORMAT = 2
+#: what a format-2 record holds (anything else is refused)
+_RECORD_FIELDS = {"format", "policy", "config", "policy_revision", "text_encoder", "labels"}
+#: what :func:`read_build` derives from the config; a label may not take these names
+DERIVED_FIELDS = ("action_dim", "horizon", "text_model", "text_pooling", "obs_config")
+_MAX_LABELS, _MAX_LABEL_CHARS = 32, 200
 
 
 class PolicyFileError(ValueError):
@@ -106,11 +112,11 @@ class PolicyFileError(ValueError):
         Traceback (most recent call last):
           ...
         disc_modules.policy_file.PolicyFileError: .../weights.safetensors was not written by disc_modules.io.save_policy (no 'disc_build' metadata).
-        >>> save_file({"w": torch.zeros(2)}, path, metadata={"disc_build": '{"preset": "huge"}'})
+        >>> save_file({"w": torch.zeros(2)}, path, metadata={"disc_build": '{"format": 3}'})
         >>> read_build(path)
         Traceback (most recent call last):
           ...
-        disc_modules.policy_file.PolicyFileError: .../weights.safetensors: unknown preset 'huge'.
+        disc_modules.policy_file.PolicyFileError: .../weights.safetensors: policy file format 3; this library reads format 2 (and converts format 1: disc_modules.experiments.migrate).
         >>> tmp.cleanup()
     """
 
@@ -126,24 +132,55 @@ def _refuse_parametrized(policy) -> None:
         )
 
 
-def _check_ints(value, where: str, path) -> None:
-    if isinstance(value, bool) or value is None:
-        return
-    if isinstance(value, int) and not 0 <= value <= _MAX_INT:
-        raise PolicyFileError(f"{path}: {where} = {value} is out of range; the file is corrupt.")
-    if isinstance(value, list | tuple):
-        for v in value:
-            _check_ints(v, where, path)
-    if isinstance(value, dict):
-        for k, v in value.items():
-            _check_ints(v, f"{where}.{k}", path)
+class EarlierFormatError(PolicyFileError):
+    """A policy file written by an earlier revision (record format 1): convert it with
+    :mod:`disc_modules.experiments.migrate` (the recipes and benchmarks load such files
+    through it).
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> import torch
+        >>> from safetensors.torch import save_file
+        >>> from disc_modules.policy_file import EarlierFormatError, read_build
+        >>> path = Path(tempfile.mkdtemp(), "old.safetensors")
+        >>> record = {"policy": "disc", "preset": "cpu", "hyper_overrides": {}}  # no "format"
+        >>> save_file({"w": torch.zeros(2)}, path, metadata={"disc_build": json.dumps(record)})
+        >>> try:
+        ...     read_build(path)
+        ... except EarlierFormatError as err:
+        ...     print("python -m disc_modules.experiments.migrate" in str(err))
+        True
+    """
 
 
-def read_build(path: str | Path) -> dict:
-    """The validated build settings of a :func:`~disc_modules.io.save_policy` file (reads only its header).
+def _check_labels(labels, where) -> dict:
+    """``labels`` (a record's run labels): a JSON object of at most 32 scalars."""
+    if not isinstance(labels, dict) or len(labels) > _MAX_LABELS:
+        raise PolicyFileError(
+            f"{where}: labels must be a JSON object of at most {_MAX_LABELS} entries."
+        )
+    for key, value in labels.items():
+        if key in DERIVED_FIELDS or key in _RECORD_FIELDS or len(key) > 64:
+            raise PolicyFileError(
+                f"{where}: label {key!r} is reserved or too long (reserved: "
+                f"{', '.join(sorted({*DERIVED_FIELDS, *_RECORD_FIELDS}))})."
+            )
+        scalar = value is None or isinstance(value, bool | int | float)
+        if not scalar and not (isinstance(value, str) and len(value) <= _MAX_LABEL_CHARS):
+            raise PolicyFileError(
+                f"{where}: label {key!r} must be a number, a bool, null or a string of at "
+                f"most {_MAX_LABEL_CHARS} characters, not {value!r:.80}."
+            )
+    return labels
+
+
+def read_record(path: str | Path) -> dict:
+    """The raw JSON record of a :func:`~disc_modules.io.save_policy` file, any format
+    (reads only its header; nothing in it is checked but that it is a JSON object).
 
     Raises:
-        PolicyFileError: not written by :func:`~disc_modules.io.save_policy`, or settings outside the schema.
+        PolicyFileError: not written by :func:`~disc_modules.io.save_policy`.
     """
     path = Path(path)
     meta = _read_metadata(path)
@@ -151,44 +188,86 @@ def read_build(path: str | Path) -> dict:
         raise PolicyFileError(
             f"{path} was not written by disc_modules.io.save_policy (no '{_BUILD_KEY}' metadata)."
         )
-    build = json.loads(meta[_BUILD_KEY])
-    if not isinstance(build, dict):
+    try:
+        record = json.loads(meta[_BUILD_KEY])
+    except json.JSONDecodeError:
+        record = None
+    if not isinstance(record, dict):
         raise PolicyFileError(f"{path}: the '{_BUILD_KEY}' metadata is not a JSON object.")
-    unknown = set(build) - _BUILD_FIELDS
+    return record
+
+
+def read_build(path: str | Path) -> dict:
+    """The validated record of a :func:`~disc_modules.io.save_policy` file (reads only
+    its header), as one flat view.
+
+    Returns:
+        ``{"format", "policy", "config", "policy_revision", "text_encoder", "action_dim",
+        "horizon", "text_model", "text_pooling", "obs_config", **labels}``: ``config`` is
+        the policy's registered config as a dict (:func:`recorded_config` parses it), the
+        derived entries (:data:`DERIVED_FIELDS`) are read from it, and the labels are what
+        the run that wrote the file recorded about itself (e.g. ``preset``,
+        ``train_seed``, ``instruction_style``).
+
+    Raises:
+        EarlierFormatError: a format-1 file (earlier revisions):
+            :func:`disc_modules.experiments.migrate.read_any_build` reads it.
+        PolicyFileError: not written by :func:`~disc_modules.io.save_policy`, another
+            format, or a record outside the schema.
+    """
+    path = Path(path)
+    return check_record(read_record(path), path)
+
+
+def check_record(record: dict, path) -> dict:
+    """:func:`read_build`'s checks and view of a raw ``record`` (``path``: named in errors)."""
+    from disc_modules.configuration import ConfigError, config_from_dict
+
+    version = record.get("format", 1)
+    if version == 1:
+        raise EarlierFormatError(
+            f"{path} was written by an earlier revision of disc_modules (policy file format "
+            f"1); convert it once with python -m disc_modules.experiments.migrate {path} NEW, "
+            "or load it with disc_modules.experiments.migrate.load_any_policy."
+        )
+    if version != FILE_FORMAT:
+        raise PolicyFileError(
+            f"{path}: policy file format {version!r}; this library reads format {FILE_FORMAT} "
+            "(and converts format 1: disc_modules.experiments.migrate)."
+        )
+    unknown = set(record) - _RECORD_FIELDS
     if unknown:
-        raise PolicyFileError(f"{path}: unknown build settings {sorted(unknown)}.")
-    if build.get("policy", "disc") not in POLICIES:
-        raise PolicyFileError(f"{path}: unknown policy {build.get('policy')!r}.")
-    if "config" in build:
-        _check_recorded_config(build, path)
-    if build.get("preset") not in PRESET_NAMES:
-        raise PolicyFileError(f"{path}: unknown preset {build.get('preset')!r}.")
-    overrides = build.get("hyper_overrides") or {}
-    bad = set(overrides) - {f.name for f in fields(HyperConfig)}
-    if bad:
-        raise PolicyFileError(f"{path}: hyper_overrides names no HyperConfig field: {sorted(bad)}.")
-    obs = build.get("obs_config") or {}
-    bad = set(obs) - {f.name for f in fields(ObsEncoderConfig)}
-    if bad:
-        raise PolicyFileError(f"{path}: obs_config names no ObsEncoderConfig field: {sorted(bad)}.")
-    if build.get("text_pooling", "tokens") not in TEXT_POOLINGS:
+        raise PolicyFileError(f"{path}: unknown record entries {sorted(unknown)}.")
+    if record.get("policy") not in POLICIES:
+        raise PolicyFileError(f"{path}: unknown policy {record.get('policy')!r}.")
+    if not isinstance(record.get("config"), dict):
+        raise PolicyFileError(f"{path}: no config recorded; the file is corrupt.")
+    try:
+        config = config_from_dict(record["config"])
+    except ConfigError as err:
+        raise PolicyFileError(f"{path}: its recorded config: {err}") from None
+    if config.policy != record["policy"]:
         raise PolicyFileError(
-            f"{path}: text_pooling must be one of {TEXT_POOLINGS}, not {build['text_pooling']!r}."
+            f"{path}: its recorded config describes a {config.policy!r} policy, the file a "
+            f"{record['policy']!r} one; the file is corrupt or was edited."
         )
-    if build.get("octo_attention", "full") not in OCTO_ATTENTION:
-        raise PolicyFileError(
-            f"{path}: octo_attention must be one of {OCTO_ATTENTION}, not "
-            f"{build['octo_attention']!r}."
-        )
-    for key in ("width", "hyper_overrides", "action_dim", "horizon", "obs_config"):
-        _check_ints(build.get(key), key, path)
-    seed = build.get("train_seed")  # files written before it was recorded have none
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
-        raise PolicyFileError(f"{path}: train_seed must be an integer, not {seed!r}.")
-    _check_positive_int(build.get("policy_revision", 1), "policy_revision", path)
-    for key in ("action_dim", "horizon"):
-        _check_positive_int(build.get(key), key, path)
-    return build
+    _check_positive_int(record.get("policy_revision"), "policy_revision", path)
+    if "text_encoder" in record and not isinstance(record["text_encoder"], dict):
+        raise PolicyFileError(f"{path}: text_encoder must be a JSON object.")
+    labels = _check_labels(record.get("labels", {}), path)
+    return {
+        **labels,
+        "format": FILE_FORMAT,
+        "policy": record["policy"],
+        "config": record["config"],
+        "policy_revision": record["policy_revision"],
+        **({"text_encoder": record["text_encoder"]} if "text_encoder" in record else {}),
+        "action_dim": config.action_dim,
+        "horizon": config.horizon,
+        "text_model": config.text.model,
+        "text_pooling": config.text.pooling,
+        "obs_config": asdict(config.obs),
+    }
 
 
 def _read_metadata(path: str | Path) -> dict:
@@ -214,22 +293,6 @@ def _check_positive_int(value, key: str, path: Path) -> None:
     # bool is an int subclass: a JSON ``true`` is not a count
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise PolicyFileError(f"{path}: {key} must be a positive integer, not {value!r}.")
-
-
-def _obs_config(build: dict) -> ObsEncoderConfig:
-    obs = dict(build["obs_config"])
-    obs["image_keys"] = tuple(tuple(k) if isinstance(k, list) else k for k in obs["image_keys"])
-    if isinstance(obs.get("state_key"), list):
-        obs["state_key"] = tuple(obs["state_key"])
-    if isinstance(obs.get("augment"), dict):
-        from disc_modules.augment import AugmentConfig
-
-        obs["augment"] = AugmentConfig(
-            **{k: tuple(v) if isinstance(v, list) else v for k, v in obs["augment"].items()}
-        )
-    # A path inside a file is never followed: every weight is in the file itself.
-    obs["pretrained_weights"] = None
-    return ObsEncoderConfig(**obs)
 
 
 def _check_text_encoder(build: dict, text_encoder: FrozenTextEncoder, path) -> None:
@@ -346,60 +409,13 @@ def load_checked(
     return policy
 
 
-def _check_recorded_config(build: dict, path) -> None:
-    """A file's recorded config must parse (validated, as config.json is) and name the
-    file's policy."""
-    from disc_modules.configuration import ConfigError, config_from_dict
-
-    try:
-        config = config_from_dict(build["config"])
-    except ConfigError as err:
-        raise PolicyFileError(f"{path}: its recorded config: {err}") from None
-    if config.policy != build.get("policy", "disc"):
-        raise PolicyFileError(
-            f"{path}: its recorded config describes a {config.policy!r} policy, the file a "
-            f"{build.get('policy', 'disc')!r} one; the file is corrupt or was edited."
-        )
-    for key in ("action_dim", "horizon"):
-        if key in build and getattr(config, key) != build[key]:
-            raise PolicyFileError(
-                f"{path}: its recorded config has {key} = {getattr(config, key)}, the file "
-                f"{build[key]}; the file is corrupt or was edited."
-            )
-
-
 def recorded_config(build: dict):
-    """The registered config a build record carries (``None``: written before configs
-    were recorded), its ``obs.pretrained_weights`` cleared: every weight is in the file."""
+    """The registered config of a :func:`read_build` record, its
+    ``obs.pretrained_weights`` cleared: every weight is in the file, and a path stored in
+    a file is never opened."""
     from dataclasses import replace
 
     from disc_modules.configuration import config_from_dict
 
-    if "config" not in build:
-        return None
     config = config_from_dict(build["config"])
     return replace(config, obs=replace(config.obs, pretrained_weights=None))
-
-
-def disc_config_from_build(build: dict, text_encoder: FrozenTextEncoder) -> DISCConfig:
-    """The :class:`~disc_modules.configuration.DISCConfig` of a DISC build record: the
-    preset's sizes with the recorded ``hyper_overrides``, ``hyper.task_dim`` the
-    encoder's token width (the DISC branch of
-    :func:`disc_modules.policy_configs.config_from_build`).
-    """
-    from dataclasses import replace
-
-    config = recorded_config(build)
-    if config is not None:
-        return config
-    hyper, target = preset_sizes(build["preset"])
-    overrides = dict(build.get("hyper_overrides") or {})
-    hyper = replace(hyper, **overrides, task_dim=text_encoder.feature_dim)
-    return DISCConfig(
-        text=text_config_of(text_encoder),
-        obs=_obs_config(build),
-        hyper=hyper,
-        target=target,
-        action_dim=build["action_dim"],
-        horizon=build["horizon"],
-    )

@@ -47,7 +47,7 @@ __all__ = [
     "read_pretrained",
     "read_pretrained_config",
     "resolve_pretrained",
-    "read_earlier_build",
+    "read_file_build",
 ]
 
 #: ``build(config, text_encoder) -> policy``: a new, randomly initialised policy
@@ -121,7 +121,7 @@ def write_pretrained(policy: nn.Module, directory: str | Path, build: Build) -> 
     # rewritten from the same tensors should be the same bytes
     record = {
         "version": PRETRAINED_FORMAT_VERSION,
-        "policy_revision": pf.policy_revision(config.policy),
+        "policy_revision": pf.config_revision(config),
         "text_encoder": policy.text_encoder.fingerprint,
     }
     if config.policy != "disc":  # absent means DISC: the release files of format 1 have none
@@ -181,13 +181,13 @@ def resolve_pretrained(path_or_name: str | Path) -> Path:
     return path
 
 
-def read_earlier_build(path: Path) -> dict:
-    """The checked build record of a single-file policy (:func:`disc_modules.io.save_policy`,
-    the format of earlier revisions).
+def read_file_build(path: Path) -> dict:
+    """The checked record of a single-file policy (:func:`disc_modules.io.save_policy`).
 
     Raises:
         PolicyFileError: the file is the weights of a save_pretrained directory (pass the
-            directory), or its record is invalid.
+            directory), or its record is invalid (an earlier revision's file:
+            :class:`~disc_modules.policy_file.EarlierFormatError`).
     """
     if PRETRAINED_FORMAT_KEY in pf._read_metadata(path):
         raise pf.PolicyFileError(
@@ -197,7 +197,7 @@ def read_earlier_build(path: Path) -> dict:
     return pf.read_build(path)
 
 
-def _pretrained_record(path: Path, policy: str) -> dict:
+def _pretrained_record(path: Path, config) -> dict:
     """The validated ``disc_pretrained`` metadata of a save_pretrained weights file.
 
     Raises:
@@ -221,13 +221,13 @@ def _pretrained_record(path: Path, policy: str) -> dict:
             f"{path}: save_pretrained format {record.get('version')!r}; this library reads "
             f"{PRETRAINED_FORMAT_VERSION!r}."
         )
-    stored = record.get("policy", "disc")
+    stored, policy = record.get("policy", "disc"), config.policy
     if stored != policy:
         raise pf.PolicyFileError(
             f"{path} holds {stored!r} weights but {CONFIG_NAME} describes a {policy!r} policy; "
             "the directory mixes two policies' files."
         )
-    recorded, current = record.get("policy_revision"), pf.policy_revision(policy)
+    recorded, current = record.get("policy_revision"), pf.config_revision(config)
     if recorded != current:
         raise pf.PolicyFileError(
             f"{path} was trained under revision {recorded!r} of the {policy} policy; this "
@@ -261,7 +261,7 @@ def read_pretrained(
         raise pf.PolicyFileError(
             f"{path} holds no {WEIGHTS_NAME}: not a save_pretrained directory."
         )
-    record = _pretrained_record(weights, config.policy)
+    record = _pretrained_record(weights, config)
     if text_encoder is None:
         if config.text.model is not None:
             raise pf.PolicyFileError(

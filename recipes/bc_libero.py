@@ -43,6 +43,7 @@ from disc_modules.experiments.evaluate import (  # noqa: E402
     evaluate_tasks,
     summarize,
 )
+from disc_modules.experiments.migrate import load_any_policy, read_any_build  # noqa: E402
 from disc_modules.experiments.provenance import provenance  # noqa: E402
 from disc_modules.experiments.report import write_report  # noqa: E402
 from disc_modules.experiments.train.trainer import fit_and_save, resolve_device, train_config_from  # noqa: E402
@@ -53,9 +54,10 @@ from disc_modules.guards import (  # noqa: E402
     check_run_settings,
     check_writable_dir,
 )
-from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
-from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
-from disc_modules.policies import build_policy, policy_revision  # noqa: E402
+from disc_modules.io import PolicyFileError, file_sha256  # noqa: E402
+from disc_modules.language import FrozenTextEncoder, TextEncoderConfig, text_config_of  # noqa: E402
+from disc_modules.policies import policy_revision  # noqa: E402
+from disc_modules.policy_configs import policy_config, policy_from_config  # noqa: E402
 from disc_modules.presets import PRESETS, libero_obs_config, resolve_preset  # noqa: E402
 
 HOW_TO_GET_DATA = """No LIBERO demonstrations given (--hdf5-dir, or --dataset for a LeRobot dataset).
@@ -218,7 +220,9 @@ def check_args(args: Args) -> None:
         if not args.checkpoint:
             raise UsageError("--eval-only needs --checkpoint PATH (a policy .safetensors).")
         try:
-            args.policy = read_build(args.checkpoint).get("policy", "disc")  # label from the file
+            args.policy = read_any_build(args.checkpoint).get(
+                "policy", "disc"
+            )  # label from the file
         except (FileNotFoundError, PolicyFileError) as err:
             raise UsageError(f"--checkpoint: {err}") from err
     check_results_path(results_path(args), args.overwrite)
@@ -313,33 +317,28 @@ def run(args: Args, started: dict) -> dict | None:
         with warnings.catch_warnings():
             if args.smoke:
                 warnings.simplefilter("ignore")
-            policy = build_policy(
+            # the policy is built from its registered config (saved in its file)
+            policy_cfg = policy_config(
                 args.policy,
-                text,
-                libero_obs_config(args.pretrained_resnet),
-                7,
-                args.horizon,
-                preset,
-                args.width,
+                action_dim=7,
+                obs=libero_obs_config(args.pretrained_resnet),
+                horizon=args.horizon,
+                preset=preset,
+                width=args.width,
+                text=text_config_of(text),
+                **({"task_dim": text.feature_dim} if args.policy == "disc" else {}),
             )
+            policy = policy_from_config(policy_cfg, text)
         config = train_config_from(args, device)
-        build = {
-            "policy": args.policy,
-            "preset": preset,
-            "width": args.width,
-            "hyper_overrides": {},
-            "action_dim": 7,
-            "horizon": args.horizon,
-            "text_model": args.text_model,
-            "train_seed": args.seed,  # an --eval-only run of the file records this seed
-        }
+        # what the run records about itself in the policy file (never what builds it)
+        labels = {"preset": preset, "width": args.width, "train_seed": args.seed}
         checkpoint = fit_and_save(
             policy,
             data,
             demos.instructions,
             config,
             args.out_dir,
-            build,
+            labels,
         )
         if checkpoint is None:  # a DDP rank other than 0
             return None
@@ -362,7 +361,7 @@ def run(args: Args, started: dict) -> dict | None:
     if unknown:
         raise SystemExit(f"Tasks {unknown} are not in {args.suite}; its tasks: {names[:5]}...")
     try:
-        policy = load_policy(checkpoint, text).to(device)
+        policy = load_any_policy(checkpoint, text).to(device)
     except PolicyFileError as err:
         raise SystemExit(f"error: {err}") from None
     max_steps = 30 if args.smoke else LIBERO_MAX_STEPS[args.suite]
@@ -410,13 +409,15 @@ def run(args: Args, started: dict) -> dict | None:
         "policy": args.policy,
         "checkpoint": str(checkpoint),
         "checkpoint_sha256": file_sha256(Path(checkpoint)),
-        "policy_revision": policy_revision(args.policy, read_build(checkpoint)),
+        "policy_revision": policy_revision(args.policy, read_any_build(checkpoint)),
         "observation": f"agentview + wrist {args.image_size}px + proprio",
         "episodes_per_task": args.eval_episodes,
         "chunk_mode": args.chunk_mode,
         "seeds": {
             # the file's, not --seed (which trains): None for files that predate the record
-            "train_seed": read_build(checkpoint).get("train_seed") if args.eval_only else args.seed,
+            "train_seed": read_any_build(checkpoint).get("train_seed")
+            if args.eval_only
+            else args.seed,
             "eval_init_states": f"fixed init states 0..{args.eval_episodes - 1}",
         },
         "args": asdict(args),

@@ -48,6 +48,7 @@ from disc_modules.experiments.evaluate import (  # noqa: E402
     evaluate_tasks,
     summarize,
 )
+from disc_modules.experiments.migrate import hyper_setting, load_any_policy, read_any_build  # noqa: E402
 from disc_modules.experiments.provenance import provenance  # noqa: E402
 from disc_modules.experiments.report import write_report  # noqa: E402
 from disc_modules.experiments.train.trainer import (  # noqa: E402
@@ -62,12 +63,17 @@ from disc_modules.guards import (  # noqa: E402
     check_run_settings,
     check_writable_dir,
 )
-from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
-from disc_modules.language import TEXT_POOLINGS, FrozenTextEncoder, TextEncoderConfig  # noqa: E402
-from disc_modules.policies import build_policy, policy_revision  # noqa: E402
+from disc_modules.io import PolicyFileError, file_sha256  # noqa: E402
+from disc_modules.language import (  # noqa: E402
+    TEXT_POOLINGS,
+    FrozenTextEncoder,
+    TextEncoderConfig,
+    text_config_of,  # noqa: E402
+)
+from disc_modules.policies import policy_revision  # noqa: E402
+from disc_modules.policy_configs import policy_config, policy_from_config  # noqa: E402
 from disc_modules.presets import (  # noqa: E402
     PRESETS,
-    build_disc_policy,
     metaworld_obs_config,
     resolve_preset,
 )
@@ -254,29 +260,32 @@ def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
             "pixels: the ResNet-18 starts from random init (no ImageNet weights offline).",
             stacklevel=2,
         )
+    if args.policy == "disc":  # the text encoder's width is what the hypernetwork reads
+        overrides["task_dim"] = text.feature_dim
+    # the policy is built from its registered config (saved in its file, which rebuilds it)
+    config = policy_config(
+        args.policy,
+        action_dim=4,
+        obs=obs_config,
+        horizon=args.horizon,
+        preset=preset,
+        width=args.width if args.policy != "disc" else None,  # DISC's size is the preset's
+        text=text_config_of(text),
+        **overrides,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        if args.policy == "disc":
-            policy = build_disc_policy(preset, text, obs_config, 4, args.horizon, **overrides)
-        else:
-            policy = build_policy(
-                args.policy, text, obs_config, 4, args.horizon, preset, args.width
-            )
-    build = {
-        "policy": args.policy,
+        policy = policy_from_config(config, text)
+    # what the run records about itself in the policy file (never what builds it)
+    labels = {
         "preset": preset,
         "width": args.width,
-        "hyper_overrides": overrides,
-        "action_dim": 4,
-        "horizon": args.horizon,
-        "text_model": args.text_model,
-        "text_pooling": args.text_pooling,
         "instruction_style": args.instruction_style,
         "paraphrases": args.paraphrases,
         "word_dropout": args.word_dropout,
         "train_seed": args.seed,  # an --eval-only run of the file records this seed
     }
-    return policy, build
+    return policy, labels
 
 
 def train(
@@ -321,9 +330,9 @@ def train(
         instructions = [
             augment_pool(p, args.word_dropout, WORD_DROPOUT_COPIES, args.seed) for p in pools
         ]
-    policy, build = make_policy(args, text, device)
+    policy, labels = make_policy(args, text, device)
     config = train_config_from(args, device)
-    path = fit_and_save(policy, data, instructions, config, args.out_dir, build)
+    path = fit_and_save(policy, data, instructions, config, args.out_dir, labels)
     if path is None:  # a DDP rank other than 0
         sys.exit(0)
     return path
@@ -348,7 +357,7 @@ def write_results(
     ``timings``: ``collect_seconds`` and ``wall_seconds`` (the whole run, this process).
     """
     results = results_path(args)
-    build = read_build(checkpoint)
+    build = read_any_build(checkpoint)
     trained = _train_stats(args) if train_seconds else {}  # read once; eval-only runs: none
     summary = summarize(result["per_task"], {t: task_category(t) for t in args.tasks})
     if shared_scene(args):
@@ -370,7 +379,7 @@ def write_results(
         "checkpoint": str(checkpoint),
         "checkpoint_sha256": file_sha256(Path(checkpoint)),
         "policy_revision": policy_revision(args.policy, build),
-        "preset": build["preset"],  # resolved (--preset auto names no sizes)
+        "preset": build.get("preset"),  # resolved (--preset auto names no sizes)
         "observation": args.obs,
         "episodes_per_task": args.eval_episodes,
         "seeds": {
@@ -527,7 +536,7 @@ def check_args(args: Args, argv=None) -> None:
         if not args.checkpoint:
             raise UsageError("--eval-only needs --checkpoint PATH (a policy .safetensors).")
         try:
-            build = read_build(args.checkpoint)
+            build = read_any_build(args.checkpoint)
         except (FileNotFoundError, PolicyFileError) as err:
             raise UsageError(f"--checkpoint: {err}") from err
         # Labels come from the checkpoint: a flag that contradicts it is an error.
@@ -547,9 +556,9 @@ def check_args(args: Args, argv=None) -> None:
                 )
             if flag != "text_model":
                 setattr(args, flag, stored)
-        overrides, defaults = build.get("hyper_overrides") or {}, type(args)()
+        defaults = type(args)()
         for flag in HYPER_OVERRIDE_FLAGS:
-            stored = overrides.get(flag, getattr(defaults, flag))
+            stored = hyper_setting(build, flag, getattr(defaults, flag))
             if _given("--" + flag.replace("_", "-"), argv) and getattr(args, flag) != stored:
                 raise UsageError(
                     f"--{flag.replace('_', '-')} {getattr(args, flag)} contradicts the checkpoint, "
@@ -680,7 +689,7 @@ def main(argv=None, args_class: type = Args) -> dict:
         checkpoint = train(args, env_config, text, device, timings)
         train_seconds = time.perf_counter() - t0
     try:
-        policy = load_policy(checkpoint, text).to(device)
+        policy = load_any_policy(checkpoint, text).to(device)
     except PolicyFileError as err:
         raise SystemExit(f"error: {err}") from None
     if args.dp_inference_steps is not None:

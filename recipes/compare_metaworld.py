@@ -41,12 +41,13 @@ from disc_modules.experiments.cli import arg, parse_dataclass, same_recipe_setti
 from disc_modules.experiments.console import plain_logs  # noqa: E402
 from disc_modules.experiments.envs.metaworld import ML45_CATEGORIES, metaworld_tasks  # noqa: E402
 from disc_modules.experiments.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
+from disc_modules.experiments.migrate import read_any_build  # noqa: E402
 from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.experiments.records import recorded_policy_file, recorded_preset  # noqa: E402
 from disc_modules.experiments.report import train_minutes  # noqa: E402
 from disc_modules.experiments.stats import excludes_zero  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
-from disc_modules.io import PolicyFileError, read_build  # noqa: E402
+from disc_modules.io import PolicyFileError  # noqa: E402
 from disc_modules.policies import (  # noqa: E402
     POLICIES,
     SIZE_KNOBS,
@@ -326,7 +327,7 @@ def _expected_revision(name: str, cmd: list[str]) -> int | None:
     (``None`` when that file no longer exists: the run's record is all there is)."""
     if "--checkpoint" in cmd:
         checkpoint = Path(cmd[cmd.index("--checkpoint") + 1])
-        return policy_revision(name, read_build(checkpoint)) if checkpoint.is_file() else None
+        return policy_revision(name, read_any_build(checkpoint)) if checkpoint.is_file() else None
     return policy_revision(name)
 
 

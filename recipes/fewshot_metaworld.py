@@ -79,6 +79,7 @@ from disc_modules.experiments.evaluate import (  # noqa: E402
     keep_thread_count,
     make_task_env,
 )
+from disc_modules.experiments.migrate import load_any_policy, read_any_build  # noqa: E402
 from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.experiments.report import success_curve_chart, write_json_and_markdown  # noqa: E402
 from disc_modules.experiments.stats import run_interval, success_interval  # noqa: E402
@@ -89,7 +90,7 @@ from disc_modules.guards import (  # noqa: E402
     check_run_settings,
     check_writable_dir,
 )
-from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build  # noqa: E402
+from disc_modules.io import PolicyFileError, file_sha256  # noqa: E402
 from disc_modules.keys import EPISODE_KEY  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig  # noqa: E402
 from disc_modules.policies import HYPERNETWORK_POLICIES  # noqa: E402
@@ -193,7 +194,7 @@ def check_args(args: Args) -> dict:
     except ValueError as err:
         raise UsageError(str(err)) from None
     try:
-        build = read_build(args.checkpoint)
+        build = read_any_build(args.checkpoint)
     except (FileNotFoundError, PolicyFileError) as err:
         raise UsageError(f"--checkpoint: {err}") from err
     policy = build.get("policy", "disc")
@@ -611,7 +612,7 @@ def main(argv=None) -> dict:
     style = build.get("instruction_style", "natural")
     text = FrozenTextEncoder.from_config(TextEncoderConfig(model=args.text_model))
     try:
-        policy = load_policy(args.checkpoint, text).eval()
+        policy = load_any_policy(args.checkpoint, text).eval()
     except PolicyFileError as err:
         raise SystemExit(f"error: {err}") from None
     if args.dp_inference_steps is not None:

@@ -31,11 +31,12 @@ from disc_modules.experiments.envs.metaworld import config_seed, task_instructio
 from disc_modules.experiments.envs.torchrl_metaworld import make_torchrl_env  # noqa: E402
 from disc_modules.experiments.evaluate import EvalConfig, evaluate_tasks  # noqa: E402
 from disc_modules.experiments.manifold import SAME_SCENE_PAIRS  # noqa: E402
+from disc_modules.experiments.migrate import load_any_policy  # noqa: E402
 from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
 from disc_modules.experiments.report import write_json_and_markdown  # noqa: E402
 from disc_modules.experiments.stats import success_interval  # noqa: E402
 from disc_modules.guards import UsageError, check_results_path  # noqa: E402
-from disc_modules.io import PolicyFileError, file_sha256, load_policy  # noqa: E402
+from disc_modules.io import PolicyFileError, file_sha256  # noqa: E402
 
 
 @dataclass
@@ -67,7 +68,7 @@ def main(argv=None) -> dict:
         if args.eval_episodes < 1:
             raise UsageError("--eval-episodes must be >= 1.")
         out = check_results_path(args.results, args.overwrite)
-        policy = load_policy(args.checkpoint).eval()
+        policy = load_any_policy(args.checkpoint).eval()
     except (UsageError, PolicyFileError, FileNotFoundError) as err:
         raise SystemExit(f"error: {err}") from None
     runs = []  # (env task, instruction task)

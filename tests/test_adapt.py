@@ -239,16 +239,7 @@ def _checkpoint(text_encoder, path: Path, policy: str = "disc") -> Path:
         model = build_disc_policy("cpu", text_encoder, metaworld_obs_config(), 4, 2, **_SMALL)
     else:
         model = build_policy(policy, text_encoder, metaworld_obs_config(), 4, 2, "cpu", 32)
-    build = {
-        "policy": policy,
-        "preset": "cpu",
-        "width": None if policy == "disc" else 32,
-        "hyper_overrides": _SMALL if policy == "disc" else {},
-        "action_dim": 4,
-        "horizon": 2,
-        "text_model": None,
-    }
-    return save_policy(model, path, build)
+    return save_policy(model, path, {"preset": "cpu"})
 
 
 def test_recipe_refuses_before_any_work(text_encoder, tmp_path):

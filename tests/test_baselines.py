@@ -81,16 +81,7 @@ def test_save_and_load_policy_round_trip(name, text_encoder, tmp_path):
     from disc_modules.keys import INSTRUCTION_KEY, STATE_KEY
 
     policy = tiny(name, text_encoder, horizon=8).eval()
-    build = {
-        "policy": name,
-        "preset": "cpu",
-        "width": TINY_WIDTH[name],
-        "hyper_overrides": {"d_model": 16} if name == "disc" else {},
-        "action_dim": 4,
-        "horizon": 8,
-        "text_model": None,
-    }
-    path = save_policy(policy, tmp_path / "p.safetensors", build)
+    path = save_policy(policy, tmp_path / "p.safetensors", {"width": TINY_WIDTH[name]})
     again = load_policy(path, text_encoder).eval()
     td = TensorDict({INSTRUCTION_KEY: ["push the puck"], STATE_KEY: torch.randn(1, 39)}, [1])
     with torch.no_grad():
@@ -189,39 +180,39 @@ def test_octo_files_record_their_attention_and_older_files_load_as_full(text_enc
 
     from safetensors.torch import save_model
 
+    from disc_modules.experiments.migrate import load_any_policy, read_any_build
     from disc_modules.io import PolicyFileError, load_policy, read_build, save_policy
     from disc_modules.policies import policy_revision
 
     policy = tiny("octo", text_encoder, horizon=8).eval()
-    build = {"policy": "octo", "preset": "cpu", "width": TINY_WIDTH["octo"],
-             "hyper_overrides": {}, "action_dim": 4, "horizon": 8, "text_model": None}  # fmt: skip
-    path = save_policy(policy, tmp_path / "new.safetensors", build)
-    assert read_build(path)["octo_attention"] == "block_causal"
+    path = save_policy(policy, tmp_path / "new.safetensors")
+    assert read_build(path)["config"]["octo"]["attention"] == "block_causal"
     assert load_policy(path, text_encoder).config.attention == "block_causal"
-    assert policy_revision("octo", read_build(path)) == 2
-    assert read_build(path)["policy_revision"] == 2  # recorded, not inferred
-    policy.config.attention = "full"  # a file saved under the old rules is revision 1
-    full = save_policy(policy, tmp_path / "full.safetensors", build)
+    assert policy_revision("octo", read_build(path)) == 2 == read_build(path)["policy_revision"]
+    policy.config.attention = "full"  # a policy under the old rules is revision 1
+    full = save_policy(policy, tmp_path / "full.safetensors")
     assert read_build(full)["policy_revision"] == 1
     policy.config.attention = "block_causal"
-    # a file written before the option: no octo_attention, trained with full attention
-    meta = dict(build, obs_config=read_build(path)["obs_config"])
+    # a file of an earlier revision (format 1) written before the option: no
+    # octo_attention, trained with full attention
+    meta = {"policy": "octo", "preset": "cpu", "width": TINY_WIDTH["octo"], "action_dim": 4,
+            "horizon": 8, "obs_config": read_build(path)["obs_config"]}  # fmt: skip
     old = tmp_path / "old.safetensors"
     save_model(policy, str(old), metadata={"disc_build": json.dumps(meta)})
-    assert load_policy(old, text_encoder).config.attention == "full"
-    assert policy_revision("octo", read_build(old)) == 1 and policy_revision("film") == 1
+    assert load_any_policy(old, text_encoder).config.attention == "full"
+    assert policy_revision("octo", read_any_build(old)) == 1 and policy_revision("film") == 1
     save_model(
         policy, str(old), metadata={"disc_build": json.dumps(dict(meta, octo_attention="x"))}
     )
     with pytest.raises(PolicyFileError, match="octo_attention"):
-        load_policy(old, text_encoder)
+        load_any_policy(old, text_encoder)
     for bad in (0, "2", True):
         save_model(
             policy, str(old), metadata={"disc_build": json.dumps(dict(meta, policy_revision=bad))}
         )
         with pytest.raises(PolicyFileError, match="policy_revision must be a positive integer"):
-            read_build(old)
+            read_any_build(old)
     for key in ("action_dim", "horizon"):  # a JSON true is not a count
         save_model(policy, str(old), metadata={"disc_build": json.dumps(dict(meta, **{key: True}))})
         with pytest.raises(PolicyFileError, match=f"{key} must be a positive integer"):
-            read_build(old)
+            read_any_build(old)

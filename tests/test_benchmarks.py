@@ -413,8 +413,7 @@ def test_lora_eval_times_the_three_variants_and_refuses_differing_actions(tmp_pa
         g = torch.Generator().manual_seed(0)
         for p in dp.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=g))
-    build = {"policy": "dp", "preset": "cpu", "width": 16, "action_dim": 4, "horizon": 8}
-    checkpoint = save_policy(dp, tmp_path / "dp.safetensors", build)
+    checkpoint = save_policy(dp, tmp_path / "dp.safetensors", {"preset": "cpu", "width": 16})
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(

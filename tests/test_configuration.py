@@ -347,34 +347,15 @@ def test_the_releases_are_package_data_within_budget():
 
 
 def test_a_save_policy_file_written_now_loads_as_the_release(text_encoder, tmp_path):
-    """The migration path without the committed results/ files: io.save_policy's format."""
-    from disc_modules.io import save_policy
+    """The single-file format (io.save_policy, what the recipes write) of a release."""
+    from disc_modules.io import read_build, save_policy
 
     new = DISCPolicy.from_pretrained("shared-scene-state", text_encoder)
-    build = {
-        "policy": "disc",
-        "preset": "cpu",
-        "width": None,
-        "hyper_overrides": {"num_steps": 0},
-        "action_dim": 4,
-        "horizon": 8,
-        "text_model": None,
-        "instruction_style": "natural",
-        "train_seed": 1,
-    }
-    path = save_policy(new, tmp_path / "policy.safetensors", build)
+    labels = {"preset": "cpu", "instruction_style": "natural", "train_seed": 1}
+    path = save_policy(new, tmp_path / "policy.safetensors", labels)
     old = DISCPolicy.from_pretrained(path, text_encoder)
     assert old.config == new.config and not old.training  # the file records its config
     td = observations(new.config)
     assert torch.equal(chunk_of(old, td), chunk_of(new, td))
-    # a file of before configs were recorded: rebuilt from its build fields (migrated)
-    from safetensors.torch import load_file, save_file
-
-    from disc_modules.io import read_build
-
-    record = read_build(path)
-    del record["config"]
-    save_file(load_file(str(path)), str(path), metadata={"disc_build": json.dumps(record)})
-    earlier = DISCPolicy.from_pretrained(path, text_encoder)
-    assert earlier.config == replace(new.config, name="disc")
-    assert torch.equal(chunk_of(earlier, td), chunk_of(new, td))
+    build = read_build(path)
+    assert build["train_seed"] == 1 and build["text_pooling"] == new.config.text.pooling

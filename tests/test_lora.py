@@ -102,8 +102,7 @@ def test_adapted_policy_saves_after_merge_and_loads_back(text_encoder, tmp_path)
     for name, p in policy.named_parameters():
         if "lora_b" in name:
             p.data.normal_(std=0.05)
-    build = {"policy": "film", "preset": "cpu", "width": 32, "hyper_overrides": {},
-             "action_dim": 4, "horizon": 8, "text_model": None}  # fmt: skip
+    build = {"preset": "cpu", "width": 32}  # the labels of the file
     with pytest.raises(ValueError, match="merge_lora"):
         save_policy(policy, tmp_path / "p.safetensors", build)
     td = batch()

@@ -39,9 +39,7 @@ def test_manifold_command_on_a_tiny_checkpoint(text_encoder, tmp_path):
 
     small = {"d_model": 16, "num_heads": 2, "win_layers": 1, "num_steps": 1}
     policy = build_disc_policy("cpu", text_encoder, metaworld_obs_config(), 4, 2, **small)
-    build = {"policy": "disc", "preset": "cpu", "width": None, "hyper_overrides": small,
-             "action_dim": 4, "horizon": 2, "text_model": None}  # fmt: skip
-    ckpt = save_policy(policy, tmp_path / "p.safetensors", build)
+    ckpt = save_policy(policy, tmp_path / "p.safetensors", {"preset": "cpu"})
     out = tmp_path / "m"
     tasks = ["drawer-open", "drawer-close", "reach"]
     record = main([str(ckpt), "--tasks", *tasks, "--out", str(out)])

@@ -312,9 +312,7 @@ def test_a_policy_trained_on_pooled_features_refuses_a_token_encoder(tmp_path):
 
     pooled = FrozenTextEncoder.from_config(TextEncoderConfig(pooling="mean"))
     policy = build_disc_policy("cpu", pooled, metaworld_obs_config(), 4, 2, d_model=16)
-    build = {"policy": "disc", "preset": "cpu", "hyper_overrides": {"d_model": 16},
-             "action_dim": 4, "horizon": 2, "text_pooling": "mean"}  # fmt: skip
-    path = save_policy(policy, tmp_path / "p.safetensors", build)
+    path = save_policy(policy, tmp_path / "p.safetensors", {"preset": "cpu"})
     assert load_policy(path).hyper is not None  # rebuilt with the pooling the file records
     with pytest.raises(PolicyFileError, match="differs in \\['pooling'\\]"):
         load_policy(path, FrozenTextEncoder.from_config(TextEncoderConfig()))

@@ -23,7 +23,7 @@ from disc_modules.configuration import config_from_dict
 from disc_modules.io import PolicyFileError, save_policy
 from disc_modules.keys import ACTION_CHUNK_KEY, INSTRUCTION_KEY, STATE_KEY
 from disc_modules.policies import build_policy
-from disc_modules.policy_configs import OctoPolicyConfig, config_from_build
+from disc_modules.policy_configs import OctoPolicyConfig
 from disc_modules.presets import metaworld_obs_config
 
 #: small widths, so every policy builds in a fraction of a second
@@ -33,17 +33,6 @@ NAMES = sorted(WIDTHS)
 
 def _config(name: str):
     return policy_config(name, action_dim=4, preset="cpu", width=WIDTHS[name])
-
-
-def _drop_recorded_config(path) -> None:
-    """Make ``path`` a policy file of before configs were recorded (build fields only)."""
-    from safetensors.torch import load_file, save_file
-
-    from disc_modules.io import read_build
-
-    record = read_build(path)
-    del record["config"]
-    save_file(load_file(str(path)), str(path), metadata={"disc_build": json.dumps(record)})
 
 
 def _batch() -> TensorDict:
@@ -145,38 +134,22 @@ def test_a_directory_mixing_two_policies_is_refused(text_encoder, tmp_path):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_an_earlier_policy_file_migrates_to_its_config(name, text_encoder, tmp_path):
-    """A save_policy file (the earlier format) loads with the config that rebuilds it."""
+def test_a_single_policy_file_loads_as_every_policy(name, text_encoder, tmp_path):
+    """A save_policy file (what the recipes write) rebuilds any policy from its config."""
     policy = build_policy(name, text_encoder, metaworld_obs_config(), 4, 8, "cpu", WIDTHS[name])
-    build = {"policy": name, "preset": "cpu", "width": WIDTHS[name], "hyper_overrides": {}}
-    if name == "disc":  # DISC's width is an override of the preset's d_model
-        build.update(width=None, hyper_overrides={"d_model": WIDTHS[name]})
-    path = save_policy(
-        policy, tmp_path / "policy.safetensors", {**build, "action_dim": 4, "horizon": 8}
-    )
-    _drop_recorded_config(path)  # a file of before configs were recorded: migrated
+    path = save_policy(policy, tmp_path / "policy.safetensors", {"preset": "cpu"})
     loaded = load_pretrained(path, text_encoder)
     assert type(loaded) is type(policy)
     assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in policy.state_dict().items())
-    config = loaded.policy_config
-    assert config.to_dict() == policy.policy_config.to_dict() or name == "disc"
-    # and the migrated config saves in the new format
+    assert loaded.policy_config == policy.policy_config
+    # and it saves as a save_pretrained directory too
     save_pretrained(loaded, tmp_path / "new")
-    assert load_pretrained(tmp_path / "new", text_encoder).policy_config == config
-
-
-def test_an_octo_file_from_before_block_attention_migrates_to_full_attention(text_encoder):
-    build = {"policy": "octo", "preset": "cpu", "width": 16, "action_dim": 4, "horizon": 8,
-             "obs_config": metaworld_obs_config().__dict__}  # fmt: skip
-    assert config_from_build(build, text_encoder).octo.attention == "full"
-    assert config_from_build(
-        {**build, "octo_attention": "block_causal"}, text_encoder
-    ).octo.attention == ("block_causal")
+    assert load_pretrained(tmp_path / "new", text_encoder).policy_config == policy.policy_config
 
 
 def test_a_policy_file_carries_the_config_that_rebuilds_it(text_encoder, tmp_path):
-    """save_policy records the policy's config; loading builds from it, so a policy the
-    build fields cannot describe (a target other than the preset's) round-trips too."""
+    """save_policy records the policy's config; loading builds from it, so a policy no
+    preset describes (a target other than the preset's) round-trips too."""
     from dataclasses import replace
 
     from safetensors import safe_open
@@ -187,9 +160,7 @@ def test_a_policy_file_carries_the_config_that_rebuilds_it(text_encoder, tmp_pat
     config = _config("disc")
     config = replace(config, target=replace(config.target, hidden=48))
     policy = policy_from_config(config, text_encoder)
-    build = {"policy": "disc", "preset": "cpu", "width": None, "hyper_overrides": {},
-             "action_dim": 4, "horizon": 8}  # fmt: skip
-    path = save_policy(policy, tmp_path / "policy.safetensors", build)
+    path = save_policy(policy, tmp_path / "policy.safetensors", {"preset": "cpu"})
     assert read_build(path)["config"]["target"]["hidden"] == 48
     loaded = load_pretrained(path, text_encoder)
     assert loaded.policy_config == config

@@ -29,9 +29,9 @@ def test_refinement_flags_reach_the_hypernetwork(text_encoder, num_steps):
     recipe = _recipe("bc_metaworld")
     flags = ["--num-steps", str(num_steps), "--step-gate", "exp", "--share-steps"]
     args = parse_dataclass(recipe.Args, flags)
-    policy, build = recipe.make_policy(args, text_encoder, torch.device("cpu"))
-    assert policy.hyper.num_steps == num_steps
-    assert build["hyper_overrides"]["num_steps"] == num_steps
+    policy, _ = recipe.make_policy(args, text_encoder, torch.device("cpu"))
+    assert policy.hyper.num_steps == num_steps == policy.config.hyper.num_steps
+    assert (policy.config.hyper.step_gate, policy.config.hyper.share_steps) == ("exp", True)
     if num_steps:
         assert policy.hyper.steps[0].meta_update.gate == "exp"
         assert len({id(s.forward_sim) for s in policy.hyper.steps}) == 1
@@ -643,7 +643,7 @@ def test_hypernetwork_shape_flags_reach_the_win_and_are_disc_only(text_encoder):
 
     recipe = _recipe("bc_metaworld")
     flags = ["--preset", "cpu", "--rows-per-token", "4", "--win-layers", "1"]
-    policy, build = recipe.make_policy(
+    policy, _ = recipe.make_policy(
         parse_dataclass(recipe.Args, flags), text_encoder, torch.device("cpu")
     )
     (win,) = [m for m in policy.modules() if isinstance(m, WeightInitNetwork)]
@@ -653,7 +653,7 @@ def test_hypernetwork_shape_flags_reach_the_win_and_are_disc_only(text_encoder):
     (base_win,) = [m for m in base.modules() if isinstance(m, WeightInitNetwork)]
     assert win.num_tokens == [-(-n // 4) for n in base_win.num_tokens]  # cpu is g = 1
     assert len(win.cross) == 1 and len(base_win.cross) == 2
-    assert build["hyper_overrides"] == {"rows_per_token": 4, "win_layers": 1}
+    assert (policy.config.hyper.rows_per_token, policy.config.hyper.win_layers) == (4, 1)
     for bad in (["--policy", "film", "--rows-per-token", "4"], ["--win-layers", "0"]):
         with pytest.raises(UsageError, match="sets DISC's hypernetwork"):
             recipe.check_args(parse_dataclass(recipe.Args, bad), bad)
@@ -670,10 +670,10 @@ def test_hypernetwork_flags_come_from_the_policy_file_and_block_reuse(text_encod
         k: getattr(defaults, k) for k in recipe.HYPER_OVERRIDE_FLAGS
     }
     flags = ["--preset", "cpu", "--tasks", "reach", "--rows-per-token", "4", "--num-steps", "0"]
-    policy, build = recipe.make_policy(
+    policy, labels = recipe.make_policy(
         parse_dataclass(recipe.Args, flags), text_encoder, torch.device("cpu")
     )
-    path = save_policy(policy, tmp_path / "g4.safetensors", build)
+    path = save_policy(policy, tmp_path / "g4.safetensors", labels)
     out = ["--results", str(tmp_path / "e.json"), "--out-dir", str(tmp_path / "run")]
     given = ["--tasks", "reach", "--eval-only", "--checkpoint", str(path), *out]
     args = parse_dataclass(recipe.Args, given)

@@ -27,7 +27,7 @@ from disc_modules.guards import (
     check_results_path,
     check_run_settings,
 )
-from disc_modules.io import PolicyFileError, file_sha256, load_policy, save_policy
+from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build, save_policy
 from disc_modules.keys import INSTRUCTION_KEY, PARAMS_KEY, STATE_KEY, TASK_TOKENS_KEY
 from disc_modules.presets import build_disc_policy, metaworld_obs_config
 from tests.conftest import task_batch
@@ -127,44 +127,32 @@ def test_sigterm_writes_a_checkpoint_that_resumes_exactly(text_encoder, tmp_path
 
 
 # ------------------------------------------------------------------ policy files
-#: the "cpu" preset made small (a policy file records a named preset + overrides)
+#: the "cpu" preset made small (a policy file records the config it was built from)
 _SMALL = {"d_model": 16, "num_heads": 2, "win_layers": 1, "num_steps": 1}
-_BUILD = {
-    "policy": "disc",
-    "preset": "cpu",
-    "width": None,
-    "hyper_overrides": _SMALL,
-    "action_dim": 4,
-    "horizon": 2,
-    "text_model": None,
-}
+_LABELS = {"preset": "cpu", "train_seed": 0}
 
 
 def _tiny_policy(text_encoder):
     return build_disc_policy("cpu", text_encoder, metaworld_obs_config(), 4, 2, **_SMALL)
 
 
-def _saved(encoder, tmp_path, keep_config: bool = False, **meta_changes):
-    """A tiny DISC policy file, its build metadata edited by ``meta_changes``
-    (``a__b__c=v`` sets ``meta[a][b][c]``). An edited file drops its recorded config
-    unless ``keep_config`` (a file of before configs were recorded: the build fields
-    are what it is built from)."""
+def _saved(encoder, tmp_path, **record_changes):
+    """A tiny DISC policy file, its record edited by ``record_changes``
+    (``a__b__c=v`` sets ``record[a][b][c]``)."""
     policy = _tiny_policy(encoder)
-    path = save_policy(policy, tmp_path / "p.safetensors", _BUILD)
-    if meta_changes:
+    path = save_policy(policy, tmp_path / "p.safetensors", _LABELS)
+    if record_changes:
         from safetensors import safe_open
 
         with safe_open(str(path), "pt") as f:
-            meta = json.loads(f.metadata()["disc_build"])
-        if not keep_config:
-            meta.pop("config")
-        for dotted, value in meta_changes.items():
+            record = json.loads(f.metadata()["disc_build"])
+        for dotted, value in record_changes.items():
             *nodes, leaf = dotted.split("__")
-            node = meta
+            node = record
             for name in nodes:
                 node = node[name]
             node[leaf] = value
-        save_file(load_file(str(path)), str(path), metadata={"disc_build": json.dumps(meta)})
+        save_file(load_file(str(path)), str(path), metadata={"disc_build": json.dumps(record)})
     return policy, path
 
 
@@ -173,6 +161,7 @@ def test_policy_file_round_trip_is_exact(text_encoder, tmp_path):
     again = load_policy(path, text_encoder)
     for key, value in policy.state_dict().items():
         assert torch.equal(again.state_dict()[key], value), key
+    assert again.config == policy.config and read_build(path)["train_seed"] == 0
 
 
 def test_a_policy_whose_refinement_steps_share_blocks_round_trips(text_encoder, tmp_path):
@@ -180,9 +169,7 @@ def test_a_policy_whose_refinement_steps_share_blocks_round_trips(text_encoder, 
     once, and loading it must neither call the others missing nor untie them."""
     shared = {**_SMALL, "num_steps": 3, "share_steps": True, "step_gate": "exp"}
     policy = build_disc_policy("cpu", text_encoder, metaworld_obs_config(), 4, 2, **shared)
-    path = save_policy(
-        policy, tmp_path / "shared.safetensors", {**_BUILD, "hyper_overrides": shared}
-    )
+    path = save_policy(policy, tmp_path / "shared.safetensors", _LABELS)
     again = load_policy(path, text_encoder)
     for key, value in policy.state_dict().items():
         assert torch.equal(again.state_dict()[key], value), key
@@ -193,42 +180,56 @@ def test_a_policy_whose_refinement_steps_share_blocks_round_trips(text_encoder, 
 def test_crafted_sizes_are_refused_before_anything_is_allocated(
     text_encoder, tmp_path, monkeypatch
 ):
-    _, path = _saved(text_encoder, tmp_path, hyper_overrides__d_model=4096)
     import disc_modules.io as io
 
     built_on = []
-    real_build = io._build
+    real_build = io.build_from_record
 
     def spy(build, text):
         built_on.append(torch.empty(0).device.type)  # the default device of this build
         return real_build(build, text)
 
-    monkeypatch.setattr(io, "_build", spy)
+    monkeypatch.setattr(io, "build_from_record", spy)
+    _, path = _saved(text_encoder, tmp_path, config__hyper__d_model=4096)
     with pytest.raises(PolicyFileError, match="do not fit"):
         load_policy(path, text_encoder)
     assert built_on == ["meta"]  # only the shape-checking skeleton was built
-    _, path = _saved(text_encoder, tmp_path, hyper_overrides__d_model=10**9)
-    with pytest.raises(PolicyFileError, match="out of range"):
-        load_policy(path, text_encoder)
-    _, path = _saved(text_encoder, tmp_path, hyper_overrides__evil=1)
-    with pytest.raises(PolicyFileError, match="HyperConfig"):
-        load_policy(path, text_encoder)
-    # the same crafted sizes in the config a file records
-    built_on.clear()
-    _, path = _saved(text_encoder, tmp_path, keep_config=True, config__hyper__d_model=4096)
-    with pytest.raises(PolicyFileError, match="do not fit"):
-        load_policy(path, text_encoder)
-    assert built_on == ["meta"]
-    _, path = _saved(text_encoder, tmp_path, keep_config=True, config__hyper__d_model=10**9)
+    _, path = _saved(text_encoder, tmp_path, config__hyper__d_model=10**9)
     with pytest.raises(PolicyFileError, match=r"recorded config: hyper\.d_model: .* out of range"):
         load_policy(path, text_encoder)
+    _, path = _saved(text_encoder, tmp_path, config__hyper__evil=1)
+    with pytest.raises(PolicyFileError, match="evil"):
+        load_policy(path, text_encoder)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"format": 3}, "format 3; this library reads format 2"),
+        ({"surprise": 1}, r"unknown record entries \['surprise'\]"),
+        ({"policy": "film"}, "describes a 'disc' policy, the file a 'film' one"),
+        ({"policy_revision": 0}, "policy_revision must be a positive integer"),
+        ({"labels__action_dim": 3}, "label 'action_dim' is reserved"),
+        ({"labels__note": {"nested": 1}}, "label 'note' must be a number"),
+    ],
+)
+def test_a_record_outside_the_schema_is_refused_by_name(text_encoder, tmp_path, change, message):
+    _, path = _saved(text_encoder, tmp_path, **change)
+    with pytest.raises(PolicyFileError, match=message):
+        read_build(path)
+
+
+def test_labels_that_would_shadow_the_config_are_refused_when_saving(text_encoder, tmp_path):
+    with pytest.raises(PolicyFileError, match="label 'horizon' is reserved"):
+        save_policy(_tiny_policy(text_encoder), tmp_path / "p.safetensors", {"horizon": 4})
+    assert not (tmp_path / "p.safetensors").exists()
 
 
 def test_paths_inside_a_policy_file_are_never_opened(text_encoder, tmp_path):
     missing = tmp_path / "not_here" / "resnet.pth"
-    _, path = _saved(text_encoder, tmp_path, obs_config__pretrained_weights=str(missing))
+    _, path = _saved(text_encoder, tmp_path, config__obs__pretrained_weights=str(missing))
     load_policy(path, text_encoder)  # the recorded weights path is ignored, not opened
-    _, path = _saved(text_encoder, tmp_path, text_model=str(tmp_path / "some_encoder"))
+    _, path = _saved(text_encoder, tmp_path, config__text__model=str(tmp_path / "some_encoder"))
     with pytest.raises(PolicyFileError, match="never opened"):
         load_policy(path)  # no encoder given: the recorded path is not followed
 
@@ -371,7 +372,7 @@ def test_default_results_never_touch_the_committed_results(text_encoder, tmp_pat
 
 def test_eval_only_labels_come_from_the_checkpoint(text_encoder, tmp_path):
     recipe = _recipe()
-    _, ckpt = _saved(text_encoder, tmp_path, instruction_style="name")
+    _, ckpt = _saved(text_encoder, tmp_path, labels__instruction_style="name")
     out = str(tmp_path / "r.json")
     with pytest.raises(SystemExit, match="contradicts the checkpoint"):
         recipe.main(

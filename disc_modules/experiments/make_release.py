@@ -22,8 +22,8 @@ from pathlib import Path
 
 import torch
 
+from disc_modules.experiments.migrate import load_any_policy, read_any_build
 from disc_modules.guards import atomic_write_text, file_sha256
-from disc_modules.io import load_policy, read_build
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY
 from disc_modules.policy import DISCPolicy
 from disc_modules.release import RELEASES, release_dir
@@ -228,10 +228,10 @@ def make_release(name: str) -> Path:
     decays = {r["args"]["ensemble_decay"] for r in records}
     if len(decays) != 1:
         raise SystemExit(f"{name}: its evaluations used different ensemble decays {decays}.")
-    build = read_build(path)
+    build = read_any_build(path)
     if build.get("train_seed") != trained["seeds"]["train_seed"]:
         raise SystemExit(f"{name}: {source.policy} and {source.trained} name other seeds.")
-    policy = load_policy(path)
+    policy = load_any_policy(path)
     policy.config = replace(policy.config, name=name, ensemble_decay=decays.pop())
     out = release_dir(name)
     policy.save_pretrained(out)

@@ -232,9 +232,9 @@ def _markdown(record: dict) -> str:
 
 def main(argv=None) -> dict:
     from disc_modules.experiments.envs.metaworld import metaworld_tasks, task_category
+    from disc_modules.experiments.migrate import load_any_policy, read_any_build
     from disc_modules.experiments.provenance import provenance
     from disc_modules.guards import atomic_write_text, check_results_path
-    from disc_modules.io import load_policy, read_build
     from disc_modules.policies import HYPERNETWORK_POLICIES
 
     parser = argparse.ArgumentParser(
@@ -262,7 +262,7 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     try:
         check_results_path(out.with_suffix(".json"), args.overwrite)
-        kind = read_build(args.checkpoint).get("policy", "disc")
+        kind = read_any_build(args.checkpoint).get("policy", "disc")
         if kind not in HYPERNETWORK_POLICIES:
             raise SystemExit(
                 f"error: {args.checkpoint} is a {kind} checkpoint, which has no hypernetwork; "
@@ -271,7 +271,7 @@ def main(argv=None) -> dict:
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None
     tasks = args.tasks or metaworld_tasks("all")
-    policy = load_policy(args.checkpoint)
+    policy = load_any_policy(args.checkpoint)
     points = generated_points(policy, tasks, args.paraphrases)
     summary = manifold_summary(points, task_category)
     plot_tsne(points, task_category, out.with_suffix(".png"), args.seed)

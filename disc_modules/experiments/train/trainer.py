@@ -548,7 +548,7 @@ def fit_and_save(
     instructions: list[str] | list[list[str]],
     config: TrainConfig,
     out_dir: str | Path,
-    build: dict,
+    labels: dict | None = None,
     scratch_dir: str | Path | None = None,
 ) -> Path | None:
     """The recipes' training stage: normalise states, train (resuming), export the policy.
@@ -559,7 +559,8 @@ def fit_and_save(
         instructions: one per task id (or a list of paraphrases each: :class:`BCTrainer`).
         config: trainer settings.
         out_dir: logs, checkpoints and ``policy.safetensors``.
-        build: the settings :func:`disc_modules.io.load_policy` rebuilds it from.
+        labels: what the run records about itself in the policy file
+            (:func:`disc_modules.io.save_policy`; e.g. its preset name and seed).
         scratch_dir: memory-map the replay buffer there (image data).
 
     Returns:
@@ -584,7 +585,7 @@ def fit_and_save(
         sys.exit(143 if trainer.stop_signal == "SIGTERM" else 130)
     if not trainer.is_main:
         return None
-    path = save_policy(policy, Path(out_dir) / "policy.safetensors", build)
+    path = save_policy(policy, Path(out_dir) / "policy.safetensors", labels)
     from disc_modules.experiments.provenance import provenance
 
     record = {**provenance(), **stats, "config": asdict(config), "diagnostics": trainer.diagnostics}

@@ -8,7 +8,7 @@ from disc_modules.io import load_policy, read_build
 from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
 from tensordict import TensorDict
 
-from lerobot_policy_disc.export_library import library_build, main
+from lerobot_policy_disc.export_library import main
 from lerobot_policy_disc.modeling_disc import DISCPolicy, load_text_encoder
 from lerobot_policy_disc.processor_disc import make_disc_pre_post_processors
 
@@ -17,7 +17,7 @@ TASKS = ["open the drawer", "press the button", "open the drawer"]
 
 def trained_plugin(**overrides):
     """A plugin policy of the tiny sizes (the preset's target), weights off their init, stats."""
-    config = tiny_config(target_hidden=None, target_depth=None, **overrides)
+    config = tiny_config(**{"target_hidden": None, "target_depth": None, **overrides})
     policy = DISCPolicy(config)
     with torch.no_grad():
         for p in policy.model.hyper.parameters():
@@ -67,16 +67,27 @@ def test_export_library_round_trip(tmp_path, capsys):
     main([str(ckpt), str(out)])
     assert "wrote" in capsys.readouterr().out
     build = read_build(out)
-    assert build["hyper_overrides"]["d_model"] == plugin.config.d_model
+    assert build["config"]["hyper"]["d_model"] == plugin.config.d_model
     assert (build["action_dim"], build["horizon"], build["text_model"]) == (3, HORIZON, None)
+    assert build["preset"] == plugin.config.preset
     library = load_policy(out, load_text_encoder()).eval()
     rollout(library, plugin, pre, post, stats)
 
 
-def test_export_refuses_what_a_policy_file_cannot_rebuild(tmp_path, capsys):
-    config = tiny_config()  # target_hidden=32: not the preset's
-    with pytest.raises(ValueError, match="target overrides"):
-        library_build(DISCPolicy(config))
+def test_export_keeps_target_overrides(tmp_path):
+    """The file records the config, so a target other than the preset's exports too."""
+    plugin, stats = trained_plugin(target_hidden=32)
+    pre, post = make_disc_pre_post_processors(plugin.config, dataset_stats=stats)
+    ckpt = tmp_path / "pretrained_model"
+    for part in (plugin, pre, post):
+        part.save_pretrained(ckpt)
+    out = tmp_path / "policy.safetensors"
+    main([str(ckpt), str(out)])
+    assert read_build(out)["config"]["target"]["hidden"] == 32
+    rollout(load_policy(out, load_text_encoder()).eval(), plugin, pre, post, stats)
+
+
+def test_export_refuses_what_a_library_policy_cannot_hold(tmp_path, capsys):
     plugin, stats = trained_plugin()
     plugin.config.normalization_mapping["ACTION"] = "MEAN_STD"
     with pytest.raises(ValueError, match="ACTION normalisation"):

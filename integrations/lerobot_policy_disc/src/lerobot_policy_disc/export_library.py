@@ -17,21 +17,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from disc_modules.io import save_policy
-from disc_modules.presets import PRESETS
 from torch import Tensor
 
 from .modeling_disc import LEROBOT_EPS, DISCPolicy
 
-__all__ = ["export", "library_build", "main", "preprocessor_stats"]
+__all__ = ["export", "library_labels", "main", "preprocessor_stats"]
 
 #: The preprocessor LeRobot saves beside the policy.
 PREPROCESSOR_FILE = "policy_preprocessor.json"
-_HYPER_FIELDS = ("d_model", "num_heads", "win_layers", "num_steps", "win_self_attention")
-_TARGET_FIELDS = (
-    ("target_hidden", "hidden"),
-    ("target_depth", "depth"),
-    ("target_activation", "activation"),
-)
 
 
 def preprocessor_stats(pretrained_dir: str | Path) -> tuple[dict[str, dict[str, Tensor]], float]:
@@ -63,45 +56,12 @@ def preprocessor_stats(pretrained_dir: str | Path) -> tuple[dict[str, dict[str, 
     return {}, LEROBOT_EPS
 
 
-def library_build(policy: DISCPolicy) -> dict:
-    """The ``build`` record :func:`disc_modules.io.load_policy` rebuilds ``policy.to_library()`` from.
-
-    The hypernetwork overrides of the config become ``hyper_overrides``; the
-    observation-encoder settings and the text encoder's fingerprint are added by
-    :func:`~disc_modules.io.save_policy` from the model itself.
-
-    Raises:
-        ValueError: target-MLP overrides that differ from the preset's (a library
-            policy file rebuilds the target from the preset name alone).
-    """
-    config = policy.config
-    target = PRESETS[config.preset].target
-    differ = [
-        f"{name}={getattr(config, name)} (preset {config.preset!r}: {getattr(target, field)})"
-        for name, field in _TARGET_FIELDS
-        if getattr(config, name) is not None and getattr(config, name) != getattr(target, field)
-    ]
-    if differ:
-        raise ValueError(
-            "A disc_modules policy file rebuilds the generated target MLP from the preset "
-            f"alone, so the target overrides {', '.join(differ)} cannot be exported. "
-            "Train with the preset's target (drop --policy.target_*)."
-        )
-    return {
-        "policy": "disc",
-        "preset": config.preset,
-        "width": None,
-        "hyper_overrides": {
-            name: getattr(config, name)
-            for name in _HYPER_FIELDS
-            if getattr(config, name) is not None
-        },
-        "action_dim": config.action_dim,
-        "horizon": config.horizon,
-        "text_model": config.text_encoder_path,
-        "instruction_style": "natural",
-        "paraphrases": "none",
-    }
+def library_labels(policy: DISCPolicy) -> dict:
+    """What the exported file records about the run that trained it (the labels of
+    :func:`disc_modules.io.save_policy`): the plugin's preset name, natural instructions,
+    no paraphrases. The file's config (:meth:`DISCPolicy.to_library`'s
+    ``DISCConfig``, target-MLP overrides included) is what rebuilds the policy."""
+    return {"preset": policy.config.preset, "instruction_style": "natural", "paraphrases": "none"}
 
 
 def export(pretrained_dir: str | Path, out: str | Path) -> Path:
@@ -117,8 +77,8 @@ def export(pretrained_dir: str | Path, out: str | Path) -> Path:
     Raises:
         FileNotFoundError: the folder lacks ``config.json``, ``model.safetensors`` or
             the preprocessor.
-        ValueError: settings a library policy file cannot hold (see
-            :func:`library_build` and :meth:`DISCPolicy.to_library`).
+        ValueError: a normalisation a library policy cannot hold
+            (:meth:`DISCPolicy.to_library`).
     """
     pretrained_dir = Path(pretrained_dir)
     for name in ("config.json", "model.safetensors", PREPROCESSOR_FILE):
@@ -131,9 +91,8 @@ def export(pretrained_dir: str | Path, out: str | Path) -> Path:
     policy.config.device = "cpu"
     policy = policy.to("cpu")
     stats, eps = preprocessor_stats(pretrained_dir)
-    build = library_build(policy)
     library = policy.to_library(stats, eps=eps)
-    return save_policy(library, out, build)
+    return save_policy(library, out, library_labels(policy))
 
 
 def main(argv: list[str] | None = None) -> None:
