@@ -1,7 +1,8 @@
 """Robustness to wording on ML45 state: WIN-only DISC trained on the 50 paraphrases per
-task with mean-pooled sentence features, evaluated on canonical, same-style held-out and
-novel wording (docs/wording.md), against the token-feature DISC and the baselines of the
-paraphrase study on the same novel wording.
+task with mean-pooled sentence features, with and without word dropout, evaluated on
+canonical, same-style held-out and novel wording (docs/wording.md), against the
+token-feature DISC and the baselines of the paraphrase study on the same novel wording,
+and Octo-style trained with the same pooled features.
 """
 
 from __future__ import annotations
@@ -102,40 +103,68 @@ def _paraphrase(variant: str, seeds=SEEDS, evaluated: str = "novel") -> tuple[st
     )
 
 
-def _pm(wording: str, seeds=SEEDS) -> tuple[str, ...]:
+def _pm(wording: str, seeds=SEEDS, prefix: str = "pm") -> tuple[str, ...]:
     return tuple(
-        f"pm_{wording}_seed{s}" if wording != "canonical" else f"pm_seed{s}" for s in seeds
+        f"{prefix}_{wording}_seed{s}" if wording != "canonical" else f"{prefix}_seed{s}"
+        for s in seeds
     )
+
+
+def _wd(wording: str, seeds=WD_SEEDS) -> tuple[str, ...]:
+    return _pm(wording, seeds, "wd")
+
+
+def _octo_pm(wording: str, seeds=OCTO_SEEDS) -> tuple[str, ...]:
+    return _pm(wording, seeds, "octo_pm")
 
 
 STUDY = Study(
     name="ml45_robustness",
     question="On ML45 (state), does paraphrase training with mean-pooled sentence features "
-    "keep DISC within 5 points of its canonical success on wording written in another "
-    "style, and level with the baselines there?",
+    "and word dropout keep DISC within 5 points of its canonical success on wording written "
+    "in another style, and level with the baselines there?",
     cells=tuple(_cells()),
     comparisons=(
-        Comparison("novel_vs_canonical", _pm("novel"), _pm("canonical"),
+        # the best DISC: paraphrases + mean pooling + word dropout
+        Comparison("wd_novel_vs_canonical", _wd("novel"), _wd("canonical"),
                    ("novel wording", "canonical"), headline=True),
-        Comparison("heldout_vs_canonical", _pm("heldout"), _pm("canonical"),
+        Comparison("wd_heldout_vs_canonical", _wd("heldout"), _wd("canonical"),
                    ("same-style held-out", "canonical")),
+        # which change bought what (novel wording, then canonical)
         Comparison("vs_tokens_novel", _pm("novel"), _paraphrase("win_only"),
                    ("mean pooling, novel", "token features, novel")),
         Comparison("vs_tokens_canonical", _pm("canonical"), _paraphrase("win_only", evaluated="canonical"),
                    ("mean pooling, canonical", "token features, canonical")),
+        Comparison("wd_vs_pm_novel", _wd("novel"), _pm("novel"),
+                   ("+ word dropout, novel", "mean pooling, novel")),
+        Comparison("wd_vs_pm_canonical", _wd("canonical"), _pm("canonical"),
+                   ("+ word dropout, canonical", "mean pooling, canonical")),
+        Comparison("novel_vs_canonical", _pm("novel"), _pm("canonical"),
+                   ("mean pooling: novel wording", "canonical")),
+        Comparison("heldout_vs_canonical", _pm("heldout"), _pm("canonical"),
+                   ("mean pooling: same-style held-out", "canonical")),
+        # DISC against the baselines on novel wording
+        Comparison("wd_vs_octo_pooled_novel", _wd("novel"), _octo_pm("novel"),
+                   ("DISC + word dropout, novel", "Octo-style mean pooling, novel")),
+        Comparison("wd_vs_octo_pooled_canonical", _wd("canonical"), _octo_pm("canonical"),
+                   ("DISC + word dropout, canonical", "Octo-style mean pooling, canonical")),
+        Comparison("wd_vs_octo_novel", _wd("novel"), _paraphrase("octo"),
+                   ("DISC + word dropout, novel", "Octo-style token features, novel")),
+        Comparison("wd_vs_hypogen_novel", _wd("novel"), _paraphrase("hypogen"),
+                   ("DISC + word dropout, novel", "HyPoGen, novel")),
+        Comparison("wd_vs_film_novel", _wd("novel", (1,)), _paraphrase("film", (1,)),
+                   ("DISC + word dropout, novel", "FiLM, novel")),
+        Comparison("vs_octo_pooled_novel", _pm("novel", OCTO_SEEDS), _octo_pm("novel"),
+                   ("DISC mean pooling, novel", "Octo-style mean pooling, novel")),
         Comparison("vs_hypogen_novel", _pm("novel"), _paraphrase("hypogen"),
                    ("DISC mean pooling, novel", "HyPoGen, novel")),
         Comparison("vs_octo_novel", _pm("novel"), _paraphrase("octo"),
                    ("DISC mean pooling, novel", "Octo-style, novel")),
         Comparison("vs_film_novel", _pm("novel", (1,)), _paraphrase("film", (1,)),
                    ("DISC mean pooling, novel", "FiLM, novel")),
-        Comparison("vs_octo_pooled_novel", _pm("novel", OCTO_SEEDS),
-                   tuple(f"octo_pm_novel_seed{s}" for s in OCTO_SEEDS),
-                   ("DISC mean pooling, novel", "Octo-style mean pooling, novel")),
-        Comparison("octo_pooled_vs_tokens_novel", tuple(f"octo_pm_novel_seed{s}" for s in OCTO_SEEDS),
-                   _paraphrase("octo", OCTO_SEEDS),
+        Comparison("octo_pooled_vs_tokens_novel", _octo_pm("novel"), _paraphrase("octo", OCTO_SEEDS),
                    ("Octo-style mean pooling, novel", "Octo-style token features, novel")),
-        Comparison("octo_pooled_vs_tokens_canonical", tuple(f"octo_pm_seed{s}" for s in OCTO_SEEDS),
+        Comparison("octo_pooled_vs_tokens_canonical", _octo_pm("canonical"),
                    _paraphrase("octo", OCTO_SEEDS, evaluated="canonical"),
                    ("Octo-style mean pooling, canonical", "Octo-style token features, canonical")),
     ),
