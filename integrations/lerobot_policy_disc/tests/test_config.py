@@ -1,7 +1,7 @@
 """The config is registered as "disc", LeRobot's factories find the plugin, bad layouts fail clearly."""
 
 import pytest
-from conftest import tiny_config
+from conftest import TINY, tiny_config
 from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
 
@@ -126,3 +126,36 @@ def test_the_defaults_are_the_librarys():
     assert config.optimizer_grad_clip_norm == library.grad_clip
     assert config.scheduler_warmup_steps == library.warmup_steps
     assert config.ensemble_decay == LibraryConfig.from_preset("cpu", action_dim=3).ensemble_decay
+
+
+def test_a_whole_library_config_is_the_model(tmp_path):
+    """--policy.library_config wraps a library DISCConfig: it is the model (features give
+    the observation keys and action width), and checkpoints carry it."""
+    from disc_modules import DISCConfig as LibraryConfig
+    from disc_modules.presets import metaworld_obs_config
+
+    from lerobot_policy_disc.modeling_disc import library_config
+
+    library = LibraryConfig.from_preset(
+        "cpu", action_dim=4, obs=metaworld_obs_config(), horizon=4, ensemble_decay=0.1,
+        d_model=16, num_heads=2, win_layers=1, num_steps=0,
+    )  # fmt: skip
+    path = tmp_path / "config.json"
+    path.write_text(library.to_json())
+    no_shortcuts = {name: None for name in TINY}
+    config = tiny_config(library_config=str(path), **no_shortcuts)
+    assert (config.horizon, config.ensemble_decay, config.library_config) == (4, 0.1, None)
+    built = library_config(config)
+    assert built.hyper == library.hyper and built.target == library.target
+    assert (built.action_dim, built.obs.state_dim) == (3, 6)  # from the features
+    policy = DISCPolicy(config)
+    assert policy.model.config == built and policy.model.hyper.num_steps == 0
+    # a checkpoint's config.json carries the library config, not the path
+    policy.save_pretrained(tmp_path / "ckpt")
+    again = DISCPolicy.from_pretrained(str(tmp_path / "ckpt"), local_files_only=True)
+    assert again.config.library == config.library and again.model.config == built
+    # a release's config by name
+    release = tiny_config(library_config="metaworld-ml45-state", **no_shortcuts)
+    assert release.library["hyper"]["rows_per_token"] == 4
+    with pytest.raises(ValueError, match=r"drop --policy\.d_model"):
+        tiny_config(library_config=str(path), **{**no_shortcuts, "d_model": 16})

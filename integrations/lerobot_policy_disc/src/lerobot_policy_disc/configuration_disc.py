@@ -1,11 +1,12 @@
 """``DISCConfig``: the LeRobot configuration of a DISC policy (``--policy.type=disc``).
 
-This is LeRobot's command-line view of the library's own :class:`disc_modules.DISCConfig`,
-not a second definition of the model: the policy is built from
-:func:`lerobot_policy_disc.modeling_disc.library_config`, which maps these fields onto a
-library config (the preset by ``DISCConfig.from_preset``, ``d_model`` ... onto
-``hyper.*``, ``target_*`` onto ``target.*``, ``text_*`` onto ``text.*``) and lets the
-library validate it. The observation layout comes from the dataset's (or the
+This wraps the library's own :class:`disc_modules.DISCConfig`, not a second definition of
+the model: the policy is built from :func:`lerobot_policy_disc.modeling_disc.library_config`,
+which either takes a whole library config (``--policy.library_config=PATH``: a
+``config.json``, a ``save_pretrained`` directory or a release name, saved into the
+checkpoint as ``library``) or maps the command-line shortcuts onto one (the preset by
+``DISCConfig.from_preset``, ``d_model`` ... onto ``hyper.*``, ``target_*`` onto
+``target.*``, ``text_*`` onto ``text.*``), and lets the library validate it. The observation layout comes from the dataset's (or the
 environment's) features, which LeRobot writes into ``input_features`` /
 ``output_features`` before the policy is built.
 
@@ -55,6 +56,13 @@ def camera_name(feature: str) -> str | None:
     return None
 
 
+#: The plugin fields a ``library_config`` decides instead (they must stay unset with it).
+_LIBRARY_SHORTCUTS = (
+    "d_model", "num_heads", "win_layers", "num_steps", "win_self_attention",
+    "target_hidden", "target_depth", "target_activation", "text_encoder_path",
+    "state_proj_dim", "pretrained_backbone_weights",
+)  # fmt: skip
+
 #: How :meth:`DISCPolicy.select_action` turns chunks into one action per step:
 #: ``"ensemble"`` = temporal ensembling over the last ``horizon`` chunks (the
 #: library's evaluation default), ``"first"`` = each new chunk's first action.
@@ -99,6 +107,14 @@ class DISCConfig(PreTrainedConfig):
             scales, embeddings and queries get no weight decay, as in the library.
         scheduler_warmup_steps: linear warm-up before the cosine decay to zero
             over the run (the library's schedule).
+        library_config: the model as a library :class:`disc_modules.DISCConfig`
+            instead of the fields above: a ``config.json`` (``DISCConfig.to_json``), a
+            ``save_pretrained`` directory or a release name (e.g.
+            ``metaworld-ml45-state``). Read once, into ``library``; the features still
+            decide the observation keys and the action width, and the preset and
+            override fields must stay unset.
+        library: the library config the policy is built from when set (its dict, as
+            a checkpoint's ``config.json`` saves it); filled from ``library_config``.
     """
 
     n_obs_steps: int = 1
@@ -141,9 +157,15 @@ class DISCConfig(PreTrainedConfig):
     optimizer_grad_clip_norm: float = 1.0
     scheduler_warmup_steps: int = 500
 
+    library_config: str | None = None
+    library: dict | None = None
+
     def __post_init__(self) -> None:
         super().__post_init__()
         from disc_modules.presets import PRESETS
+
+        if self.library_config is not None:
+            self._read_library_config()
 
         if self.preset not in PRESETS:
             raise ValueError(
@@ -161,6 +183,35 @@ class DISCConfig(PreTrainedConfig):
             raise ValueError(
                 f"DISCConfig.chunk_mode must be one of {CHUNK_MODES}, got {self.chunk_mode!r}."
             )
+
+    def _read_library_config(self) -> None:
+        """Take the whole model from a library ``DISCConfig`` (``library_config``): its
+        contents go to ``library`` (what a checkpoint saves), and the fields it decides
+        (horizon, ensembling decay, text encoder) are set from it."""
+        from disc_modules.configuration import config_from_json
+        from disc_modules.pretrained import CONFIG_NAME, resolve_pretrained
+
+        path = resolve_pretrained(self.library_config)
+        if path.is_dir():
+            path = path / CONFIG_NAME
+        library = config_from_json(path.read_text())
+        if library.policy != "disc":
+            raise ValueError(
+                f"DISCConfig.library_config: {path} describes a {library.policy!r} policy; "
+                "give a DISC config (DISCConfig.to_json, or a save_pretrained directory)."
+            )
+        shortcuts = [name for name in _LIBRARY_SHORTCUTS if getattr(self, name) is not None]
+        if shortcuts:
+            raise ValueError(
+                f"DISCConfig.library_config gives the whole model; drop "
+                f"{', '.join('--policy.' + n for n in shortcuts)} (or edit the library config)."
+            )
+        self.horizon = library.horizon
+        self.ensemble_decay = library.ensemble_decay
+        self.text_encoder_path = library.text.model
+        self.text_max_length = library.text.max_length
+        self.library = {"policy": library.policy, **library.to_dict()}
+        self.library_config = None  # read once: a checkpoint carries ``library`` itself
 
     # ------------------------------------------------------------ LeRobot hooks
     @property

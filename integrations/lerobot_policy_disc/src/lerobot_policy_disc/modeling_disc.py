@@ -82,8 +82,10 @@ def camera_key(name: str) -> NestedKey:
 def library_config(config: DISCConfig, task_dim: int = PACKAGED_TEXT_DIM) -> LibraryConfig:
     """The library's :class:`disc_modules.DISCConfig` this plugin config describes.
 
-    The plugin's fields are LeRobot's command-line view of the library config, not a
-    second definition: the preset (``DISCConfig.from_preset``), the hypernetwork
+    Either the library config the plugin wraps (``config.library``, from
+    ``--policy.library_config``), with its observation keys and action width set from the
+    features, or the one the command-line shortcuts describe: the preset
+    (``DISCConfig.from_preset``), the hypernetwork
     overrides (``hyper.d_model``, ...), the target (``target.hidden``, ...), the text
     encoder (``text.model``, ``text.max_length``), the ensembling decay, and an
     observation encoder read from the features. The library validates the result, so a
@@ -96,6 +98,16 @@ def library_config(config: DISCConfig, task_dim: int = PACKAGED_TEXT_DIM) -> Lib
     Raises:
         disc_modules.ConfigError: a value the library refuses (named by its field).
     """
+    state_dim = config.state_dim
+    if config.library is not None:  # the whole model given as a library config
+        library = LibraryConfig.from_dict(config.library)
+        obs = dataclasses.replace(
+            library.obs,
+            image_keys=tuple(camera_key(name) for name in config.cameras.values()),
+            state_key=STATE_KEY if state_dim is not None else None,
+            state_dim=state_dim or 1,
+        )
+        return dataclasses.replace(library, obs=obs, action_dim=config.action_dim)
     base_target = preset_sizes(config.preset)[1]
     target = dataclasses.replace(
         base_target,
@@ -114,7 +126,6 @@ def library_config(config: DISCConfig, task_dim: int = PACKAGED_TEXT_DIM) -> Lib
         for field in ("d_model", "num_heads", "win_layers", "num_steps", "win_self_attention")
         if getattr(config, field) is not None
     }
-    state_dim = config.state_dim
     obs = ObsEncoderConfig(
         image_keys=tuple(camera_key(name) for name in config.cameras.values()),
         state_key=STATE_KEY if state_dim is not None else None,
