@@ -191,3 +191,26 @@ def test_a_study_summary_records_how_it_was_made(name):
     assert summary["command"] == f"python -m disc_modules.experiments.study table {name}"
     for key in ("git_commit", "machine", "utc_time"):
         assert summary[key], key
+
+
+def test_the_wording_section_pools_category_success_over_seeds(fake, monkeypatch):
+    """Episode k of a task used novel string k mod 8: per category, the pooled successes."""
+    from disc_modules.experiments.data.novel_wording import novel_categories
+    from disc_modules.experiments.study import study as study_module
+
+    monkeypatch.setattr(study_module, "RESULTS", fake / "results")
+    monkeypatch.setattr(study_module, "ROOT", fake)
+    task = "drawer-open"
+    labels = novel_categories(task)  # the category of each of the 8 strings
+    study = Study("s", "q?", (RunSpec("a", "fake"), RunSpec("b", "fake")),
+                  wording=(("both", ("a", "b")), ("missing", ("a", "zz"))))  # fmt: skip
+    for name, outcomes in (("a", [1] * 8), ("b", [int(c == "noun") for c in labels])):
+        path = study.record_path(name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        record = {"instructions": {"evaluated_on": "novel"},
+                  "per_task": {task: {"outcomes": outcomes}}}  # fmt: skip
+        path.write_text(json.dumps(record))
+    page, _ = study.render(say=_quiet)
+    # a: all 8 succeed; b: only the two noun strings -> noun 4/4, every other 2/4
+    assert "| both | 2 | 50.0 | 100.0 | 50.0 | 50.0 |" in page
+    assert "| missing | not run yet |" in page

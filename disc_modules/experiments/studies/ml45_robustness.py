@@ -168,4 +168,11 @@ STUDY = Study(
                    _paraphrase("octo", OCTO_SEEDS, evaluated="canonical"),
                    ("Octo-style mean pooling, canonical", "Octo-style token features, canonical")),
     ),
+    wording=(
+        ("DISC, mean pooling", _pm("novel")),
+        ("DISC, mean pooling + word dropout", _wd("novel")),
+        ("Octo-style, mean pooling", _octo_pm("novel")),
+        ("DISC, token features (paraphrase study)", _paraphrase("win_only")),
+        ("Octo-style, token features (paraphrase study)", _paraphrase("octo")),
+    ),
 )  # fmt: skip

@@ -55,12 +55,17 @@ class Study:
         question: one line: what it asks.
         cells: the runs.
         comparisons: what the table reports.
+        wording: labelled groups of runs evaluated on the novel wording
+            (``--instructions novel``), one run per seed: the page adds their success
+            per wording category (verb, object noun, structure, added clause), pooled
+            over the seeds.
     """
 
     name: str
     question: str
     cells: tuple[RunSpec, ...]
     comparisons: tuple[Comparison, ...] = ()
+    wording: tuple[tuple[str, tuple[str, ...]], ...] = ()
 
     def __post_init__(self):
         names = [c.name for c in self.cells]
@@ -200,6 +205,7 @@ class Study:
                     "comparison": comp.name,
                 }
             say(f"[{self.name}] {comp.name}: {text or cell[0]}")
+        page_wording = self._wording_rows()
         page = [
             f"# {self.name}",
             "",
@@ -215,6 +221,7 @@ class Study:
             "|---|---|---|---|---|",
             *rows,
             "",
+            *page_wording,
             "## Cells",
             "",
             *(
@@ -226,6 +233,38 @@ class Study:
         summary = {"study": self.name, "question": self.question, "headline": headline,
                    "page": f"{self.name}/README.md"}  # fmt: skip
         return "\n".join(page), summary
+
+    def _wording_rows(self) -> list[str]:
+        """The per-category section of the page (``[]`` without :attr:`wording`)."""
+        from disc_modules.experiments.data.novel_wording import CATEGORIES, category_success
+
+        if not self.wording:
+            return []
+        rows = []
+        for label, entries in self.wording:
+            paths = [self._resolve(e) for e in entries]
+            if not all(p.is_file() for p in paths):
+                rows.append(f"| {label} | not run yet |" + " |" * len(CATEGORIES))
+                continue
+            hits = {c: [0, 0] for c in CATEGORIES}  # successes, episodes
+            for path in paths:
+                for c, v in category_success(json.loads(path.read_text())).items():
+                    hits[c][0] += round(v["success"] * v["episodes"])
+                    hits[c][1] += v["episodes"]
+            seeds = len(paths)
+            cells = " | ".join(f"{100 * k / n:.1f}" if n else "-" for k, n in hits.values())
+            rows.append(f"| {label} | {seeds} | {cells} |")
+        return [
+            "## Novel wording, success per category",
+            "",
+            "Pooled over the runs' seeds (episode `k` of a task used its novel string "
+            "`k mod 8`; `disc_modules/experiments/data/novel_wording.py`).",
+            "",
+            "| runs | seeds | " + " | ".join(CATEGORIES) + " |",
+            "|---|---|" + "---|" * len(CATEGORIES),
+            *rows,
+            "",
+        ]
 
 
 def write_results_index(studies) -> Path:
