@@ -214,3 +214,18 @@ def test_the_wording_section_pools_category_success_over_seeds(fake, monkeypatch
     # a: all 8 succeed; b: only the two noun strings -> noun 4/4, every other 2/4
     assert "| both | 2 | 50.0 | 100.0 | 50.0 | 50.0 |" in page
     assert "| missing | not run yet |" in page
+
+
+def test_the_figure_plots_the_bars_whose_records_exist(fake, monkeypatch):
+    from disc_modules.experiments.study import study as study_module
+
+    monkeypatch.setattr(study_module, "RESULTS", fake / "results")
+    monkeypatch.setattr(study_module, "ROOT", fake)
+    study = Study("s", "q?", (RunSpec("a", "fake"),),
+                  bars=(("policy", (("canonical", ("a",)), ("novel", ("zz",)))),))  # fmt: skip
+    path = study.record_path("a")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"per_task": {"reach": {"outcomes": [1, 0, 1, 1]}}}))
+    out = study.write_figure(fake / "figure.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "![s](figure.png)" in study.render(say=_quiet)[0]

@@ -118,6 +118,8 @@ def _octo_pm(wording: str, seeds=OCTO_SEEDS) -> tuple[str, ...]:
     return _pm(wording, seeds, "octo_pm")
 
 
+_WORDINGS = (("canonical", "canonical"), ("same-style held-out", "heldout"), ("novel", "novel"))
+
 STUDY = Study(
     name="ml45_robustness",
     question="On ML45 (state), does paraphrase training with mean-pooled sentence features "
@@ -167,6 +169,18 @@ STUDY = Study(
         Comparison("octo_pooled_vs_tokens_canonical", _octo_pm("canonical"),
                    _paraphrase("octo", OCTO_SEEDS, evaluated="canonical"),
                    ("Octo-style mean pooling, canonical", "Octo-style token features, canonical")),
+    ),
+    bars=(
+        ("DISC, token features", (("canonical", _paraphrase("win_only", evaluated="canonical")),
+                                  ("same-style held-out", _paraphrase("win_only", evaluated="heldout")),
+                                  ("novel", _paraphrase("win_only")))),
+        ("DISC, mean pooling", tuple((w, _pm(k)) for w, k in _WORDINGS)),
+        ("DISC, + word dropout", tuple((w, _wd(k)) for w, k in _WORDINGS)),
+        ("Octo-style, token features", (("canonical", _paraphrase("octo", evaluated="canonical")),
+                                        ("same-style held-out", _paraphrase("octo", evaluated="heldout")),
+                                        ("novel", _paraphrase("octo")))),
+        ("Octo-style, mean pooling", (("canonical", _octo_pm("canonical")),
+                                      ("novel", _octo_pm("novel")))),
     ),
     wording=(
         ("DISC, mean pooling", _pm("novel")),

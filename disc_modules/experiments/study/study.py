@@ -59,6 +59,10 @@ class Study:
             (``--instructions novel``), one run per seed: the page adds their success
             per wording category (verb, object noun, structure, added clause), pooled
             over the seeds.
+        bars: the study's figure, ``figure.png``: per group (e.g. a policy), one bar
+            per labelled list of runs (e.g. an instruction set), each the success pooled
+            over its seeds with a 95% bootstrap interval; groups or bars whose records
+            are missing are left out.
     """
 
     name: str
@@ -66,6 +70,7 @@ class Study:
     cells: tuple[RunSpec, ...]
     comparisons: tuple[Comparison, ...] = ()
     wording: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    bars: tuple[tuple[str, tuple[tuple[str, tuple[str, ...]], ...]], ...] = ()
 
     def __post_init__(self):
         names = [c.name for c in self.cells]
@@ -148,6 +153,8 @@ class Study:
         info = provenance()  # before anything is written: the tree as the table read it
         self.folder.mkdir(parents=True, exist_ok=True)
         page, summary = self.render(write=True, say=say)
+        if self.bars:
+            self.write_figure(self.folder / "figure.png")
         summary = {**info, **summary}
         atomic_write_text(self.folder / "README.md", page)
         atomic_write_text(self.folder / "summary.json", json.dumps(summary, indent=2) + "\n")
@@ -222,6 +229,7 @@ class Study:
             *rows,
             "",
             *page_wording,
+            *([f"![{self.name}](figure.png)", ""] if self.bars else []),
             "## Cells",
             "",
             *(
@@ -233,6 +241,47 @@ class Study:
         summary = {"study": self.name, "question": self.question, "headline": headline,
                    "page": f"{self.name}/README.md"}  # fmt: skip
         return "\n".join(page), summary
+
+    def write_figure(self, path: Path) -> Path:
+        """Plot :attr:`bars` to ``path`` (grouped bars with 95% intervals)."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from disc_modules.experiments.stats import pooled_interval
+
+        series: dict[str, dict[str, dict]] = {}  # bar label -> group -> interval
+        groups = []
+        for group, bars in self.bars:
+            for label, entries in bars:
+                paths = [self._resolve(e) for e in entries]
+                if paths and all(p.is_file() for p in paths):
+                    records = [json.loads(p.read_text()) for p in paths]
+                    series.setdefault(label, {})[group] = pooled_interval(records)
+                    if group not in groups:
+                        groups.append(group)
+        fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(groups)), 3.6))
+        width = 0.8 / max(1, len(series))
+        for i, (label, by_group) in enumerate(series.items()):
+            xs = [g + (i - (len(series) - 1) / 2) * width for g in range(len(groups))]
+            means = [100 * by_group[g]["mean"] if g in by_group else 0 for g in groups]
+            err = [
+                [100 * (by_group[g]["mean"] - by_group[g]["ci95"][0]) if g in by_group else 0
+                 for g in groups],
+                [100 * (by_group[g]["ci95"][1] - by_group[g]["mean"]) if g in by_group else 0
+                 for g in groups],
+            ]  # fmt: skip
+            ax.bar(xs, means, width, yerr=err, capsize=2, label=label)
+        ax.set_xticks(range(len(groups)), groups, fontsize=8)
+        ax.set_ylabel("success, % (95% CI)")
+        ax.set_ylim(50, 100)
+        ax.legend(fontsize=8, ncol=max(1, len(series)), loc="lower center",
+                  bbox_to_anchor=(0.5, 1.0), frameon=False)  # fmt: skip
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return path
 
     def _wording_rows(self) -> list[str]:
         """The per-category section of the page (``[]`` without :attr:`wording`)."""
