@@ -8,8 +8,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 MAX_TREE_BYTES = 30 * 2**20
 MAX_FILE_BYTES = 5 * 10**6
-#: the release checkpoints (disc_modules/release/) are the only policy files in git
+#: the release checkpoints (disc_modules/release/) are the only trained policy files in git
 MAX_POLICY_BYTES = 15 * 2**20
+#: besides them, tiny untrained fixtures that test the real loading code on small files
+#: (tests/data/format1/: files written by an earlier revision, for the migration)
+FIXTURE_DIR, MAX_FIXTURE_BYTES = "tests/data/", 2 * 2**20
 
 
 def tracked_sizes(root: Path = ROOT) -> dict[str, int]:
@@ -38,6 +41,10 @@ def test_tracked_tree_is_under_30_mib_and_no_file_over_5_mb():
 def test_policy_files_are_only_the_release_checkpoints():
     sizes = tracked_sizes()
     weights = {n: s for n, s in sizes.items() if n.endswith((".safetensors", ".pt", ".pth"))}
-    stray = sorted(n for n in weights if not n.startswith("disc_modules/release/"))
+    fixtures = {n: s for n, s in weights.items() if n.startswith(FIXTURE_DIR)}
+    stray = sorted(
+        n for n in weights if not n.startswith("disc_modules/release/") and n not in fixtures
+    )
     assert not stray, f"policy files outside disc_modules/release/ are tracked: {stray[:5]}"
-    assert sum(weights.values()) <= MAX_POLICY_BYTES
+    assert sum(fixtures.values()) <= MAX_FIXTURE_BYTES, f"test fixtures too large: {fixtures}"
+    assert sum(weights.values()) - sum(fixtures.values()) <= MAX_POLICY_BYTES
