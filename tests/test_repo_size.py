@@ -10,8 +10,8 @@ MAX_TREE_BYTES = 30 * 2**20
 MAX_FILE_BYTES = 5 * 10**6
 #: the release checkpoints (disc_modules/release/) are the only trained policy files in git
 MAX_POLICY_BYTES = 15 * 2**20
-#: besides them, tiny untrained fixtures that test the real loading code on small files
-#: (tests/data/format1/: files written by an earlier revision, for the migration)
+#: besides them, small test fixtures (.safetensors) under tests/data/
+#: (tests/data/format1/: the action chunks the last format-1 code computed)
 FIXTURE_DIR, MAX_FIXTURE_BYTES = "tests/data/", 2 * 2**20
 
 
