@@ -176,14 +176,14 @@ def measure_one(name: str, args) -> dict:
     from disc_modules.experiments.envs.metaworld import metaworld_tasks, task_instruction
     from disc_modules.experiments.train.trainer import BCTrainer, TrainConfig
     from disc_modules.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, INSTRUCTION_KEY, STATE_KEY
-    from disc_modules.language import FrozenTextEncoder
+    from disc_modules.language import FrozenTextEncoder, TextEncoderConfig
     from disc_modules.policies import build_policy, count_trainable
     from disc_modules.presets import libero_obs_config, metaworld_obs_config
 
     torch.manual_seed(0)
     device = torch.device(args.device)
     tasks = [task_instruction(t) for t in metaworld_tasks("ml45_train")]
-    text = FrozenTextEncoder.from_config()
+    text = FrozenTextEncoder.from_config(TextEncoderConfig(pooling=args.text_pooling))
     text.encode(tasks)
     obs_cfg, action_dim = (
         (metaworld_obs_config(), 4) if args.obs == "state" else (libero_obs_config(), 7)
@@ -220,7 +220,7 @@ def measure_one(name: str, args) -> dict:
 
             config = policy_config(
                 "disc", action_dim=action_dim, obs=obs_cfg, preset=args.preset, width=width,
-                num_steps=args.num_steps,
+                num_steps=args.num_steps, text=TextEncoderConfig(pooling=args.text_pooling),
             )  # fmt: skip
             policy = policy_from_config(config, text).to(device)
         else:
@@ -415,6 +415,11 @@ def main(argv=None) -> dict:
         help="training-step precision on CUDA: bf16 autocast (the trainer's default) or fp32; "
         "CPU steps run fp32 either way, as in the trainer",
     )
+    parser.add_argument(
+        "--text-pooling", default="tokens", choices=["tokens", "mean"],
+        help="instruction features: the encoder's token features (the recipes' default) or "
+        "one mean-pooled sentence vector (--text-pooling mean, as the robustness studies train)",
+    )  # fmt: skip
     parser.add_argument("--tiny", action="store_true", help="tiny models, batch 32 (tests)")
     parser.add_argument(
         "--results",
@@ -455,7 +460,7 @@ def main(argv=None) -> dict:
         "--device", args.device, "--preset", args.preset, "--obs", args.obs,
         "--batch-size", str(args.batch_size), "--steps", str(args.steps),
         "--per-sample-steps", str(args.per_sample_steps), "--image-size", str(args.image_size),
-        "--dtype", args.dtype,
+        "--dtype", args.dtype, "--text-pooling", args.text_pooling,
     ]  # fmt: skip
     if args.tiny:
         child_argv.append("--tiny")
@@ -508,6 +513,7 @@ def main(argv=None) -> dict:
         "obs": args.obs,
         "batch_size": args.batch_size,
         "dtype": args.dtype,
+        "text_pooling": args.text_pooling,
         "num_tasks": 45,
         "seed": 0,
         "rows": rows,
