@@ -50,10 +50,22 @@ OCTO = {
 WORD_DROPOUT = {**TRAIN, "word_dropout": 0.2}
 WD_SEEDS = (0, 1, 2)
 
+#: the same DISC at Octo-style's training minutes. One Octo-style step (width 104, pooled
+#: features) costs 2.27x a WIN-only DISC step in one run of ``python benchmarks/throughput.py
+#: --device cpu --preset cpu --configs disc/grouped_k8 octo film --refinement-steps 0
+#: --text-pooling mean --threads 1 --steps 30`` (``THROUGHPUT``; step times scaled by each
+#: process's own matmul rate, since the shared machine's load differs between processes),
+#: and the study's own training times give 2.0x (Octo-style 2,470-3,010 s, DISC 1,230-1,515
+#: s for 10,000 steps). DISC gets the smaller, 2.0x: 20,000 steps against Octo-style's 10,000.
+THROUGHPUT = "results/ml45_robustness/throughput_cpu_mean.json"
+EQUAL_TIME_STEPS = 20000
+WD_EQUAL_TIME = {**WORD_DROPOUT, "steps": EQUAL_TIME_STEPS}
+
 
 def _cells():
     yield from _disc_cells()
     yield from _disc_cells("wd", WORD_DROPOUT, WD_SEEDS)
+    yield from _disc_cells("wd20k", WD_EQUAL_TIME, WD_SEEDS)
     for seed in OCTO_SEEDS:
         out = f"runs/ml45_robust/octo_pm_seed{seed}"
         yield RunSpec(f"octo_pm_seed{seed}", "bc_metaworld", {**OCTO, "seed": seed, "out_dir": out})
@@ -114,6 +126,10 @@ def _wd(wording: str, seeds=WD_SEEDS) -> tuple[str, ...]:
     return _pm(wording, seeds, "wd")
 
 
+def _wd20k(wording: str, seeds=WD_SEEDS) -> tuple[str, ...]:
+    return _pm(wording, seeds, "wd20k")
+
+
 def _octo_pm(wording: str, seeds=OCTO_SEEDS) -> tuple[str, ...]:
     return _pm(wording, seeds, "octo_pm")
 
@@ -132,6 +148,16 @@ STUDY = Study(
                    ("novel wording", "canonical"), headline=True),
         Comparison("wd_heldout_vs_canonical", _wd("heldout"), _wd("canonical"),
                    ("same-style held-out", "canonical")),
+        # at equal training minutes (Octo-style's 10,000 steps = DISC's 20,000)
+        Comparison("wd20k_vs_octo_pooled_novel", _wd20k("novel"), _octo_pm("novel"),
+                   ("DISC + word dropout, 20,000 steps, novel", "Octo-style mean pooling, novel")),
+        Comparison("wd20k_vs_octo_pooled_canonical", _wd20k("canonical"), _octo_pm("canonical"),
+                   ("DISC + word dropout, 20,000 steps, canonical",
+                    "Octo-style mean pooling, canonical")),
+        Comparison("wd20k_novel_vs_canonical", _wd20k("novel"), _wd20k("canonical"),
+                   ("20,000 steps: novel wording", "canonical")),
+        Comparison("wd20k_vs_wd_novel", _wd20k("novel"), _wd("novel"),
+                   ("DISC + word dropout, 20,000 steps, novel", "10,000 steps, novel")),
         # which change bought what (novel wording, then canonical)
         Comparison("vs_tokens_novel", _pm("novel"), _paraphrase("win_only"),
                    ("mean pooling, novel", "token features, novel")),
@@ -176,6 +202,7 @@ STUDY = Study(
                                   ("novel", _paraphrase("win_only")))),
         ("DISC, mean pooling", tuple((w, _pm(k)) for w, k in _WORDINGS)),
         ("DISC, + word dropout", tuple((w, _wd(k)) for w, k in _WORDINGS)),
+        ("DISC, + word dropout, 20,000 steps", tuple((w, _wd20k(k)) for w, k in _WORDINGS)),
         ("Octo-style, token features", (("canonical", _paraphrase("octo", evaluated="canonical")),
                                         ("same-style held-out", _paraphrase("octo", evaluated="heldout")),
                                         ("novel", _paraphrase("octo")))),
@@ -185,6 +212,7 @@ STUDY = Study(
     wording=(
         ("DISC, mean pooling", _pm("novel")),
         ("DISC, mean pooling + word dropout", _wd("novel")),
+        ("DISC, mean pooling + word dropout, 20,000 steps", _wd20k("novel")),
         ("Octo-style, mean pooling", _octo_pm("novel")),
         ("DISC, token features (paraphrase study)", _paraphrase("win_only")),
         ("Octo-style, token features (paraphrase study)", _paraphrase("octo")),
