@@ -229,3 +229,41 @@ def test_the_figure_plots_the_bars_whose_records_exist(fake, monkeypatch):
     out = study.write_figure(fake / "figure.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "![s](figure.png)" in study.render(say=_quiet)[0]
+
+
+@pytest.mark.parametrize("name", STUDIES)
+def test_every_committed_record_is_its_cells_run(name):
+    """A spec edit that no longer describes the committed runs is caught here, not by a
+    study that reruns (or refuses to overwrite) cells nobody meant to change."""
+    from disc_modules.experiments.study.run import reusable_record
+
+    study = load_study(name)
+    records: dict[str, dict] = {}
+    checked = 0
+    for cell in study.cells:
+        record, differences = reusable_record(cell, study.record_path(cell.name), records)
+        if record is None:
+            assert not differences, f"{cell.name}: {differences}"
+            continue
+        assert not differences, f"{name}/{cell.name}: {differences}"
+        records[cell.name] = record
+        checked += 1
+    assert checked, f"{name} has no committed record"
+
+
+def test_the_paraphrase_study_sizes_baselines_to_disc_and_samples_dp_alike():
+    from disc_modules.experiments.studies import ml45_paraphrases
+    from disc_modules.policies import matched_sizes
+
+    sizes = matched_sizes("cpu", "metaworld_state")
+    for variant, settings in ml45_paraphrases.VARIANTS.items():
+        if "width" in settings:
+            assert settings["width"] == sizes[settings["policy"]][0], variant
+    dp_cells = [c for c in ml45_paraphrases.STUDY.cells if c.name.startswith("dp_")]
+    assert dp_cells and all(c.settings["dp_inference_steps"] == 10 for c in dp_cells)
+    # seed 0's canonical-trained runs are another study's records, read, never rerun here
+    assert "win_only_canonical_seed0" not in {c.name for c in ml45_paraphrases.STUDY.cells}
+    assert ml45_paraphrases.runs("win_only", "canonical", seeds=(0, 1)) == (
+        "results/metaworld_ml45_state_refinement/win_only.json",
+        "win_only_canonical_seed1",
+    )

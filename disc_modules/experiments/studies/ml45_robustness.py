@@ -7,16 +7,10 @@ and Octo-style trained with the same pooled features.
 
 from __future__ import annotations
 
+from disc_modules.experiments.studies import ml45_paraphrases
 from disc_modules.experiments.study import Comparison, RunSpec, Study
 
 SEEDS = (0, 1, 2)
-#: the paraphrase study's records, per training seed (read, not run, here)
-PARAPHRASE_RECORDS = {
-    0: "results/metaworld_ml45_state_paraphrases",
-    1: "results/metaworld_ml45_state_paraphrases_seed1",
-    2: "results/metaworld_ml45_state_paraphrases_seed2",
-}
-
 #: the training cell: the paraphrase study's WIN-only DISC (cpu preset, 10,000 steps),
 #: paraphrase-trained, with mean-pooled sentence features
 TRAIN = {
@@ -109,10 +103,10 @@ def _disc_cells(prefix: str = "pm", train: dict = TRAIN, seeds=SEEDS):
 
 
 def _paraphrase(variant: str, seeds=SEEDS, evaluated: str = "novel") -> tuple[str, ...]:
-    suffix = "" if evaluated == "canonical" else f"_{evaluated}"
-    return tuple(
-        f"{PARAPHRASE_RECORDS[s]}/{variant}_trained_paraphrases{suffix}.json" for s in seeds
-    )
+    """The paraphrase-trained runs of the paraphrase study (``ml45_paraphrases``)."""
+    folder = "results/ml45_paraphrases/runs"
+    cells = ml45_paraphrases.runs(variant, "paraphrases", evaluated, seeds)
+    return tuple(f"{folder}/{c}.json" for c in cells)
 
 
 def _pm(wording: str, seeds=SEEDS, prefix: str = "pm") -> tuple[str, ...]:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from disc_modules.experiments.cli import device_type, recipe_args
+from disc_modules.experiments.records import recorded_preset
 from disc_modules.policy_file import policy_revision
 
 __all__ = [
@@ -184,6 +185,9 @@ class RunSpec:
             was = done.get(key, defaults[key])
             if key == "device":
                 same = device_type(was) == device_type(now)
+            elif key == "preset" and now != "auto" and not done.get("eval_only"):
+                # an older record may say ``auto``: compare the sizes it resolved to
+                same = recorded_preset(record) == now
             elif key == "tasks" and isinstance(was, list) and isinstance(now, list):
                 same = sorted(was) == sorted(now)
             else:
