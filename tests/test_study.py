@@ -163,6 +163,9 @@ def test_the_committed_study_pages_are_what_the_generator_writes(name):
     assert page.read_text() == study.render(say=_quiet)[0], (
         f"results/{name}/README.md is stale: run python -m disc_modules.experiments.study table {name}"
     )
+    assert (study.folder / "cells.md").read_text() == study.render_cells(), (
+        f"results/{name}/cells.md is stale: run python -m disc_modules.experiments.study table {name}"
+    )
 
 
 def test_the_command_names_an_unknown_study():
