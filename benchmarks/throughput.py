@@ -163,6 +163,15 @@ def _timed(fn, steps: int, device: torch.device) -> float:
     return statistics.median(times)
 
 
+def disc_num_steps(args) -> int:
+    """DISC's refinement steps in a row: ``--refinement-steps``' T for those rows, else the
+    default of every entry point at the preset (0, WIN only, at the CPU presets; 1 at paper:
+    :func:`disc_modules.presets.default_num_steps`)."""
+    from disc_modules.presets import default_num_steps
+
+    return args.num_steps if args.num_steps is not None else default_num_steps(args.preset)
+
+
 def autocast_dtype(args, device: torch.device) -> torch.dtype:
     """The dtype the training steps run at: bf16 autocast on CUDA with ``--dtype bf16``
     (the trainer's ``TrainConfig.amp``), fp32 otherwise (the trainer autocasts on CUDA only)."""
@@ -215,12 +224,12 @@ def measure_one(name: str, args) -> dict:
     width = args.widths.get(family)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        if family == "disc" and args.num_steps is not None:  # a --refinement-steps row
+        if family == "disc":  # T: a --refinement-steps row's, else the entry points' default
             from disc_modules.policy_configs import policy_config, policy_from_config
 
             config = policy_config(
                 "disc", action_dim=action_dim, obs=obs_cfg, preset=args.preset, width=width,
-                num_steps=args.num_steps, text=TextEncoderConfig(pooling=args.text_pooling),
+                num_steps=disc_num_steps(args), text=TextEncoderConfig(pooling=args.text_pooling),
             )  # fmt: skip
             policy = policy_from_config(config, text).to(device)
         else:
@@ -239,6 +248,8 @@ def measure_one(name: str, args) -> dict:
         "autocast": str(dtype).removeprefix("torch."),
         "matmul_dtype": str(dtype).removeprefix("torch."),
     }
+    if family == "disc":
+        row["num_steps"] = disc_num_steps(args)
     if family == "target":
         return {**row, **_measure_target(name, policy, args, device, rate)}
     if family == "disc":
@@ -371,7 +382,11 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda"
     )
-    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="DISC size preset")
+    parser.add_argument(
+        "--preset", default="cpu_g4", choices=sorted(PRESETS),
+        help="DISC size preset (default: cpu_g4, the ML45 recipe's on a CPU); DISC rows run "
+        "its default T (0 at the CPU presets, 1 at paper) unless --refinement-steps names one",
+    )  # fmt: skip
     parser.add_argument(
         "--obs", default="state", choices=["state", "libero"], help="observation layout"
     )

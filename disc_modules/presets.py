@@ -17,6 +17,8 @@ __all__ = [
     "Preset",
     "PRESETS",
     "resolve_preset",
+    "default_num_steps",
+    "RECORDED_DEFAULT_NUM_STEPS",
     "runner_device",
     "build_disc_policy",
     "libero_obs_config",
@@ -72,6 +74,39 @@ def resolve_preset(preset: str, on_cuda: bool, cpu_default: str = "cpu_g4") -> s
     if preset not in PRESETS:
         raise ValueError(f"Unknown preset {preset!r}; choose auto or one of {list(PRESETS)}.")
     return preset
+
+
+#: what a results record with no refinement-step count (``num_steps: None``) ran: every
+#: preset's own T = 1, the default of every entry point until the recipes began to record
+#: the resolved count (:func:`default_num_steps`)
+RECORDED_DEFAULT_NUM_STEPS = 1
+
+
+def default_num_steps(preset: str) -> int:
+    """The refinement steps T a training entry point uses when none is given: 0 (WIN only)
+    at the CPU presets, the preset's own (T = 1, the authors') at ``paper``.
+
+    The one rule of every entry point (``bc_metaworld``, ``bc_shared_scene``,
+    ``bc_libero``, ``benchmarks/throughput.py``, the LeRobot plugin). Measured at equal
+    training minutes on this 2-core CPU, 3 seeds each: on ML45 (state, ``cpu_g4``) WIN
+    only at 30,000 steps is level with T = 1 at 20,000 (+0.5 [-0.1, +1.2] points) in 0.29x
+    the training minutes (20.6 against 71.0 min); on the shared scene (``cpu``) WIN only
+    at 9,000 steps beats T = 1 at 3,000 by +23.7 points (docs/architecture/refinement.md,
+    docs/shared_scene/win_only.md). The preset
+    definitions keep T = 1 (:data:`PRESETS`), so a preset still names the authors' model
+    and its trainable count, which the baselines' widths are matched to.
+
+    Raises:
+        ValueError: ``preset`` is not a key of :data:`PRESETS`.
+
+    Examples:
+        >>> from disc_modules.presets import default_num_steps
+        >>> default_num_steps("cpu_g4"), default_num_steps("cpu"), default_num_steps("paper")
+        (0, 0, 1)
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"Unknown preset {preset!r}; choose one of {sorted(PRESETS)}.")
+    return PRESETS[preset].hyper.num_steps if preset == "paper" else 0
 
 
 def runner_device(preset: str) -> str:

@@ -51,7 +51,8 @@ RECIPE = Path(__file__).resolve().parent / "bc_metaworld.py"
 #: variant -> bc_metaworld.py flags that define it
 VARIANTS: dict[str, list[str]] = {
     "win_only": ["--num-steps", "0"],
-    "t1_sigmoid": [],  # the preset's own settings: bc_metaworld.py's default run
+    # the preset's own hypernetwork, T = 1 named (bc_metaworld.py's default is WIN only now)
+    "t1_sigmoid": ["--num-steps", "1"],
     "t1_exp": ["--num-steps", "1", "--step-gate", "exp"],
     "t3_shared": ["--num-steps", "3", "--step-gate", "exp", "--share-steps"],
     "t3_separate": ["--num-steps", "3", "--step-gate", "exp"],

@@ -58,7 +58,12 @@ from disc_modules.io import PolicyFileError, file_sha256  # noqa: E402
 from disc_modules.language import FrozenTextEncoder, TextEncoderConfig, text_config_of  # noqa: E402
 from disc_modules.policies import policy_revision  # noqa: E402
 from disc_modules.policy_configs import policy_config, policy_from_config  # noqa: E402
-from disc_modules.presets import PRESETS, libero_obs_config, resolve_preset  # noqa: E402
+from disc_modules.presets import (  # noqa: E402
+    PRESETS,
+    default_num_steps,
+    libero_obs_config,
+    resolve_preset,
+)
 
 HOW_TO_GET_DATA = """No LIBERO demonstrations given (--hdf5-dir, or --dataset for a LeRobot dataset).
 The demo HDF5 files are not shipped by any package. Download the suite you want
@@ -234,7 +239,9 @@ def check_args(args: Args) -> None:
         # the sizes, not the word: `auto` meant `cpu` on a CPU before `cpu_g4`
         on_cuda = resolve_device(args.device).type == "cuda"
         settings["preset"] = resolve_preset(args.preset, on_cuda=on_cuda)
-        defaults = {**asdict(Args()), "policy_revision": 1}  # newer flags at defaults
+        if args.policy == "disc":  # a run directory from before the CPU default became WIN
+            settings["num_steps"] = default_num_steps(settings["preset"])  # only ran T = 1
+        defaults = {**asdict(Args()), "policy_revision": 1, "num_steps": 1}
         check_run_settings(args.out_dir, settings, defaults)
 
 
@@ -326,7 +333,12 @@ def run(args: Args, started: dict) -> dict | None:
                 preset=preset,
                 width=args.width,
                 text=text_config_of(text),
-                **({"task_dim": text.feature_dim} if args.policy == "disc" else {}),
+                # DISC: the entry points' default T (0 = WIN only at the CPU presets)
+                **(
+                    {"task_dim": text.feature_dim, "num_steps": default_num_steps(preset)}
+                    if args.policy == "disc"
+                    else {}
+                ),
             )
             policy = policy_from_config(policy_cfg, text)
         config = train_config_from(args, device)

@@ -74,6 +74,7 @@ from disc_modules.policies import policy_revision  # noqa: E402
 from disc_modules.policy_configs import policy_config, policy_from_config  # noqa: E402
 from disc_modules.presets import (  # noqa: E402
     PRESETS,
+    default_num_steps,
     metaworld_obs_config,
     resolve_preset,
 )
@@ -113,7 +114,11 @@ class Args:
         "model size: a preset of disc_modules.presets, or auto (paper on CUDA, cpu_g4 otherwise)",
         choices=["auto", *PRESETS],
     )
-    num_steps: int | None = arg(None, "refinement steps T (default: the preset's)")
+    num_steps: int | None = arg(
+        None,
+        "DISC refinement steps T (default: 0, WIN only, at the CPU presets; the preset's "
+        "T = 1 at paper: disc_modules.presets.default_num_steps); recorded as resolved",
+    )
     share_steps: bool = arg(False, "share one set of refinement blocks over the T steps")
     step_gate: str | None = arg(
         None, "refinement step-size gate (default: the preset's)", choices=["sigmoid", "exp"]
@@ -157,7 +162,11 @@ class Args:
     )
     #: 20,000 since seeds 0-2 at cpu_g4 pooled 96.1% against 93.8% at 10,000, and the whole
     #: default run took 52.5 min on a quiet 2-core CPU (docs/metaworld.md)
-    steps: int = arg(20_000, "training steps")
+    steps: int = arg(
+        30_000,
+        "training steps (30,000 WIN-only steps train in 0.29x the minutes of the earlier "
+        "default, T = 1 at 20,000, and score level with it on ML45)",
+    )
     batch_size: int = arg(256, "transitions per step")
     lr: float = arg(
         5e-4,
@@ -243,6 +252,15 @@ def run_preset(args: Args, device: torch.device) -> str:
     """The preset the run builds: ``--preset``, with ``auto`` resolved for ``device`` and the
     recipe's :attr:`Args.cpu_preset`."""
     return resolve_preset(args.preset, device.type == "cuda", type(args).cpu_preset)
+
+
+def resolve_num_steps(args: Args, device: torch.device) -> None:
+    """Set a DISC training run's ``--num-steps`` when not given: the entry points' default
+    T at the preset it builds (:func:`disc_modules.presets.default_num_steps`: 0, WIN only,
+    at the CPU presets). Resolved before anything is recorded, so the record and the run
+    directory hold the number itself (a record's ``None`` ran T = 1)."""
+    if args.policy == "disc" and args.num_steps is None and not args.eval_only:
+        args.num_steps = default_num_steps(run_preset(args, device))
 
 
 def make_policy(args: Args, text: FrozenTextEncoder, device: torch.device):
@@ -655,6 +673,7 @@ def main(argv=None, args_class: type = Args) -> dict:
     try:
         check_args(args, argv)
         device = resolve_device(args.device)
+        resolve_num_steps(args, device)
         if not args.eval_only:
             settings = {k: v for k, v in asdict(args).items() if k not in RUN_INDEPENDENT}
             # a run directory of an earlier definition of the policy is not resumed

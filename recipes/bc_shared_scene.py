@@ -57,6 +57,10 @@ class Args(bc_metaworld.Args):
         "cpu_g4 scored below cpu on this benchmark)",
         choices=["auto", *PRESETS],
     )
+    # WIN only (the default T at the CPU presets) at 9,000 steps: 94.7% over seeds 0-2, +23.7
+    # points over T = 1 at 3,000 steps in about the same minutes (docs/shared_scene/win_only.md)
+    steps: int = arg(9_000, "training steps")
+    warmup_steps: int = arg(300, "linear warm-up steps")
 
 
 def main(argv=None) -> dict:

@@ -43,7 +43,11 @@ from disc_modules.experiments.envs.metaworld import ML45_CATEGORIES, metaworld_t
 from disc_modules.experiments.envs.shared_scene import SHARED_SCENE_CATEGORIES  # noqa: E402
 from disc_modules.experiments.migrate import read_any_build  # noqa: E402
 from disc_modules.experiments.provenance import provenance, provenance_line  # noqa: E402
-from disc_modules.experiments.records import recorded_policy_file, recorded_preset  # noqa: E402
+from disc_modules.experiments.records import (  # noqa: E402
+    recorded_policy_file,
+    recorded_preset,
+    refinement_steps,
+)
 from disc_modules.experiments.report import train_minutes  # noqa: E402
 from disc_modules.experiments.stats import excludes_zero  # noqa: E402
 from disc_modules.guards import atomic_write_text  # noqa: E402
@@ -401,6 +405,11 @@ def reused_record(args: Args, name: str, seed: int, path: Path) -> dict:
     for flag, default in _PRESET_HYPERNETWORK.items():
         expected[flag] = default
         found[flag] = run.get(flag, default)
+    if name == "disc":  # T as run: a record's None ran T = 1, a new run's None today's default
+        expected["num_steps"] = refinement_steps(
+            {"preset": args.preset, "device": "cpu"}, recorded=False
+        )
+        found["num_steps"] = refinement_steps(run, recorded=True)
     wrong = {k: (found.get(k), v) for k, v in expected.items() if found.get(k) != v}
     if wrong:
         detail = ", ".join(f"{k}: {a!r} there, {b!r} here" for k, (a, b) in wrong.items())

@@ -37,6 +37,26 @@ def test_refinement_flags_reach_the_hypernetwork(text_encoder, num_steps):
         assert len({id(s.forward_sim) for s in policy.hyper.steps}) == 1
 
 
+@pytest.mark.parametrize(
+    ("recipe_name", "flags", "expected"),
+    [
+        ("bc_metaworld", [], 0),  # auto -> cpu_g4 on a CPU: WIN only
+        ("bc_metaworld", ["--preset", "paper"], 1),  # the authors' model keeps T = 1
+        ("bc_metaworld", ["--num-steps", "3"], 3),  # a given T is kept
+        ("bc_shared_scene", [], 0),  # auto -> cpu there
+        ("bc_metaworld", ["--policy", "film"], None),  # not a DISC setting
+    ],
+)
+def test_the_default_refinement_is_win_only_at_the_cpu_presets(recipe_name, flags, expected):
+    import torch
+
+    recipe = _recipe(recipe_name)
+    args = parse_dataclass(recipe.Args, flags)
+    bc = recipe if recipe_name == "bc_metaworld" else recipe.bc_metaworld
+    bc.resolve_num_steps(args, torch.device("cpu"))
+    assert args.num_steps == expected
+
+
 def test_ablation_variants_are_distinct_commands():
     ablation = _recipe("ablate_refinement")
     args = parse_dataclass(ablation.Args, [])
@@ -385,8 +405,9 @@ def test_a_run_directory_started_with_device_auto_resumes_with_the_device_it_pic
     args = parse_dataclass(recipe.Args, argv)
     old = {k: v for k, v in asdict(args).items() if k not in recipe.RUN_INDEPENDENT}
     old.update(
-        device="auto", seed=1, policy_revision=1, preset="cpu_g4" if here == "cpu" else "paper"
-    )
+        device="auto", seed=1, policy_revision=1, preset="cpu_g4" if here == "cpu" else "paper",
+        num_steps=0 if here == "cpu" else 1,  # recorded resolved (WIN only on a CPU)
+    )  # fmt: skip
     out.mkdir()
     (out / "run_settings.json").write_text(json.dumps(old))
     with pytest.raises(SystemExit, match=r"other settings \(seed: 1 -> 0\)"):
@@ -416,6 +437,7 @@ def test_a_run_or_result_of_auto_before_cpu_g4_is_not_taken_for_cpu_g4(tmp_path)
     shared = {k: getattr(cargs, k) for k in compare.SHARED_SETTINGS}
     legacy = dict(old, **shared, seed=0, tasks=["reach"], eval_seed_offset=0, obs="state")
     legacy["preset"] = "auto"
+    legacy["num_steps"] = 0  # WIN only, the comparison's DISC today (None ran T = 1)
     path = tmp_path / "disc.json"
     path.write_text(json.dumps({"args": legacy, "policy": "disc", "machine": {"cuda": None}}))
     with pytest.raises(SystemExit, match="preset: 'cpu' there, 'cpu_g4' here"):
@@ -447,7 +469,8 @@ def test_every_runner_reads_device_auto_as_the_device_it_resolves_to():
     other = "cpu" if here == "cuda" else "cuda"
     assert device_type("auto") == here and device_type("cuda:1") == "cuda"
     cmd = ["--device", "auto", "--steps", "500"]
-    done = recipe_args(recipe, cmd)
+    # a record of today's recipe holds its resolved T (WIN only on a CPU, T = 1 at paper)
+    done = {**recipe_args(recipe, cmd), "num_steps": 0 if here == "cpu" else 1}
     assert same_recipe_settings(recipe, {**done, "device": here}, cmd)
     assert not same_recipe_settings(recipe, {**done, "device": other}, cmd)
     assert not same_recipe_settings(recipe, {**done, "device": here, "steps": 400}, cmd)
@@ -545,9 +568,14 @@ def test_hypernetwork_flags_come_from_the_policy_file_and_block_reuse(text_encod
     record.write_text(json.dumps({"args": run, "policy": "disc", "preset": "cpu"}))
     with pytest.raises(SystemExit, match="rows_per_token: 4 there, None here"):
         compare.reused_record(cargs, "disc", 0, record)
-    plain = {**run, "rows_per_token": None, "num_steps": None}
+    plain = {**run, "rows_per_token": None, "num_steps": 0}
     record.write_text(json.dumps({"args": plain, "policy": "disc", "preset": "cpu"}))
     assert compare.reused_record(cargs, "disc", 0, record)["policy"] == "disc"
+    # a record without a count ran the earlier default T = 1: not today's WIN-only DISC
+    before = {**plain, "num_steps": None}
+    record.write_text(json.dumps({"args": before, "policy": "disc", "preset": "cpu"}))
+    with pytest.raises(SystemExit, match="num_steps"):
+        compare.reused_record(cargs, "disc", 0, record)
 
 
 def _asdict_args(args) -> dict:

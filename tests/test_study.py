@@ -93,6 +93,20 @@ def test_only_result_settings_decide_reuse(fake):
     assert cell.differences({}) == ["the record holds no settings ('args')"]
 
 
+def test_a_record_without_a_refinement_count_ran_t1_not_todays_win_only_default():
+    """Before the CPU default became WIN only, recipes recorded ``num_steps: None`` for the
+    preset's T = 1; such a record is not the run a spec at today's default makes."""
+    cell = RunSpec("d", "bc_metaworld", {"preset": "cpu_g4", "device": "cpu", "steps": 10})
+    record = {"args": {**cell.result_settings(), "num_steps": None}, "policy_revision": 1}
+    assert any(d.startswith("num_steps") for d in cell.differences(record))
+    assert cell.matches({**record, "args": {**record["args"], "num_steps": 0}})
+    t1 = RunSpec("t", "bc_metaworld", {"preset": "cpu_g4", "device": "cpu", "steps": 10,
+                                       "num_steps": 1})  # fmt: skip
+    assert t1.matches(record)  # the same T = 1 run, named either way
+    paper = RunSpec("p", "bc_metaworld", {"preset": "paper", "device": "cpu", "steps": 10})
+    assert paper.matches({**record, "args": {**paper.result_settings(), "num_steps": None}})
+
+
 def test_an_evaluation_is_identified_by_its_policy_file_not_its_training_settings(fake):
     cell = RunSpec("e", "fake", {"eval_only": True, "checkpoint": "p.safetensors"})
     # the recipe records the evaluated file's seed and steps: they do not count

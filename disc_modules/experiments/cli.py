@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import typing
 from collections.abc import Sequence
+from pathlib import Path
 
 from disc_modules.experiments.records import TRAINING_SETTINGS  # re-exported: its home before
 
@@ -136,8 +137,16 @@ def same_recipe_settings(recipe_path, done: dict, argv: Sequence[str], skip=()) 
         # on a machine without CUDA computed what `auto` computes there
         if key == "device":
             return device_type(recorded) == device_type(now)
+        if key == "num_steps" and not done.get("eval_only"):
+            # a record's None ran T = 1; a new run's None runs today's default T
+            return refinement_steps(done, recorded=True) == refinement_steps(
+                wanted, recorded=False, cpu_preset=cpu_preset
+            )
         return recorded == now
 
+    from disc_modules.experiments.records import refinement_steps
+
+    cpu_preset = "cpu" if Path(recipe_path).stem == "bc_shared_scene" else "cpu_g4"
     return all(same(k, done.get(k, defaults[k]), v) for k, v in wanted.items() if k not in skip)
 
 

@@ -39,6 +39,37 @@ def recorded_preset(record: dict) -> str:
     return "paper" if on_gpu else "cpu"
 
 
+def refinement_steps(settings: dict, *, recorded: bool, cpu_preset: str = "cpu_g4") -> int | None:
+    """The refinement steps T of a DISC run's settings (``None`` for another policy).
+
+    An explicit ``num_steps`` is that number. Without one, a results record (``recorded``)
+    ran :data:`~disc_modules.presets.RECORDED_DEFAULT_NUM_STEPS` (T = 1: recipes record the
+    resolved count since the CPU default became WIN only), and a run about to start gets
+    :func:`~disc_modules.presets.default_num_steps` of the preset it resolves to
+    (``cpu_preset``: the recipe's CPU default for ``--preset auto``).
+    """
+    from disc_modules.presets import (
+        RECORDED_DEFAULT_NUM_STEPS,
+        default_num_steps,
+        resolve_preset,
+    )
+
+    if settings.get("policy", "disc") != "disc":
+        return None
+    if settings.get("num_steps") is not None:
+        return settings["num_steps"]
+    if recorded:
+        return RECORDED_DEFAULT_NUM_STEPS
+    device = str(settings.get("device", "auto"))
+    if device == "auto":
+        import torch
+
+        on_cuda = torch.cuda.is_available()
+    else:
+        on_cuda = device.startswith("cuda")
+    return default_num_steps(resolve_preset(settings.get("preset", "auto"), on_cuda, cpu_preset))
+
+
 def recorded_policy_file(
     record: dict,
     results_file: str | Path,

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from disc_modules.experiments.cli import device_type, recipe_args
-from disc_modules.experiments.records import recorded_preset
+from disc_modules.experiments.records import recorded_preset, refinement_steps
 from disc_modules.policy_file import policy_revision
 
 __all__ = [
@@ -163,6 +163,18 @@ class RunSpec:
             *self.argv(results, extra),
         ]
 
+    def cpu_preset(self) -> str:
+        """The preset ``--preset auto`` names on a CPU for this spec's recipe."""
+        return "cpu" if self.recipe == "bc_shared_scene" else "cpu_g4"
+
+    def resolved_preset(self) -> str:
+        """The preset this spec's run builds (``auto`` resolved for its ``--device``)."""
+        from disc_modules.presets import resolve_preset
+
+        settings = recipe_args(RECIPES[self.recipe], self.argv())
+        on_cuda = device_type(str(settings.get("device", "auto"))) == "cuda"
+        return resolve_preset(settings.get("preset", "auto"), on_cuda, self.cpu_preset())
+
     def result_settings(self) -> dict:
         """Every setting that changes the result, with defaults filled in (for an
         ``--eval-only`` cell, less those its policy file fixes)."""
@@ -185,9 +197,17 @@ class RunSpec:
             was = done.get(key, defaults[key])
             if key == "device":
                 same = device_type(was) == device_type(now)
-            elif key == "preset" and now != "auto" and not done.get("eval_only"):
-                # an older record may say ``auto``: compare the sizes it resolved to
-                same = recorded_preset(record) == now
+            elif key == "num_steps" and not done.get("eval_only"):
+                # a record's None ran T = 1; a spec's None runs today's default T
+                was = refinement_steps(done, recorded=True)
+                now = refinement_steps(
+                    {**self.result_settings(), "num_steps": now}, recorded=False,
+                    cpu_preset=self.cpu_preset(),
+                )  # fmt: skip
+                same = was == now
+            elif key == "preset" and not done.get("eval_only"):
+                # an older record may say ``auto``: compare the sizes each resolves to
+                same = recorded_preset(record) == self.resolved_preset()
             elif key == "tasks" and isinstance(was, list) and isinstance(now, list):
                 same = sorted(was) == sorted(now)
             else:
