@@ -57,71 +57,6 @@ def test_the_default_refinement_is_win_only_at_the_cpu_presets(recipe_name, flag
     assert args.num_steps == expected
 
 
-def test_ablation_variants_are_distinct_commands():
-    ablation = _recipe("ablate_refinement")
-    args = parse_dataclass(ablation.Args, [])
-    commands = {tuple(ablation.variant_command(args, v)) for v in ablation.VARIANTS}
-    assert len(commands) == len(ablation.VARIANTS)
-    settings = ablation.recipe_args(ablation.RECIPE, ablation.variant_command(args, "win_only"))
-    assert settings["num_steps"] == 0
-
-
-def test_ablation_table_pairs_every_variant_with_the_chosen_reference(tmp_path):
-    ablation = _recipe("ablate_refinement")
-    flags = ["--results", str(tmp_path / "abl.json"), "--out-dir", str(tmp_path / "runs")]
-    args = parse_dataclass(ablation.Args, flags)
-    wins = {
-        "win_only": [0] * 30 + [1] * 10,
-        "t1_sigmoid": [1] * 40,
-        "t3_shared": [0] * 20 + [1] * 20,
-    }
-    for name, outcomes in wins.items():
-        cmd = ablation.variant_command(args, name)
-        record = {
-            "args": ablation.recipe_args(ablation.RECIPE, cmd), "preset": "cpu",
-            "per_task": {"reach": {"outcomes": outcomes}}, "overall": sum(outcomes) / 40,
-            "seeds": {"eval_configurations": list(range(40))}, "train_seconds": 60.0,
-            "command": "python recipes/bc_metaworld.py", "git_commit": "0" * 40,
-        }  # fmt: skip
-        path = ablation.result_path(args, name)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(record))
-    table = ["--table-only", "--variants", *wins, "--reference", "t1_sigmoid"]
-    record = ablation.main([*flags, *table])
-    assert set(record["variants"]["win_only"]) >= {"vs_t1_sigmoid"}
-    assert record["variants"]["win_only"]["vs_t1_sigmoid"]["difference"] == pytest.approx(-0.75)
-    md = (tmp_path / "abl.md").read_text()
-    assert "| vs t1_sigmoid |" in md and "**-75.0 [" in md  # clear of 0: bold
-    with pytest.raises(SystemExit, match="Unknown --reference 't9'"):
-        ablation.main([*flags, "--table-only", "--reference", "t9"])
-
-
-def test_ablation_reads_a_resumed_runs_last_diagnostics_from_its_logs(tmp_path):
-    """A run resumed at its last step by an older trainer recorded no diagnostics of its
-    own; the table then takes the last row of each of the run's CSV logs."""
-    ablate = _recipe("ablate_refinement")
-    scalars = tmp_path / "run" / "train" / "scalars"
-    for name, rows in {
-        "update_ratio/step0/layer0": "100,0.5\n200,0.25\n",
-        "update_ratio/step1/layer0": "100,0.125\n",
-        "win_spread/layer0": "100,0.3\n200,0.4\n",
-        "loss_bc": "100,9.0\n",
-    }.items():
-        (scalars / name).parent.mkdir(parents=True, exist_ok=True)
-        (scalars / f"{name}.csv").write_text(rows)
-    record = {"train_diagnostics": [], "args": {"out_dir": str(tmp_path / "run")}}
-    assert ablate.diagnostics(record, str(tmp_path / "r.json")) == {
-        "update_ratio/step0/layer0": 0.25,
-        "update_ratio/step1/layer0": 0.125,
-        "win_spread/layer0": 0.4,
-    }
-    logged = {**record, "train_diagnostics": [{"step": 200, "win_spread/layer0": 0.9}]}
-    assert ablate.diagnostics(logged, str(tmp_path / "r.json")) == {
-        "step": 200,
-        "win_spread/layer0": 0.9,
-    }
-
-
 def test_a_bad_device_is_refused_by_name_before_any_work():
     from disc_modules.experiments.train.trainer import resolve_device
     from disc_modules.guards import UsageError
@@ -444,19 +379,6 @@ def test_a_run_or_result_of_auto_before_cpu_g4_is_not_taken_for_cpu_g4(tmp_path)
         compare.reused_record(cargs, "disc", 0, path)
     path.write_text(json.dumps({"args": legacy, "policy": "disc", "preset": "cpu_g4"}))
     assert compare.reused_record(cargs, "disc", 0, path)["policy"] == "disc"
-    ablate = _recipe("ablate_refinement")
-    aargs = parse_dataclass(ablate.Args, [])
-    cmd = ablate.variant_command(aargs, "t1_sigmoid")
-    assert cmd[cmd.index("--preset") + 1] == "cpu"
-    wanted = ablate.recipe_args(ablate.RECIPE, cmd)
-    record = {"args": {**wanted, "preset": "auto"}, "machine": {"cuda": None}}
-    assert ablate._same_settings(record, cmd)  # an older default run was the cpu preset
-    assert not ablate._same_settings({**record, "preset": "cpu_g4"}, cmd)
-    # a run given `--device cpu` is the run the ablation's `--device auto` makes on a CPU box
-    here = "cuda" if torch.cuda.is_available() else "cpu"
-    other = "cpu" if here == "cuda" else "cuda"
-    assert ablate._same_settings({**record, "args": {**record["args"], "device": here}}, cmd)
-    assert not ablate._same_settings({**record, "args": {**record["args"], "device": other}}, cmd)
 
 
 def test_every_runner_reads_device_auto_as_the_device_it_resolves_to():
@@ -482,18 +404,6 @@ def test_every_runner_reads_device_auto_as_the_device_it_resolves_to():
     record = {"args": {**done, "device": here}, "comparison_command": cmd}
     assert compare._same_run(cargs, record, full)
     assert not compare._same_run(cargs, {**record, "args": {**done, "device": other}}, full)
-    # the three runners pin a CPU preset to the CPU and let `paper` pick CUDA, and the
-    # ablation's records from before it passed --device (`auto`) stay reusable on a CPU box
-    ablate = _recipe("ablate_refinement")
-    for preset, device in (("cpu", "cpu"), ("cpu_g4", "cpu"), ("paper", "auto")):
-        acmd = ablate.variant_command(
-            parse_dataclass(ablate.Args, ["--preset", preset]), "win_only"
-        )
-        assert acmd[acmd.index("--device") + 1] == device
-    acmd = ablate.variant_command(parse_dataclass(ablate.Args, ["--preset", "cpu_g4"]), "win_only")
-    older = {"args": {**ablate.recipe_args(ablate.RECIPE, acmd), "device": "auto"}}
-    older["preset"] = "cpu_g4"
-    assert ablate._same_settings(older, acmd) == (here == "cpu")
 
 
 def test_runner_pairs_a_policy_with_disc_only_on_the_same_configurations():

@@ -281,6 +281,6 @@ def test_the_paraphrase_study_sizes_baselines_to_disc_and_samples_dp_alike():
     # seed 0's canonical-trained runs are another study's records, read, never rerun here
     assert "win_only_canonical_seed0" not in {c.name for c in ml45_paraphrases.STUDY.cells}
     assert ml45_paraphrases.runs("win_only", "canonical", seeds=(0, 1)) == (
-        "results/metaworld_ml45_state_refinement/win_only.json",
+        "results/ml45_refinement/runs/cpu_win_only_seed0.json",
         "win_only_canonical_seed1",
     )

@@ -36,7 +36,7 @@ WORDINGS = ("heldout", "novel")
 #: seed 0's canonical-trained runs: (the record of its canonical evaluation, the policy
 #: file its held-out and novel cells evaluate)
 SEED0_CANONICAL = {
-    "win_only": ("results/metaworld_ml45_state_refinement/win_only.json",
+    "win_only": ("results/ml45_refinement/runs/cpu_win_only_seed0.json",
                  "runs/ablation/win_only/policy.safetensors"),
     "film": ("results/metaworld_ml45_state_compare_main/film.json",
              "runs/compare_ml45_main/film/policy.safetensors"),
