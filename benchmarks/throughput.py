@@ -12,7 +12,8 @@ one optimiser step per measurement (forward, backward, AdamW):
 * ``disc/grouped_k8``  - K = 8 tasks x 32 samples (the recipe's default), one generation per task;
 * ``disc/grouped_k4``  - K = 4 tasks x 64 samples (half the generations per step);
 * ``disc/grouped_k16`` - K = 16 tasks x 16 samples;
-* ``film``, ``octo``, ``dp`` - entangled baselines sized to DISC's trainable count, on
+* ``film``, ``octo``, ``dp``, ``hyperzero``, ``hypogen`` - the baselines sized to DISC's
+  trainable count (at the preset's T = 1), on
   the recipe's batches (K = 8 tasks x 32: Octo-style runs its language stream once
   per task);
 * ``octo/full``        - Octo-style with ``attention="full"`` (every token attends to
@@ -67,6 +68,9 @@ import torch  # noqa: E402
 # checkout imports this file against that checkout's package.
 from disc_modules.presets import PRESETS  # noqa: E402
 
+#: the baselines, each at the width that matches DISC's trainable count at the preset
+BASELINES = ("film", "octo", "dp", "hyperzero", "hypogen")
+
 CONFIGS = (
     "disc/per_sample",
     "disc/unique",
@@ -78,6 +82,8 @@ CONFIGS = (
     "octo/full",
     "octo/padded",
     "dp",
+    "hyperzero",
+    "hypogen",
     "target/functional_call",
     "target/baddbmm",
 )
@@ -161,6 +167,23 @@ def _timed(fn, steps: int, device: torch.device) -> float:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def step_ratios(rows: dict, reference: str) -> dict:
+    """Each training row's step time over ``reference``'s: as measured, and with each
+    step scaled by its process's matmul rate (``step_ms x matmul_gflops``: the work in
+    units of that process's own speed), which cancels the load differences of a shared
+    machine between processes. The studies derive "equal training minutes" from these."""
+    ref = rows[reference]
+    out = {}
+    for name, r in rows.items():
+        if name == reference or "step_ms" not in r or "matmul_gflops" not in r:
+            continue
+        out[name] = {
+            "measured": r["step_ms"] / ref["step_ms"],
+            "rate_scaled": r["step_ms"] * r["matmul_gflops"] / (ref["step_ms"] * ref["matmul_gflops"]),
+        }
+    return out
 
 
 def disc_num_steps(args) -> int:
@@ -259,7 +282,7 @@ def measure_one(name: str, args) -> dict:
     if name == "octo/padded":
         policy.config.drop_unused_tokens = False
     grouped_k = {"disc/grouped_k4": 4, "disc/grouped_k8": 8, "disc/grouped_k16": 16}.get(name)
-    if family in ("film", "octo", "dp"):
+    if family in BASELINES:
         grouped_k = 8  # the recipe's default batches (bc_metaworld --tasks-per-batch 8)
     if args.tiny and grouped_k:
         grouped_k = 4
@@ -368,11 +391,11 @@ def baseline_checkout(rev: str) -> Path:
 def matched_widths(args) -> dict:
     """Baseline widths matched to DISC's trainable count (fixed small ones in tiny mode)."""
     if args.tiny:
-        return {"disc": 16, "film": 32, "octo": 32, "dp": 8}
+        return {"disc": 16, "film": 32, "octo": 32, "dp": 8, "hyperzero": 8, "hypogen": 16}
     from disc_modules.policies import matched_sizes
 
     sizes = matched_sizes(args.preset, "metaworld_state" if args.obs == "state" else "libero")
-    return {name: width for name, (width, _) in sizes.items() if name in ("film", "octo", "dp")}
+    return {name: width for name, (width, _) in sizes.items() if name in BASELINES}
 
 
 def main(argv=None) -> dict:
@@ -544,16 +567,26 @@ def main(argv=None) -> dict:
         f"# Training throughput ({args.device}, preset {args.preset}, obs {args.obs}, batch {args.batch_size}, "
         f"{'bf16 autocast' if args.dtype == 'bf16' and torch.device(args.device).type == 'cuda' else 'fp32'})",
         "",
-        "| configuration | samples/s | step ms | GFLOP / step | matmul GFLOP/s | fraction | peak RSS MB | saved for backward MB | trainable params |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| configuration | T | samples/s | step ms | GFLOP / step | matmul GFLOP/s | fraction | peak RSS MB | saved for backward MB | trainable params |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         lines.append(
-            f"| {name} | {r['samples_per_s']:.0f} | {r['step_ms']:.1f} | {r['gflop_per_step']:.2f} | "
+            f"| {name} | {r.get('num_steps', '-')} | {r['samples_per_s']:.0f} | {r['step_ms']:.1f} | {r['gflop_per_step']:.2f} | "
             f"{r['matmul_gflops']:.0f} | {100 * r['fraction_of_matmul_rate']:.0f}% | {r['peak_memory_mb']:.0f} | "
             f"{r['saved_for_backward_mb']:.0f} | {r['trainable_params']:,} |"
         )
     notes = []
+    if "disc/grouped_k8" in rows:
+        record["step_over_disc"] = step_ratios(rows, "disc/grouped_k8")
+        notes.append(
+            "Step time over DISC's (`disc/grouped_k8`, T = "
+            f"{rows['disc/grouped_k8'].get('num_steps', '-')}), as measured and scaled by each "
+            "process's own matmul rate (the load of a shared machine differs between them): "
+            + "; ".join(f"{n} {r['measured']:.2f}x ({r['rate_scaled']:.2f}x)"
+                        for n, r in record["step_over_disc"].items())  # fmt: skip
+            + "."
+        )
     if "grouped_over_per_sample" in record:
         notes.append(
             f"Task-grouped (K = 8) / per-sample generation: {record['grouped_over_per_sample']:.1f}x samples/s."

@@ -95,6 +95,13 @@ def test_throughput_tiny(tmp_path):
     assert r["rows"]["target/baddbmm"]["inference_ms"] > 0
     assert r["grouped_over_per_sample"] > 0 and "command" in r
     assert "disc/grouped_k8" in (tmp_path / "thr.md").read_text()
+    # the default DISC row runs the entry points' default T (WIN only at the CPU presets)
+    assert r["rows"]["disc/grouped_k8"]["num_steps"] == 0
+    octo, disc = r["rows"]["octo"], r["rows"]["disc/grouped_k8"]
+    ratio = r["step_over_disc"]["octo"]
+    assert ratio["measured"] == pytest.approx(octo["step_ms"] / disc["step_ms"])
+    rates = octo["matmul_gflops"] / disc["matmul_gflops"]
+    assert ratio["rate_scaled"] == pytest.approx(ratio["measured"] * rates)
 
 
 def _throughput_module():
