@@ -60,10 +60,10 @@ SOURCES: dict[str, Source] = {
     ),
     "shared-scene-state": Source(
         "results/shared_scene_state_cpu_win_only_9k/seed1.safetensors",
-        "results/shared_scene_state_cpu_win_only_9k/seed1.json",
+        "results/shared_scene/runs/win_only_9k_seed1.json",
         (
-            "results/shared_scene_state_cpu_win_only_9k/seed1.json",
-            "results/shared_scene_state_cpu_win_only_9k_heldout/seed1.json",
+            "results/shared_scene/runs/win_only_9k_seed1.json",
+            "results/shared_scene/runs/win_only_9k_heldout_seed1.json",
         ),
     ),
     "metaworld-ml45-state-paraphrases": Source(

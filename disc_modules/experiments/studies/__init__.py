@@ -12,7 +12,13 @@ import importlib
 __all__ = ["STUDIES", "load_study"]
 
 #: every study, by name (the module of the same name in this package)
-STUDIES = ("ml45_paraphrases", "ml45_refinement", "ml45_robustness", "shared_scene_robustness")
+STUDIES = (
+    "ml45_paraphrases",
+    "ml45_refinement",
+    "ml45_robustness",
+    "shared_scene",
+    "shared_scene_robustness",
+)
 
 
 def load_study(name: str):

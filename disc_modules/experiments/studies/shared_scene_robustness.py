@@ -10,8 +10,9 @@ from __future__ import annotations
 from disc_modules.experiments.study import Comparison, RunSpec, Study
 
 SEEDS = (0, 1, 2)
-#: the canonical-trained WIN-only runs (token features) this study compares with
-BASE = "results/shared_scene_state_cpu_win_only_9k"
+#: the canonical-trained WIN-only runs (token features) this study compares with: the
+#: shared-scene study's
+BASE = "results/shared_scene/runs/win_only_9k"
 
 TRAIN = {
     "policy": "disc",
@@ -64,8 +65,8 @@ def _pm(wording: str) -> tuple[str, ...]:
 
 
 def _base(wording: str) -> tuple[str, ...]:
-    folder = BASE if wording == "canonical" else f"{BASE}_{wording}"
-    return tuple(f"{folder}/seed{s}.json" for s in SEEDS)
+    suffix = "" if wording == "canonical" else f"_{wording}"
+    return tuple(f"{BASE}{suffix}_seed{s}.json" for s in SEEDS)
 
 
 STUDY = Study(
