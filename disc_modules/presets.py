@@ -202,16 +202,23 @@ def _print_sizes() -> None:  # pragma: no cover - documentation helper
         ("cpu_g4", metaworld_obs_config(), 4),
     ]
     print(
-        "| preset | target | generated params / task | hypernetwork params | obs encoder params |"
+        "| preset | target | generated params / task | hypernetwork params (T = 1) | "
+        "obs encoder params | recipes' default T | hypernetwork params at it |"
     )
-    print("|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for name, obs, action_dim in rows:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             policy = build_disc_policy(name, text, obs, action_dim)
+            steps = default_num_steps(name)
+            default = build_disc_policy(name, text, obs, action_dim, num_steps=steps)
         hyper = sum(p.numel() for p in policy.hyper.parameters())
         enc = sum(p.numel() for p in policy.obs_encoder.parameters())
-        print(f"| `{name}` | {policy.spec!r} | {policy.spec.num_params:,} | {hyper:,} | {enc:,} |")
+        at_default = sum(p.numel() for p in default.hyper.parameters())
+        print(
+            f"| `{name}` | {policy.spec!r} | {policy.spec.num_params:,} | {hyper:,} | {enc:,} "
+            f"| {steps} | {at_default:,} |"
+        )
 
 
 if __name__ == "__main__":  # pragma: no cover
@@ -219,6 +226,7 @@ if __name__ == "__main__":  # pragma: no cover
 
     argparse.ArgumentParser(
         description="Print the sizes of the DISC presets (generated parameters per task, "
-        "hypernetwork and observation-encoder parameters). No options."
+        "hypernetwork and observation-encoder parameters) and the refinement steps T the "
+        "training entry points default to at each (0 = WIN only). No options."
     ).parse_args()
     _print_sizes()
