@@ -66,10 +66,11 @@ PY
     throughput)
         if [ "$GPU_CHECK_TINY" = "1" ]; then
             set -- --tiny --device cpu --preset cpu --obs state --threads 1 \
-                --configs disc/grouped_k8 octo
+                --configs disc/per_sample disc/grouped_k8 octo target/baddbmm
         else
             set -- --device cuda --preset paper --obs libero --image-size 128 \
-                --configs disc/grouped_k8 disc/per_sample film octo dp target/baddbmm
+                --configs disc/grouped_k8 disc/per_sample film octo dp hyperzero hypogen \
+                target/baddbmm
         fi
         "$PY" benchmarks/throughput.py "$@" --dtype bf16 \
             --results "$GPU_CHECK_OUT/throughput.json" || exit $?

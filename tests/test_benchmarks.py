@@ -44,9 +44,27 @@ def test_latency_generation_rounds_tiny(tmp_path):
     assert "relative to one at a time" in (tmp_path / "gen.md").read_text()
 
 
-def test_latency_tiny(tmp_path):
-    # the cpu preset: its generation is ~4x cheaper than the paper's, which the test above runs
-    r = run("latency.py", tmp_path / "lat.json", "--preset", "cpu")
+@pytest.fixture(scope="module")
+def gpu_check_tiny(tmp_path_factory):
+    """One ``benchmarks/gpu_check.sh --tiny`` run (~1.5 min) whose throughput and latency
+    files the tiny-benchmark tests below read: the same commands they used to run apart."""
+    out = tmp_path_factory.mktemp("gpu_check")
+    proc = subprocess.run(
+        ["bash", str(ROOT / "benchmarks" / "gpu_check.sh"), "--tiny", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+        env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
+    )
+    return out, proc
+
+
+def test_latency_tiny(gpu_check_tiny):
+    # the cpu preset (gpu_check --tiny): its generation is ~4x cheaper than the paper's
+    out, proc = gpu_check_tiny
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+    r = json.loads((out / "latency.json").read_text())
     for key in (
         "generation_1",
         "generation_90",
@@ -69,7 +87,7 @@ def test_latency_tiny(tmp_path):
     }
     for key in ("command", "git_commit", "machine"):
         assert key in r
-    assert r["preset"] == "cpu" and (tmp_path / "lat.md").exists()
+    assert r["preset"] == "cpu" and (out / "latency.md").exists()
 
 
 # The parent process measured in a subprocess per configuration; these four cover its
@@ -79,8 +97,11 @@ def test_latency_tiny(tmp_path):
 PARENT_CONFIGS = ("disc/per_sample", "disc/grouped_k8", "octo", "target/baddbmm")
 
 
-def test_throughput_tiny(tmp_path):
-    r = run("throughput.py", tmp_path / "thr.json", "--configs", *PARENT_CONFIGS, "--dtype", "bf16")
+def test_throughput_tiny(gpu_check_tiny):
+    # gpu_check --tiny runs throughput.py --tiny --configs PARENT_CONFIGS --dtype bf16
+    out, proc = gpu_check_tiny
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+    r = json.loads((out / "throughput.json").read_text())
     assert tuple(r["rows"]) == PARENT_CONFIGS
     assert r["dtype"] == "bf16"  # asked for; a CPU step runs fp32 all the same (the trainer's rule)
     for name, row in r["rows"].items():
@@ -94,7 +115,7 @@ def test_throughput_tiny(tmp_path):
         assert r["rows"][name]["saved_for_backward_mb"] > 0, name
     assert r["rows"]["target/baddbmm"]["inference_ms"] > 0
     assert r["grouped_over_per_sample"] > 0 and "command" in r
-    assert "disc/grouped_k8" in (tmp_path / "thr.md").read_text()
+    assert "disc/grouped_k8" in (out / "throughput.md").read_text()
     # the default DISC row runs the entry points' default T (WIN only at the CPU presets)
     assert r["rows"]["disc/grouped_k8"]["num_steps"] == 0
     octo, disc = r["rows"]["octo"], r["rows"]["disc/grouped_k8"]
@@ -156,17 +177,10 @@ def test_throughput_dtype_is_bf16_autocast_on_cuda_only_and_recorded_per_row(cap
         module.main([*argv, "--dtype", "fp16"])  # argparse refuses it before any work
 
 
-def test_gpu_check_tiny_runs_every_step_on_the_cpu_and_writes_its_summary(tmp_path):
+def test_gpu_check_tiny_runs_every_step_on_the_cpu_and_writes_its_summary(gpu_check_tiny):
     """``benchmarks/gpu_check.sh --tiny``: the GPU check's steps at CPU size, in order,
     each PASS, and at most the 8 files a device run can bring back."""
-    proc = subprocess.run(
-        ["bash", str(ROOT / "benchmarks" / "gpu_check.sh"), "--tiny", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=ROOT,
-        env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
-    )
+    tmp_path, proc = gpu_check_tiny
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
     names = [step["name"] for step in summary["steps"]]
