@@ -1,5 +1,12 @@
 """Does DISC's refinement earn its cost? WIN only (T = 0) against T refinement steps on
-ML45 (state), at equal steps and at equal training minutes.
+ML45 (state), at equal steps and at a budget of WIN-only steps that trains in no more
+minutes than T = 1's.
+
+The 30,000-step WIN-only budget is 3x T = 1's 10,000 steps: a T = 1 step costs 3.2x a
+WIN-only one in one run of ``benchmarks/throughput.py`` (cpu preset, pooled features,
+step times scaled by each process's matmul rate: results/ml45_robustness/
+throughput_cpu_mean.json). Measured, the 30,000 WIN-only steps trained in 20.6 min
+against 44.6 (T = 1, 10,000 steps) and 71.0 (T = 1, 20,000 steps), seeds 0-2.
 
 Every cell is one ``bc_metaworld`` run (100 demos per task, 45 tasks x 20 evaluation
 configurations); only the hypernetwork's refinement settings and the step budget differ.
@@ -67,7 +74,7 @@ def _win(steps: int = 10000) -> tuple[str, ...]:
 STUDY = Study(
     name="ml45_refinement",
     question="On ML45 (state), does DISC's refinement (T >= 1) beat the WIN alone (T = 0) "
-    "at equal steps, and at equal training minutes?",
+    "at equal steps, and does WIN only catch up with more steps in fewer training minutes?",
     cells=tuple(_cells()),
     comparisons=(
         Comparison("win_only_30k_vs_t1_20k", _win(30000), T1[20000],
