@@ -2,7 +2,7 @@
 ML45 (state), at equal steps and at a budget of WIN-only steps that trains in no more
 minutes than T = 1's.
 
-The 30,000-step WIN-only budget is 3x T = 1's 10,000 steps: a T = 1 step costs 3.2x a
+The 30,000-step WIN-only budget is 3x T = 1's 10,000 steps: a T = 1 step costs 4.4x a
 WIN-only one in one run of ``benchmarks/throughput.py`` (cpu preset, pooled features,
 step times scaled by each process's matmul rate: results/ml45_robustness/
 throughput_cpu_mean.json). Measured, the 30,000 WIN-only steps trained in 20.6 min
