@@ -131,6 +131,15 @@ def _comparisons():
             f"{v}_paraphrases_novel_vs_canonical", runs(v, "paraphrases", "novel"),
             runs(v, "paraphrases"), (f"{label}, paraphrase-trained: novel", "canonical"),
         )  # fmt: skip
+        yield Comparison(
+            f"{v}_canonical_novel_vs_canonical", runs(v, "canonical", "novel"),
+            runs(v, "canonical"), (f"{label}, canonical-trained: novel", "canonical"),
+        )  # fmt: skip
+        yield Comparison(
+            f"{v}_paraphrase_gain_novel", runs(v, "paraphrases", "novel"),
+            runs(v, "canonical", "novel"),
+            (f"{label}: paraphrase-trained, novel", "canonical-trained, novel"),
+        )  # fmt: skip
     for v, label in LABELS.items():
         if v == "win_only":
             continue
