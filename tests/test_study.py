@@ -284,3 +284,15 @@ def test_the_paraphrase_study_sizes_baselines_to_disc_and_samples_dp_alike():
         "results/ml45_refinement/runs/cpu_win_only_seed0.json",
         "win_only_canonical_seed1",
     )
+
+
+def test_the_list_command_counts_each_studys_recorded_cells():
+    done = subprocess.run(
+        [sys.executable, "-m", "disc_modules.experiments.study", "list"],
+        capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 0
+    for name in STUDIES:
+        study = load_study(name)
+        recorded = sum(study.record_path(c.name).is_file() for c in study.cells)
+        assert f"({len(study.cells)} cells, {recorded} with a record)" in done.stdout, name

@@ -22,7 +22,7 @@ def main(argv: list[str] | None = None) -> int:
         description="Run, resume and tabulate the repository's studies.",
     )
     sub = parser.add_subparsers(dest="action", required=True)
-    sub.add_parser("list", help="name every study, its question and its cells")
+    sub.add_parser("list", help="name every study, its question, its cells and how many have run")
     run = sub.add_parser("run", help="run the cells of a study that have no record yet")
     run.add_argument("study", help=f"one of: {', '.join(STUDIES)}")
     run.add_argument("--cells", nargs="+", default=None, help="only these cells")
@@ -37,7 +37,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.action == "list":
             for name in STUDIES:
                 study = load_study(name)
-                print(f"{name}: {study.question} ({len(study.cells)} cells)")
+                done = sum(study.record_path(c.name).is_file() for c in study.cells)
+                print(f"{name}: {study.question} ({len(study.cells)} cells, {done} with a record)")
             return 0
         study = load_study(args.study)
         if args.action == "run":
