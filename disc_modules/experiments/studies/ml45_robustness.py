@@ -134,12 +134,12 @@ STUDY = Study(
     name="ml45_robustness",
     question="On ML45 (state), does paraphrase training with mean-pooled sentence features "
     "and word dropout keep DISC within 5 points of its canonical success on wording written "
-    "in another style, and level with the baselines there?",
+    "in another style, and level with the baselines there at equal training minutes?",
     cells=tuple(_cells()),
     comparisons=(
         # the best DISC: paraphrases + mean pooling + word dropout
         Comparison("wd_novel_vs_canonical", _wd("novel"), _wd("canonical"),
-                   ("novel wording", "canonical"), headline=True),
+                   ("novel wording", "canonical")),
         Comparison("wd_heldout_vs_canonical", _wd("heldout"), _wd("canonical"),
                    ("same-style held-out", "canonical")),
         # at equal training minutes (Octo-style's 10,000 steps = DISC's 20,000)
@@ -149,7 +149,7 @@ STUDY = Study(
                    ("DISC + word dropout, 20,000 steps, canonical",
                     "Octo-style mean pooling, canonical")),
         Comparison("wd20k_novel_vs_canonical", _wd20k("novel"), _wd20k("canonical"),
-                   ("20,000 steps: novel wording", "canonical")),
+                   ("20,000 steps: novel wording", "canonical"), headline=True),
         Comparison("wd20k_vs_wd_novel", _wd20k("novel"), _wd("novel"),
                    ("DISC + word dropout, 20,000 steps, novel", "10,000 steps, novel")),
         # which change bought what (novel wording, then canonical)
