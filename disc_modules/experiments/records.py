@@ -60,9 +60,13 @@ def refinement_steps(settings: dict, *, recorded: bool, cpu_preset: str = "cpu_g
         return settings["num_steps"]
     if recorded:
         return RECORDED_DEFAULT_NUM_STEPS
-    from disc_modules.experiments.cli import device_type  # `auto` as the trainer resolves it
+    device = str(settings.get("device", "auto"))
+    if device == "auto":
+        import torch
 
-    on_cuda = device_type(str(settings.get("device", "auto"))) == "cuda"
+        on_cuda = torch.cuda.is_available()
+    else:
+        on_cuda = device.startswith("cuda")
     return default_num_steps(resolve_preset(settings.get("preset", "auto"), on_cuda, cpu_preset))
 
 
