@@ -2,7 +2,9 @@
 tells the task): WIN-only DISC at 9,000 steps trained on the 12 training paraphrases per
 task with mean-pooled sentence features, on canonical, same-style held-out and novel
 wording, with the language-swap test on novel wording (``confusion_episodes``), against
-the canonical-trained token-feature runs of the shared-scene study.
+the canonical-trained token-feature runs of the shared-scene study, and against HyperZero
+trained the same way at about DISC's training minutes (22,000 steps: the strongest
+baseline of the shared-scene study at equal minutes, whose budget it keeps).
 """
 
 from __future__ import annotations
@@ -35,33 +37,42 @@ TRAIN = {
 }
 
 
+#: the baselines trained like DISC here (paraphrases, mean pooling): name -> (settings,
+#: the wordings they are evaluated on besides canonical)
+BASELINES = {
+    "hz": ({"policy": "hyperzero", "width": 36, "steps": 22000, "num_steps": None}, ("novel",)),
+}
+LABELS = {"pm": "WIN-only DISC, 9,000 steps", "hz": "HyperZero, 22,000 steps"}
+
+
 def _cells():
+    trainings = {"pm": ({}, ("heldout", "novel")), **BASELINES}
     for seed in SEEDS:
-        out = f"runs/shared_scene_robust/pm_seed{seed}"
-        yield RunSpec(f"pm_seed{seed}", "bc_shared_scene", {**TRAIN, "seed": seed, "out_dir": out})
-        for wording, swaps in (("heldout", 0), ("novel", 10)):
-            yield RunSpec(
-                f"pm_{wording}_seed{seed}",
-                "bc_shared_scene",
-                {
-                    "eval_only": True,
-                    "checkpoint": f"{out}/policy.safetensors",
-                    "instructions": wording,
-                    "eval_episodes": 50,
-                    "chunk_mode": "ensemble",
-                    "out_dir": f"{out}_{wording}",
-                    "progress": False,
-                    "confusion_episodes": swaps,  # the language-swap test on novel wording
-                    "threads": 1,
-                },
-                needs=(f"pm_seed{seed}",),
-            )
+        for name, (settings, wordings) in trainings.items():
+            yield from _training(name, settings, wordings, seed)
 
 
-def _pm(wording: str) -> tuple[str, ...]:
-    return tuple(
-        f"pm_{wording}_seed{s}" if wording != "canonical" else f"pm_seed{s}" for s in SEEDS
-    )
+def _training(name: str, settings: dict, wordings: tuple[str, ...], seed: int):
+    """One training cell and its evaluation cells on ``wordings``."""
+    out = f"runs/shared_scene_robust/{name}_seed{seed}"
+    # ``None`` drops a DISC setting that does not apply to the baseline
+    train = {k: v for k, v in {**TRAIN, **settings}.items() if v is not None}
+    yield RunSpec(f"{name}_seed{seed}", "bc_shared_scene", {**train, "seed": seed, "out_dir": out})
+    for wording in wordings:
+        yield RunSpec(f"{name}_{wording}_seed{seed}", "bc_shared_scene", {
+            "eval_only": True, "checkpoint": f"{out}/policy.safetensors",
+            "instructions": wording, "eval_episodes": 50, "chunk_mode": "ensemble",
+            "out_dir": f"{out}_{wording}", "progress": False, "threads": 1,
+            # the language-swap test runs on novel wording (a policy that ignored the
+            # instruction would pass for robust there), not on the held-out set
+            "confusion_episodes": 10 if wording == "novel" else 0,
+        }, needs=(f"{name}_seed{seed}",))  # fmt: skip
+
+
+def runs(name: str, wording: str = "canonical") -> tuple[str, ...]:
+    """One training's records, one per seed, on ``wording``."""
+    suffix = "" if wording == "canonical" else f"_{wording}"
+    return tuple(f"{name}{suffix}_seed{s}" for s in SEEDS)
 
 
 def _base(wording: str) -> tuple[str, ...]:
@@ -73,17 +84,24 @@ STUDY = Study(
     name="shared_scene_robustness",
     question="On the shared scene, where only the instruction tells the task, does paraphrase "
     "training with mean-pooled sentence features keep DISC within 5 points of its canonical "
-    "success on wording written in another style?",
+    "success on wording written in another style, and level there with the strongest "
+    "baseline trained the same way at equal training minutes?",
     cells=tuple(_cells()),
     comparisons=(
-        Comparison("pm_novel_vs_canonical", _pm("novel"), _pm("canonical"),
+        Comparison("pm_novel_vs_canonical", runs("pm", "novel"), runs("pm"),
                    ("novel wording", "canonical"), headline=True),
-        Comparison("pm_heldout_vs_canonical", _pm("heldout"), _pm("canonical"),
+        Comparison("pm_heldout_vs_canonical", runs("pm", "heldout"), runs("pm"),
                    ("same-style held-out", "canonical")),
-        Comparison("pm_vs_base_novel", _pm("novel"), _base("novel"),
+        Comparison("pm_vs_hz_novel", runs("pm", "novel"), runs("hz", "novel"),
+                   (f"{LABELS['pm']}, novel wording", f"{LABELS['hz']}, novel wording")),
+        Comparison("pm_vs_hz_canonical", runs("pm"), runs("hz"),
+                   (f"{LABELS['pm']}, canonical", f"{LABELS['hz']}, canonical")),
+        Comparison("hz_novel_vs_canonical", runs("hz", "novel"), runs("hz"),
+                   (f"{LABELS['hz']}: novel wording", "canonical")),
+        Comparison("pm_vs_base_novel", runs("pm", "novel"), _base("novel"),
                    ("paraphrases + mean pooling, novel wording",
                     "canonical training, token features, novel wording")),
-        Comparison("pm_vs_base_canonical", _pm("canonical"), _base("canonical"),
+        Comparison("pm_vs_base_canonical", runs("pm"), _base("canonical"),
                    ("paraphrases + mean pooling, canonical",
                     "canonical training, token features, canonical")),
     ),
