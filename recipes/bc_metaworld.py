@@ -683,7 +683,7 @@ def main(argv=None, args_class: type = Args) -> dict:
             # `--preset cpu_g4` resumes it)
             settings["preset"] = run_preset(args, device)
             # the device type, not the word: `--device auto` and the device it picks are one
-            # setting (as for the runners' reuse, cli.same_recipe_settings)
+            # setting (as for a study cell's reuse, RunSpec.differences)
             settings["device"] = device.type
             defaults = asdict(args_class())  # values of settings newer than a run's record
             defaults["policy_revision"] = 1

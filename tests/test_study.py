@@ -41,6 +41,8 @@ class Args:
 
 def main():
     args = parse_dataclass(Args, sys.argv[1:])
+    if args.seed < 0:
+        sys.exit("a negative seed")  # a recipe that fails
     out = Path(args.results)
     if out.exists() and not args.overwrite:
         sys.exit("exists")
@@ -143,6 +145,26 @@ def test_an_evaluation_of_a_retrained_policy_is_not_reused(fake):
         run_or_reuse(
             cell, path, log_dir=fake, needed={"t": {"checkpoint_sha256": "new"}}, say=_quiet
         )
+
+
+def test_a_failed_cell_stops_the_study_unless_told_to_keep_going(fake, monkeypatch):
+    from disc_modules.experiments.study.run import CellFailed
+
+    cells = (
+        RunSpec("bad", "fake", {"seed": -1, "out_dir": str(fake / "bad")}),  # the recipe fails
+        RunSpec("eval_bad", "fake", {"eval_only": True}, needs=("bad",)),
+        RunSpec("good", "fake", {"out_dir": str(fake / "good")}),
+    )
+    study = Study("s", "q?", cells)
+    monkeypatch.setattr(Study, "folder", property(lambda self: fake / "results" / self.name))
+    with pytest.raises(CellFailed, match="cell bad failed"):
+        study.run(say=_quiet)
+    assert not (fake / "good").exists()  # stopped at the first failure
+    lines = []
+    with pytest.raises(CellFailed, match=r"2 cell\(s\) of s failed or were skipped: bad, eval_bad"):
+        study.run(say=lines.append, keep_going=True)
+    assert (fake / "good" / "calls").read_text() == "x"  # the independent cell ran
+    assert any("skipped: it needs bad, which failed" in line for line in lines)
 
 
 def test_a_study_checks_its_cells_and_tabulates_what_has_run(fake, monkeypatch):
@@ -284,6 +306,26 @@ def test_the_paraphrase_study_sizes_baselines_to_disc_and_samples_dp_alike():
         "results/ml45_refinement/runs/cpu_win_only_seed0.json",
         "win_only_canonical_seed1",
     )
+
+
+def test_the_comparison_study_derives_its_equal_minutes_budgets_from_one_throughput_run():
+    """Each baseline's equal-minutes steps are the default DISC's steps over its one-run
+    step ratio (a rerun of the benchmark that moves a ratio shows here), and its widths
+    are the ones matched to DISC's trainable count."""
+    from disc_modules.experiments.studies import ml45_comparison as study
+    from disc_modules.policies import matched_sizes
+
+    ratios = json.loads((ROOT / study.THROUGHPUT).read_text())["step_over_disc"]
+    for policy, steps in study.EQUAL_MINUTES_STEPS.items():
+        expected = round(study.DEFAULT_DISC_STEPS / ratios[policy]["rate_scaled"], -2)
+        assert steps == expected, policy
+    sizes = matched_sizes("cpu", "metaworld_state")
+    for policy, settings in study.BASELINES.items():
+        assert settings["width"] == sizes[policy][0], policy
+    # the default DISC it compares with is the recipe's default today
+    default = RunSpec("d", "bc_metaworld", {"device": "cpu"})
+    assert default.result_settings()["steps"] == study.DEFAULT_DISC_STEPS
+    assert default.resolved_preset() == "cpu_g4"
 
 
 def test_the_list_command_counts_each_studys_recorded_cells():

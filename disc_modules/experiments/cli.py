@@ -8,15 +8,11 @@ import typing
 from collections.abc import Sequence
 from pathlib import Path
 
-from disc_modules.experiments.records import TRAINING_SETTINGS  # re-exported: its home before
-
 __all__ = [
     "parse_dataclass",
     "arg",
     "recipe_args",
-    "same_recipe_settings",
     "device_type",
-    "TRAINING_SETTINGS",
 ]
 
 
@@ -101,12 +97,11 @@ def _none_or(kind, choices=None):
 def recipe_args(recipe_path, argv: Sequence[str]) -> dict:
     """A recipe script's effective settings for ``argv`` (its ``Args`` with defaults filled in).
 
-    Used by runners that reuse an earlier run's results file only when it was
-    made with the same settings.
+    Used by :class:`~disc_modules.experiments.study.RunSpec` to decide whether an earlier
+    run's results record was made with the same settings.
     """
     import importlib.util
     import sys
-    from pathlib import Path
 
     name = "_recipe_" + Path(recipe_path).stem
     module = sys.modules.get(name)
@@ -115,39 +110,6 @@ def recipe_args(recipe_path, argv: Sequence[str]) -> dict:
         module = sys.modules[name] = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     return dataclasses.asdict(parse_dataclass(module.Args, list(argv)))
-
-
-def same_recipe_settings(recipe_path, done: dict, argv: Sequence[str], skip=()) -> bool:
-    """Whether a recorded run's ``args`` (``done``) match ``argv``'s effective settings.
-
-    A setting the record lacks (the recipe gained the option after that run) counts
-    as its default: an old result stays reusable while it was made the same way.
-
-    Args:
-        recipe_path: the recipe script.
-        done: the ``args`` dict of a results file.
-        argv: the command line the runner would use now.
-        skip: settings that do not change what is computed (threads, paths, ...).
-    """
-    wanted = recipe_args(recipe_path, argv)
-    defaults = recipe_args(recipe_path, [])
-
-    def same(key: str, recorded, now) -> bool:
-        # `--device auto` and the device it picks are one setting: a run given `--device cpu`
-        # on a machine without CUDA computed what `auto` computes there
-        if key == "device":
-            return device_type(recorded) == device_type(now)
-        if key == "num_steps" and not done.get("eval_only"):
-            # a record's None ran T = 1; a new run's None runs today's default T
-            return refinement_steps(done, recorded=True) == refinement_steps(
-                wanted, recorded=False, cpu_preset=cpu_preset
-            )
-        return recorded == now
-
-    from disc_modules.experiments.records import refinement_steps
-
-    cpu_preset = "cpu" if Path(recipe_path).stem == "bc_shared_scene" else "cpu_g4"
-    return all(same(k, done.get(k, defaults[k]), v) for k, v in wanted.items() if k not in skip)
 
 
 def device_type(device: str) -> str:

@@ -1,5 +1,5 @@
-"""What a recipe's results record ran with: its policy file, its preset, and the settings
-a runner may ignore when it reuses the record.
+"""What a recipe's results record ran with: its policy file, its preset and its number
+of refinement steps.
 
 Experiment side (:mod:`disc_modules.layout`): these read this repository's results files
 (``results/``, ``runs/``); the core's save / load (:mod:`disc_modules.io`) knows nothing
@@ -13,13 +13,7 @@ from pathlib import Path
 
 from disc_modules.guards import file_sha256
 
-__all__ = ["recorded_policy_file", "recorded_preset", "TRAINING_SETTINGS"]
-
-#: the training recipes' settings that say how a policy file is trained. An
-#: ``--eval-only`` run reads a finished policy file and never uses them: its record still
-#: holds their defaults of its day (``steps`` was 10,000 before ``bc_metaworld.py``'s
-#: 20,000), so runners that reuse such a record must not compare them
-TRAINING_SETTINGS = ("steps", "warmup_steps", "batch_size", "lr", "tasks_per_batch", "seed")
+__all__ = ["recorded_policy_file", "recorded_preset", "refinement_steps"]
 
 
 def recorded_preset(record: dict) -> str:
@@ -60,13 +54,9 @@ def refinement_steps(settings: dict, *, recorded: bool, cpu_preset: str = "cpu_g
         return settings["num_steps"]
     if recorded:
         return RECORDED_DEFAULT_NUM_STEPS
-    device = str(settings.get("device", "auto"))
-    if device == "auto":
-        import torch
+    from disc_modules.experiments.cli import device_type
 
-        on_cuda = torch.cuda.is_available()
-    else:
-        on_cuda = device.startswith("cuda")
+    on_cuda = device_type(str(settings.get("device", "auto"))) == "cuda"
     return default_num_steps(resolve_preset(settings.get("preset", "auto"), on_cuda, cpu_preset))
 
 

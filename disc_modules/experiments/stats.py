@@ -104,7 +104,7 @@ def paired_seeds_difference(first: list[dict], second: list[dict], seed: int = 0
     Each pair must cover the same tasks, episodes and configurations (as
     :func:`paired_difference` checks) and, where both record it, the same training
     seed; the episodes of all pairs are pooled into one paired bootstrap, as the
-    comparison runner's tables do (``recipes/compare_metaworld.py``). The interval
+    study pages do (:mod:`disc_modules.experiments.study`). The interval
     therefore covers evaluation noise, and the seeds' spread only through the pooled
     episodes.
 

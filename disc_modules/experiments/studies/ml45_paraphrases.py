@@ -11,19 +11,13 @@ runs are the ML45 comparison's (their records lie in that study's files, listed 
 
 from __future__ import annotations
 
+from disc_modules.experiments.studies.ml45_baselines import ML45_BASELINES
 from disc_modules.experiments.study import Comparison, RunSpec, Study
 
 SEEDS = (0, 1, 2)
 
 #: policy -> the settings that define it (baselines at DISC's trainable count)
-VARIANTS = {
-    "win_only": {"num_steps": 0},
-    "film": {"policy": "film", "width": 272},
-    "hyperzero": {"policy": "hyperzero", "width": 36},
-    "hypogen": {"policy": "hypogen", "width": 64},
-    "octo": {"policy": "octo", "width": 104},
-    "dp": {"policy": "dp", "width": 28, "dp_inference_steps": 10},
-}
+VARIANTS = {"win_only": {"num_steps": 0}, **ML45_BASELINES}
 LABELS = {
     "win_only": "DISC, WIN only", "film": "FiLM", "hyperzero": "HyperZero",
     "hypogen": "HyPoGen", "octo": "Octo-style", "dp": "Diffusion Policy",
@@ -38,13 +32,13 @@ WORDINGS = ("heldout", "novel")
 SEED0_CANONICAL = {
     "win_only": ("results/ml45_refinement/runs/cpu_win_only_seed0.json",
                  "runs/ablation/win_only/policy.safetensors"),
-    "film": ("results/metaworld_ml45_state_compare_main/film.json",
+    "film": ("results/ml45_comparison/runs/film_10k_seed0.json",
              "runs/compare_ml45_main/film/policy.safetensors"),
     "hyperzero": ("results/metaworld_ml45_state_hyperzero_seed0.json",
                   "results/metaworld_ml45_state_hyperzero.safetensors"),
     "hypogen": ("results/metaworld_ml45_state_hypogen_seed0.json",
                 "results/metaworld_ml45_state_hypogen.safetensors"),
-    "octo": ("results/metaworld_ml45_state_compare_main/octo.json",
+    "octo": ("results/ml45_comparison/runs/octo_10k_seed0.json",
              "results/metaworld_ml45_state_octo.safetensors"),
     "dp": (None, "results/metaworld_ml45_state_dp.safetensors"),
 }  # fmt: skip

@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--launcher", choices=LAUNCHERS, default="local",
                      help="local: one at a time here; submitit: through submitit's AutoExecutor")  # fmt: skip
     run.add_argument("--dry-run", action="store_true", help="print what would run")
+    run.add_argument("--keep-going", action="store_true",
+                     help="after a failed cell, run the others (not those that need it); "
+                     "the failures are listed at the end")  # fmt: skip
     table = sub.add_parser("table", help="rebuild a study's tables and results/README.md")
     table.add_argument("study", help=f"one of: {', '.join(STUDIES)}")
     args = parser.parse_args(argv)
@@ -47,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
                 launcher=args.launcher,
                 dry_run=args.dry_run,
                 only=args.cells,
+                keep_going=args.keep_going,
             )
         else:
             study.table()

@@ -206,8 +206,10 @@ class RunSpec:
                 )  # fmt: skip
                 same = was == now
             elif key == "preset" and not done.get("eval_only"):
-                # an older record may say ``auto``: compare the sizes each resolves to
-                same = recorded_preset(record) == self.resolved_preset()
+                # an older record may say ``auto``: compare (and name) the sizes each
+                # resolves to
+                was, now = recorded_preset(record), self.resolved_preset()
+                same = was == now
             elif key == "tasks" and isinstance(was, list) and isinstance(now, list):
                 same = sorted(was) == sorted(now)
             else:

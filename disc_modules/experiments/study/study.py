@@ -106,9 +106,18 @@ class Study:
         launcher: str = "local",
         dry_run: bool = False,
         only: list[str] | None = None,
+        keep_going: bool = False,
         say=print,
     ) -> dict[str, dict]:
-        """Run (or reuse) every cell in order; ``only``: just these cells (and reuse)."""
+        """Run (or reuse) every cell in order; ``only``: just these cells (and reuse).
+
+        Raises:
+            CellFailed: a cell's recipe failed. The run stops there, unless
+                ``keep_going``: then the other cells run (those that need a failed cell
+                are skipped) and the error, at the end, names every cell that failed.
+        """
+        from disc_modules.experiments.study.run import CellFailed
+
         unknown = sorted(set(only or ()) - {c.name for c in self.cells})
         if unknown:
             raise SpecError(
@@ -116,6 +125,7 @@ class Study:
                 + ", ".join(c.name for c in self.cells)
             )
         records: dict[str, dict] = {}
+        failed: list[str] = []  # cells whose recipe failed, or that needed one that did
         log_dir = ROOT / "runs" / "studies" / self.name
         for i, cell in enumerate(self.cells):
             if only and cell.name not in only:
@@ -124,18 +134,35 @@ class Study:
                     records[cell.name] = json.loads(path.read_text())
                 continue
             say(f"[{self.name} {i + 1}/{len(self.cells)}] {cell.name}")
-            record = run_or_reuse(
-                cell,
-                self.record_path(cell.name),
-                log_dir=log_dir,
-                needed={n: records[n] for n in cell.needs if n in records},
-                overwrite=overwrite,
-                launcher=launcher,
-                dry_run=dry_run,
-                say=say,
-            )
+            blocked = [n for n in cell.needs if n in failed]
+            if blocked:
+                say(f"[{cell.name}] skipped: it needs {blocked[0]}, which failed")
+                failed.append(cell.name)
+                continue
+            try:
+                record = run_or_reuse(
+                    cell,
+                    self.record_path(cell.name),
+                    log_dir=log_dir,
+                    needed={n: records[n] for n in cell.needs if n in records},
+                    overwrite=overwrite,
+                    launcher=launcher,
+                    dry_run=dry_run,
+                    say=say,
+                )
+            except CellFailed as err:
+                if not keep_going:
+                    raise
+                say(f"[{cell.name}] failed, going on: {err}")
+                failed.append(cell.name)
+                continue
             if record is not None:
                 records[cell.name] = record
+        if failed:
+            raise CellFailed(
+                f"{len(failed)} cell(s) of {self.name} failed or were skipped: "
+                f"{', '.join(failed)} (their logs: {log_dir}); every other cell ran or was reused."
+            )
         return records
 
     # ----------------------------------------------------------------- table
