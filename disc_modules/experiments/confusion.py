@@ -223,11 +223,13 @@ def plot_confusions(confusions: dict[str, dict], path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from disc_modules.experiments.report import save_png
+
     fig, axes = plt.subplots(1, len(confusions), figsize=(7.5 * len(confusions), 5.5))
     for ax, (title, confusion) in zip(np.atleast_1d(axes), confusions.items()):
         _draw(ax, confusion, title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_png(fig, path, dpi=110)
     plt.close(fig)
 
 

@@ -169,6 +169,8 @@ def plot_tsne(points: dict, category_of, path: Path, seed: int = 0) -> None:
     import matplotlib.pyplot as plt
     from sklearn.manifold import TSNE
 
+    from disc_modules.experiments.report import save_png
+
     x = points["whole"]
     x = torch.nn.functional.normalize(x - x.mean(0), dim=1).numpy()
     xy = TSNE(2, perplexity=min(30, len(x) - 1), metric="cosine", random_state=seed).fit_transform(
@@ -191,7 +193,7 @@ def plot_tsne(points: dict, category_of, path: Path, seed: int = 0) -> None:
     ax.set_xticks([])
     ax.set_yticks([])
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_png(fig, path, dpi=110)
     plt.close(fig)
 
 

@@ -13,7 +13,32 @@ __all__ = [
     "markdown_table",
     "success_curve_chart",
     "train_minutes",
+    "save_png",
 ]
+
+
+def save_png(fig, path: str | Path, dpi: int) -> Path:
+    """Write a matplotlib figure as an opaque RGB PNG, losslessly compressed.
+
+    The figures here have an opaque background, so the alpha channel matplotlib writes
+    holds nothing; dropping it and letting Pillow optimise the file keeps every pixel and
+    makes the committed figures about an eighth smaller. Written atomically.
+    """
+    import io
+    import os
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    image = Image.open(io.BytesIO(buf.getvalue()))
+    if image.mode == "RGBA" and image.getchannel("A").getextrema() == (255, 255):
+        image = image.convert("RGB")
+    path = Path(path)
+    part = path.with_name(f".{path.name}.part")
+    image.save(part, format="PNG", optimize=True)
+    os.replace(part, path)
+    return path
 
 
 def markdown_table(record: dict, category_order: tuple[str, ...], category_of) -> str:
@@ -134,8 +159,7 @@ def success_curve_chart(
     else:
         ax.legend(fontsize=7)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
+    path = save_png(fig, path, dpi=120)
     plt.close(fig)
     return path
 

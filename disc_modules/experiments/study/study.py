@@ -285,6 +285,7 @@ class Study:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
+        from disc_modules.experiments.report import save_png
         from disc_modules.experiments.stats import pooled_interval
 
         series: dict[str, dict[str, dict]] = {}  # bar label -> group -> interval
@@ -315,7 +316,7 @@ class Study:
         ax.legend(fontsize=8, ncol=max(1, len(series)), loc="lower center",
                   bbox_to_anchor=(0.5, 1.0), frameon=False)  # fmt: skip
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
+        save_png(fig, path, dpi=110)
         plt.close(fig)
         return path
 
