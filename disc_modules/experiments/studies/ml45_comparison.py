@@ -49,7 +49,7 @@ DEFAULT_DISC = tuple(f"results/ml45_refinement/runs/win_only_30k_seed{s}.json" f
 #: T = 1 DISC at 10,000 steps, seed 0: the evaluation of the first committed ML45 policy
 DISC_T1_SEED0 = "results/metaworld_ml45_state.json"
 #: seeds run so far at 10,000 steps, where not all three
-SEEDS_RUN = {"disc_t1": (0, 1), "octo": (0, 1), "dp": (0, 1)}
+SEEDS_RUN = {"disc_t1": (0, 1), "dp": (0, 1)}
 
 
 def _cells():
@@ -90,8 +90,8 @@ def _default_disc(seeds=SEEDS) -> tuple[str, ...]:
 
 def _comparisons():
     default = "default DISC (WIN only, cpu_g4), 30,000 steps"
-    yield Comparison("default_disc_vs_octo_10k", _default_disc(SEEDS_RUN["octo"]),
-                     runs("octo", seeds=SEEDS_RUN["octo"]),
+    yield Comparison("default_disc_vs_octo_10k", _default_disc(),
+                     runs("octo"),
                      (default, "Octo-style, 10,000 steps (more minutes)"), headline=True)  # fmt: skip
     for policy in ("dp", "hypogen", "film", "hyperzero"):
         seeds = SEEDS_RUN.get(policy, SEEDS)
