@@ -19,7 +19,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from disc_modules.experiments.study.run import run_or_reuse
+from disc_modules.experiments.study.run import CellFailed, run_or_reuse
 from disc_modules.experiments.study.spec import ROOT, RunSpec, SpecError
 
 __all__ = ["Comparison", "Study", "RESULTS", "render_results_index", "write_results_index"]
@@ -116,8 +116,6 @@ class Study:
                 ``keep_going``: then the other cells run (those that need a failed cell
                 are skipped) and the error, at the end, names every cell that failed.
         """
-        from disc_modules.experiments.study.run import CellFailed
-
         unknown = sorted(set(only or ()) - {c.name for c in self.cells})
         if unknown:
             raise SpecError(
