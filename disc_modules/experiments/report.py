@@ -22,7 +22,7 @@ def save_png(fig, path: str | Path, dpi: int) -> Path:
 
     The figures here have an opaque background, so the alpha channel matplotlib writes
     holds nothing; dropping it and letting Pillow optimise the file keeps every pixel and
-    makes the committed figures about an eighth smaller. Written atomically.
+    makes the file smaller. Written atomically.
     """
     import io
     import os

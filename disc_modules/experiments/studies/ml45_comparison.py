@@ -60,8 +60,10 @@ def _cells():
                                                  "seed": seed, "out_dir": _out(name)})  # fmt: skip
         for policy, settings in BASELINES.items():
             name = f"{policy}_10k_seed{seed}"
+            # seed 0's policy files keep the folder the paraphrase study evaluates
+            out = f"runs/compare_ml45_main/{policy}" if seed == 0 else _out(name)
             yield RunSpec(name, "bc_metaworld",
-                          {**COMMON, **settings, "seed": seed, "out_dir": _out(name)})  # fmt: skip
+                          {**COMMON, **settings, "seed": seed, "out_dir": out})  # fmt: skip
     for policy, steps in EQUAL_MINUTES_STEPS.items():
         for seed in SEEDS:
             name = f"{policy}_equal_minutes_seed{seed}"
@@ -70,10 +72,6 @@ def _cells():
 
 
 def _out(name: str) -> str:
-    # seed 0's 10,000-step policy files keep the folder the paraphrase study evaluates
-    policy, _, seed = name.rpartition("_10k_seed")
-    if seed == "0":
-        return f"runs/compare_ml45_main/{policy}"
     return f"runs/ml45_comparison/{name}"
 
 
