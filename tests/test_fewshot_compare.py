@@ -143,3 +143,39 @@ def test_grids_with_a_seed_more_are_paired_on_the_seeds_both_have(tmp_path):
     with pytest.raises(SystemExit, match="share no adaptation seed"):
         recipe.main(["--first", f"{a}:generated", "--second", f"{none}:lora",
                      "--results", str(tmp_path / "d.json")])  # fmt: skip
+
+
+def test_a_study_table_pairs_its_grids_and_writes_its_figure(tmp_path, monkeypatch):
+    """The ml45_fewshot study's table: each later grid against the first, before any update
+    and at the last step per K, with a headline and a figure; missing grids are not run."""
+    from disc_modules.experiments.fewshot_report import FewShotTable
+    from disc_modules.experiments.study import RunSpec, Study
+    from disc_modules.experiments.study import spec as spec_module
+    from disc_modules.experiments.study import study as study_module
+
+    monkeypatch.setattr(spec_module, "ROOT", tmp_path)
+    monkeypatch.setattr(study_module, "ROOT", tmp_path)
+    monkeypatch.setattr(study_module, "RESULTS", tmp_path / "results")
+    runs = tmp_path / "results" / "s" / "runs"
+    runs.mkdir(parents=True)
+    write(runs / "a.json", grid_record("generated", {0: 3, 10: 9}, "disc"))
+    write(runs / "b.json", grid_record("lora", {0: 1, 10: 9}, "film"))
+    table = FewShotTable("pair", "DISC against FiLM", (("a", "generated"), ("b", "lora")),
+                         headline=True)  # fmt: skip
+    cells = (RunSpec("a", "bc_metaworld"), RunSpec("b", "bc_metaworld"))
+    study = Study("s", "q?", cells, tables=(table,))
+    page, summary = study.render(write=True, say=lambda *_: None)
+    assert "| runs | before any update | K = 1, 10 steps |" in page
+    assert "| disc generated | 30.0 [" in page and "| film lora | 10.0 [" in page
+    assert "| film lora minus disc generated | **-20.0 [" in page  # 6 of 20 against 2 of 20
+    assert "![DISC against FiLM](pair.png)" in page
+    assert summary["headline"]["text"].startswith("disc generated before any update 30.0 [")
+    assert "film lora minus disc generated: -20.0 [" in summary["headline"]["text"]
+    folder = tmp_path / "results" / "s"
+    assert (folder / "pair.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((folder / "pair.json").read_text())["entries"][0]["file"] == (
+        "results/s/runs/a.json"
+    )
+    lonely = Study("s", "q?", cells, tables=(FewShotTable("x", "T", (("a", "generated"),
+                                                                    ("zz", "lora"))),))  # fmt: skip
+    assert "Not run yet (1 of 2 grids missing)." in lonely.render(say=lambda *_: None)[0]

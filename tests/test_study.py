@@ -147,6 +147,32 @@ def test_an_evaluation_of_a_retrained_policy_is_not_reused(fake):
         )
 
 
+def test_a_cell_names_a_policy_file_from_elsewhere_by_its_sha256(fake):
+    """A grid that adapts a policy file another study trained: its record counts only if it
+    names that file, and the cell does not run on another file or on none."""
+    sha = "ab" * 32
+    cell = RunSpec("g", "fake", {"checkpoint": "policy.bin"}, policy_sha256=sha)
+    record = {"args": {"checkpoint": "elsewhere/policy.bin"}, "checkpoint_sha256": sha}
+    assert cell.matches(record)  # wherever the file lay
+    other = {**record, "checkpoint_sha256": "cd" * 32}
+    assert cell.differences(other) == [
+        "checkpoint_sha256: 'cdcdcdcdcdcd...' there, 'abababababab...' here (another policy file)"
+    ]
+    (fake / "results").mkdir()
+    (fake / "results" / "train.json").write_text(json.dumps({"checkpoint_sha256": sha}))
+    with pytest.raises(SpecError, match=r"policy.bin is missing.*results/train.json"):
+        run_or_reuse(cell, fake / "g.json", log_dir=fake / "logs", say=_quiet)
+    (fake / "policy.bin").write_bytes(b"another file")
+    with pytest.raises(SpecError, match=r"policy.bin is another file \(SHA-256 "):
+        run_or_reuse(cell, fake / "g.json", log_dir=fake / "logs", say=_quiet)
+    assert not (fake / "g.json").exists()
+    import hashlib
+
+    right = RunSpec("g", "fake", {"checkpoint": "policy.bin"},
+                    policy_sha256=hashlib.sha256(b"another file").hexdigest())  # fmt: skip
+    assert run_or_reuse(right, fake / "g.json", log_dir=fake / "logs", say=_quiet)
+
+
 def test_a_failed_cell_stops_the_study_unless_told_to_keep_going(fake, monkeypatch):
     from disc_modules.experiments.study.run import CellFailed
 

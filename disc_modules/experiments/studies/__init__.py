@@ -14,6 +14,7 @@ __all__ = ["STUDIES", "load_study"]
 #: every study, by name (the module of the same name in this package)
 STUDIES = (
     "ml45_comparison",
+    "ml45_fewshot",
     "ml45_paraphrases",
     "ml45_refinement",
     "ml45_robustness",

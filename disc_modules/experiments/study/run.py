@@ -6,7 +6,8 @@ exists and differs, nothing is overwritten unless asked (``overwrite=True`` pass
 recipe's own ``--overwrite``). Otherwise the recipe runs in a subprocess (its log beside
 the run's other outputs), one line per cell on the console. A cell that evaluates another
 cell's policy (``needs``) is reused only while the policy file it evaluated is the one
-that cell's record names (same SHA-256).
+that cell's record names (same SHA-256); a cell that reads a policy file trained elsewhere
+(``policy_sha256``) runs only once the file at its ``checkpoint`` has that SHA-256.
 
 Cells run one at a time in this process by default. ``launcher="submitit"`` hands each
 command to `submitit <https://github.com/facebookincubator/submitit>`_ instead (its
@@ -89,6 +90,8 @@ def run_or_reuse(
                 "--overwrite to rerun the cell and replace it."
             )
         extra["overwrite"] = True
+    if spec.policy_sha256 is not None and not dry_run:
+        _check_policy_file(spec)
     shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path  # as records write it
     cmd = spec.command(shown, extra)
     if dry_run:
@@ -111,6 +114,29 @@ def run_or_reuse(
     record = json.loads(path.read_text())
     say(f"[{spec.name}] done in {(time.monotonic() - start) / 60:.1f} min -> {path.name}")
     return record
+
+
+def _check_policy_file(spec: RunSpec) -> None:
+    """Raise :class:`SpecError` unless the cell's ``checkpoint`` is the file it reads."""
+    from disc_modules.io import file_sha256
+
+    checkpoint = spec.settings.get("checkpoint") or spec.defaults().get("checkpoint")
+    file = ROOT / str(checkpoint)
+    found = file_sha256(file) if file.is_file() else None
+    if found == spec.policy_sha256:
+        return
+    made_by = sorted(
+        str(p.relative_to(ROOT))
+        for p in (ROOT / "results").rglob("*.json")
+        if f'"checkpoint_sha256": "{spec.policy_sha256}"' in p.read_text(errors="replace")
+    )[:3]
+    where = f"; records that name it: {', '.join(made_by)}" if made_by else ""
+    state = "is missing" if found is None else f"is another file (SHA-256 {found[:12]}...)"
+    raise SpecError(
+        f"{spec.name} reads the policy file with SHA-256 {spec.policy_sha256[:12]}..., and "
+        f"{checkpoint} {state}. Policy files are not tracked: retrain it with its record's "
+        f"command, or put that file at {checkpoint}{where}."
+    )
 
 
 def _submitit(cmd: list[str], log_dir: Path, name: str) -> int:

@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[3]
 RECIPES = {
     "bc_metaworld": ROOT / "recipes" / "bc_metaworld.py",
     "bc_shared_scene": ROOT / "recipes" / "bc_shared_scene.py",
+    "fewshot_metaworld": ROOT / "recipes" / "fewshot_metaworld.py",
 }
 
 #: recipe settings that change how fast a run goes, what it logs or films and where it
@@ -109,6 +110,10 @@ class RunSpec:
         settings: recipe settings by ``Args`` field name (the others at their defaults).
         needs: names of cells whose outputs this one reads (an ``--eval-only`` run of
             another cell's policy): they run first.
+        policy_sha256: the SHA-256 of the policy file this cell reads (its ``checkpoint``
+            setting), when another study or an earlier script trained it: a record is this
+            cell's run only if it names that file (``checkpoint_sha256``), wherever the file
+            lay, and the cell runs only once the file at ``checkpoint`` is that one.
 
     Raises:
         SpecError: an unknown recipe, or a setting the recipe does not have (named).
@@ -118,6 +123,7 @@ class RunSpec:
     recipe: str
     settings: dict = field(default_factory=dict)
     needs: tuple[str, ...] = ()
+    policy_sha256: str | None = None
 
     def __post_init__(self):
         if self.recipe not in RECIPES:
@@ -216,6 +222,15 @@ class RunSpec:
                 same = _plain(was) == _plain(now)
             if not same:
                 out.append(f"{key}: {was!r} there, {now!r} here")
+        if self.policy_sha256 is not None:
+            # the policy file is identified by its content; its definition came with it
+            sha = record.get("checkpoint_sha256")
+            if sha != self.policy_sha256:
+                out.append(
+                    f"checkpoint_sha256: {_short(sha)} there, {_short(self.policy_sha256)} "
+                    "here (another policy file)"
+                )
+            return out
         policy = done.get("policy", "disc")
         if not done.get("eval_only"):
             revision = record.get("policy_revision", 1)
@@ -233,6 +248,10 @@ class RunSpec:
     def shell(self, results: Path) -> str:
         """The command as one shell line."""
         return shlex.join(["python", *self.command(results)[1:]])
+
+
+def _short(sha: str | None) -> str:
+    return repr(sha[:12] + "...") if sha else "none"
 
 
 def _plain(value):
