@@ -86,15 +86,21 @@ def _default_disc(seeds=SEEDS) -> tuple[str, ...]:
     return tuple(DEFAULT_DISC[s] for s in seeds)
 
 
+def _label_10k(policy: str) -> str:
+    """A baseline's 10,000-step side, marked where it trains longer than the default DISC."""
+    more = EQUAL_MINUTES_STEPS[policy] < 10000
+    return f"{LABELS[policy]}, 10,000 steps{' (more minutes)' if more else ''}"
+
+
 def _comparisons():
     default = "default DISC (WIN only, cpu_g4), 30,000 steps"
     yield Comparison("default_disc_vs_octo_10k", _default_disc(),
                      runs("octo"),
-                     (default, "Octo-style, 10,000 steps (more minutes)"), headline=True)  # fmt: skip
+                     (default, _label_10k("octo")), headline=True)  # fmt: skip
     for policy in ("dp", "hypogen", "film", "hyperzero"):
         seeds = SEEDS_RUN.get(policy, SEEDS)
         yield Comparison(f"default_disc_vs_{policy}_10k", _default_disc(seeds),
-                         runs(policy, seeds=seeds), (default, f"{LABELS[policy]}, 10,000 steps"))  # fmt: skip
+                         runs(policy, seeds=seeds), (default, _label_10k(policy)))  # fmt: skip
     for policy, steps in EQUAL_MINUTES_STEPS.items():
         yield Comparison(f"default_disc_vs_{policy}_equal_minutes", _default_disc(),
                          runs(policy, "equal_minutes"),
