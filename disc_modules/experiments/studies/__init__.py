@@ -15,6 +15,7 @@ __all__ = ["STUDIES", "load_study"]
 STUDIES = (
     "ml45_comparison",
     "ml45_fewshot",
+    "ml45_language_swap",
     "ml45_paraphrases",
     "ml45_refinement",
     "ml45_robustness",

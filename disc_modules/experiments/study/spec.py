@@ -38,6 +38,7 @@ RECIPES = {
     "bc_metaworld": ROOT / "recipes" / "bc_metaworld.py",
     "bc_shared_scene": ROOT / "recipes" / "bc_shared_scene.py",
     "fewshot_metaworld": ROOT / "recipes" / "fewshot_metaworld.py",
+    "language_swap_metaworld": ROOT / "recipes" / "language_swap_metaworld.py",
 }
 
 #: recipe settings that change how fast a run goes, what it logs or films and where it
