@@ -41,7 +41,10 @@ def test_the_table_rows_own_partner_and_their_paired_difference(tmp_path, monkey
     (runs / "follows.json").write_text(json.dumps(swap_record([1] * 10, [0] * 10)))
     (runs / "ignores.json").write_text(json.dumps(swap_record([1] * 10, [1] * 9 + [0])))
     page, summary = study.render(say=lambda *_: None)
-    assert "| follows it | 100.0 [100.0, 100.0] | 0.0 [0.0, 0.0] | **-100.0 [-100.0, -100.0]** |" in page
+    assert (
+        "| follows it | 100.0 [100.0, 100.0] | 0.0 [0.0, 0.0] | **-100.0 [-100.0, -100.0]** |"
+        in page
+    )
     assert "| reads the scene | 100.0 [100.0, 100.0] | 90.0 [" in page
     assert "| missing | not run yet |" in page
     assert "[follows](runs/follows.md)" in page
