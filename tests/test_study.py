@@ -303,6 +303,8 @@ def test_every_committed_record_is_its_cells_run(name):
     from disc_modules.experiments.study.run import reusable_record
 
     study = load_study(name)
+    if not study.cells:
+        pytest.skip(f"{name} reads other studies' records; it has no cells")
     records: dict[str, dict] = {}
     checked = 0
     for cell in study.cells:
@@ -364,3 +366,16 @@ def test_the_list_command_counts_each_studys_recorded_cells():
         study = load_study(name)
         recorded = sum(study.record_path(c.name).is_file() for c in study.cells)
         assert f"({len(study.cells)} cells, {recorded} with a record)" in done.stdout, name
+
+
+def test_the_headline_study_reads_only_declared_cells_of_other_studies():
+    """equal_minutes has no cells: every record it reads must be a cell of the study that
+    makes it (or a committed record), so a renamed cell cannot leave a bar silently empty."""
+    study = load_study("equal_minutes")
+    entries = {e for c in study.comparisons for e in (*c.runs, *c.against)}
+    entries |= {e for _, bars in study.bars for _, runs in bars for e in runs}
+    for entry in sorted(entries):
+        parts = Path(entry).parts  # results/<study>/runs/<cell>.json
+        assert parts[0] == "results" and parts[2] == "runs", entry
+        owner = load_study(parts[1])
+        assert Path(entry).stem in {c.name for c in owner.cells}, entry

@@ -13,6 +13,7 @@ __all__ = ["STUDIES", "load_study"]
 
 #: every study, by name (the module of the same name in this package)
 STUDIES = (
+    "equal_minutes",
     "ml45_comparison",
     "ml45_fewshot",
     "ml45_language_swap",

@@ -322,7 +322,8 @@ class Study:
         width = 0.8 / max(1, len(series))
         for i, (label, by_group) in enumerate(series.items()):
             xs = [g + (i - (len(series) - 1) / 2) * width for g in range(len(groups))]
-            means = [100 * by_group[g]["mean"] if g in by_group else 0 for g in groups]
+            # a group without this bar's records gets no bar (NaN), not a bar at 0
+            means = [100 * by_group[g]["mean"] if g in by_group else float("nan") for g in groups]
             err = [
                 [100 * (by_group[g]["mean"] - by_group[g]["ci95"][0]) if g in by_group else 0
                  for g in groups],
@@ -332,7 +333,8 @@ class Study:
             ax.bar(xs, means, width, yerr=err, capsize=2, label=label)
         ax.set_xticks(range(len(groups)), groups, fontsize=8)
         ax.set_ylabel("success, % (95% CI)")
-        ax.set_ylim(50, 100)
+        lowest = min((v["mean"] for by in series.values() for v in by.values()), default=1)
+        ax.set_ylim(0 if lowest < 0.55 else 50, 100)  # bars below 55% need the whole axis
         ax.legend(fontsize=8, ncol=max(1, len(series)), loc="lower center",
                   bbox_to_anchor=(0.5, 1.0), frameon=False)  # fmt: skip
         fig.tight_layout()
