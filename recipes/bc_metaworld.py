@@ -86,7 +86,7 @@ class Args:
 
     #: the preset ``--preset auto`` names on a CPU: cpu_g4's step is 2.5x faster than cpu's at
     #: the same trainable size (results/throughput_cpu_g4.md) and it scored +0.9 [-0.1, +1.9]
-    #: against it on ML45 state, seeds 0-1 (results/metaworld_ml45_state_g4_vs_cpu.md);
+    #: against it on ML45 state, seeds 0-1 (results/history/metaworld_ml45_state_g4_vs_cpu.md);
     #: a subclass for another benchmark may choose otherwise (docs/architecture.md)
     cpu_preset: ClassVar[str] = "cpu_g4"
 

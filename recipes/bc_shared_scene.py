@@ -40,7 +40,7 @@ class Args(bc_metaworld.Args):
     """Shared-scene behaviour cloning (collect, train, evaluate, language-swap confusion, report)."""
 
     # cpu_g4 (the Meta-World default) scored far below cpu here at 3,000 steps, at the same
-    # code over three seeds (results/shared_scene_state_g4_vs_cpu_current.md)
+    # code over three seeds (results/history/shared_scene_state_g4_vs_cpu_current.md)
     cpu_preset: ClassVar[str] = "cpu"
 
     tasks: list[str] = arg(

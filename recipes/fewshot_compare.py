@@ -1,8 +1,8 @@
 """Paired comparison of two few-shot grids: one starting point against another, cell by cell.
 
-    python recipes/fewshot_compare.py --first results/fewshot_metaworld_reduced.json:generated
-        --second results/fewshot_metaworld_reduced_film_lora.json:lora
-        --results results/fewshot_metaworld_reduced_disc_vs_film_lora.json
+    python recipes/fewshot_compare.py --first results/history/fewshot_metaworld_reduced.json:generated
+        --second results/history/fewshot_metaworld_reduced_film_lora.json:lora
+        --results results/history/fewshot_metaworld_reduced_disc_vs_film_lora.json
 
 Each ``FILE:INIT`` names a results file of ``recipes/fewshot_metaworld.py`` and one of
 its starting points (``generated``, ``random``, ``unrelated``, ``lora``). The two must
@@ -46,8 +46,8 @@ from disc_modules.guards import UsageError, check_results_path
 class Args:
     """Paired comparison of two few-shot grids (recipes/fewshot_metaworld.py results)."""
 
-    first: str = arg("", "FILE:INIT, e.g. results/fewshot_metaworld_reduced.json:generated")
-    second: str = arg("", "FILE:INIT, e.g. results/fewshot_metaworld_reduced_film_lora.json:lora")
+    first: str = arg("", "FILE:INIT, e.g. results/history/fewshot_metaworld_reduced.json:generated")
+    second: str = arg("", "FILE:INIT, e.g. results/history/fewshot_metaworld_reduced_film_lora.json:lora")
     lines: list[str] | None = arg(
         None,
         "FILE:INIT ... (at least two; instead of --first/--second): a chart per K with a line "

@@ -52,10 +52,10 @@ class Source:
 SOURCES: dict[str, Source] = {
     "metaworld-ml45-state": Source(
         "results/metaworld_ml45_state_g4_20k.safetensors",
-        "results/metaworld_ml45_state_g4_20k/seed0.json",
+        "results/history/metaworld_ml45_state_g4_20k/seed0.json",
         (
-            "results/metaworld_ml45_state_g4_20k/seed0.json",
-            "results/metaworld_ml45_state_g4_20k/seed0_reeval.json",
+            "results/history/metaworld_ml45_state_g4_20k/seed0.json",
+            "results/history/metaworld_ml45_state_g4_20k/seed0_reeval.json",
         ),
     ),
     "shared-scene-state": Source(
@@ -68,10 +68,10 @@ SOURCES: dict[str, Source] = {
     ),
     "metaworld-ml45-state-paraphrases": Source(
         "results/metaworld_ml45_state_paraphrases_g4/t1_trained_paraphrases.safetensors",
-        "results/metaworld_ml45_state_paraphrases_g4/t1_trained_paraphrases.json",
+        "results/history/metaworld_ml45_state_paraphrases_g4/t1_trained_paraphrases.json",
         (
-            "results/metaworld_ml45_state_paraphrases_g4/t1_trained_paraphrases.json",
-            "results/metaworld_ml45_state_paraphrases_g4/t1_trained_paraphrases_heldout.json",
+            "results/history/metaworld_ml45_state_paraphrases_g4/t1_trained_paraphrases.json",
+            "results/history/metaworld_ml45_state_paraphrases_g4/t1_trained_paraphrases_heldout.json",
         ),
     ),
 }

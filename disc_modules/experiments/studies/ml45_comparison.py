@@ -47,7 +47,7 @@ EQUAL_MINUTES_STEPS = {"film": 41300, "hyperzero": 47900, "hypogen": 15700, "oct
 #: the default DISC, 30,000 steps, seeds 0-2 (ml45_refinement's records)
 DEFAULT_DISC = tuple(f"results/ml45_refinement/runs/win_only_30k_seed{s}.json" for s in SEEDS)
 #: T = 1 DISC at 10,000 steps, seed 0: the evaluation of the first committed ML45 policy
-DISC_T1_SEED0 = "results/metaworld_ml45_state.json"
+DISC_T1_SEED0 = "results/history/metaworld_ml45_state.json"
 #: seeds run so far at 10,000 steps, where not all three
 SEEDS_RUN = {"disc_t1": (0, 1), "dp": (0, 1)}
 

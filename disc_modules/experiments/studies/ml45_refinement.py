@@ -25,11 +25,11 @@ G4 = {"preset": "cpu_g4", "steps": 10000, "device": "cpu", "progress": False, "t
 #: T = 1 (the preset's own refinement) at cpu_g4, per step budget and seed: records of the
 #: ML45 default study
 T1 = {
-    10000: tuple(f"results/metaworld_ml45_state_g4/seed{s}.json" for s in SEEDS),
-    20000: tuple(f"results/metaworld_ml45_state_g4_20k/seed{s}.json" for s in SEEDS),
+    10000: tuple(f"results/history/metaworld_ml45_state_g4/seed{s}.json" for s in SEEDS),
+    20000: tuple(f"results/history/metaworld_ml45_state_g4_20k/seed{s}.json" for s in SEEDS),
 }
 #: T = 1 at the cpu preset, seed 0 (the ML45 comparison's DISC)
-T1_CPU_SEED0 = "results/metaworld_ml45_state.json"
+T1_CPU_SEED0 = "results/history/metaworld_ml45_state.json"
 
 #: the refinement variants: settings beside the preset's
 VARIANTS = {

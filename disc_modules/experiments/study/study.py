@@ -401,14 +401,17 @@ def render_results_index(studies) -> str:
         path = RESULTS / study.name / "summary.json"
         summary = json.loads(path.read_text()) if path.is_file() else None
         headline = (summary or {}).get("headline") or {}
+        page = RESULTS / study.name / "README.md"
+        name = f"[{study.name}]({study.name}/README.md)" if page.is_file() else study.name
         lines.append(
-            f"| [{study.name}]({study.name}/README.md) | {study.question} | "
-            f"{headline.get('text', 'not tabulated yet')} |"
+            f"| {name} | {study.question} | {headline.get('text', 'not tabulated yet')} |"
         )
     lines += [
         "",
-        "Files directly under `results/` come from before the study runner: each records "
-        "the command that made it and is linked from the docs page that reports it.",
+        "The files directly under `results/` are the benchmarks' outputs "
+        "(`benchmarks/*.py`, each recording its command). [`history/`](history/README.md) "
+        "holds the results made before the study runner, each with the command that made "
+        "it, as the docs pages that report them link them.",
         "",
     ]
     return "\n".join(lines)
