@@ -16,7 +16,7 @@ Face-style directory (``policy.save_pretrained(dir)``: ``config.json`` +
 Files written by earlier revisions (format 1: a preset name and overrides instead of a
 config) are converted on the experiment side, by :mod:`disc_modules.experiments.migrate`.
 Which policy file a results record was evaluated with is an experiment-side question too:
-:func:`disc_modules.experiments.records.recorded_policy_file`.
+a study cell names it by SHA-256 (:class:`disc_modules.experiments.study.RunSpec`).
 """
 
 from __future__ import annotations

@@ -19,7 +19,6 @@ import torch
 from safetensors.torch import load_file, save_file
 from tensordict import NonTensorData, TensorDict
 
-from disc_modules.experiments.records import recorded_policy_file
 from disc_modules.guards import (
     UnsafeFileError,
     UsageError,
@@ -27,7 +26,7 @@ from disc_modules.guards import (
     check_results_path,
     check_run_settings,
 )
-from disc_modules.io import PolicyFileError, file_sha256, load_policy, read_build, save_policy
+from disc_modules.io import PolicyFileError, load_policy, read_build, save_policy
 from disc_modules.keys import INSTRUCTION_KEY, PARAMS_KEY, STATE_KEY, TASK_TOKENS_KEY
 from disc_modules.presets import build_disc_policy, metaworld_obs_config
 from tests.conftest import task_batch
@@ -242,43 +241,6 @@ def test_another_text_encoder_than_the_trained_one_is_an_error(text_encoder, tmp
 
 
 # ------------------------------------------------------------------ results and runs
-def test_a_results_record_gives_back_only_the_policy_file_it_was_evaluated_with(tmp_path):
-    policy = tmp_path / "policy.safetensors"
-    policy.write_bytes(b"trained weights" * 100_000)  # several hash blocks
-    record = {"checkpoint": str(policy), "checkpoint_sha256": file_sha256(policy)}
-    assert file_sha256(policy, chunk=4096) == record["checkpoint_sha256"]
-    assert recorded_policy_file(record, "run.json") == policy
-    with pytest.raises(PolicyFileError, match="records no policy file"):
-        recorded_policy_file({}, "run.json")
-    with pytest.warns(UserWarning, match="records no SHA-256"):
-        assert recorded_policy_file({"checkpoint": str(policy)}, "run.json") == policy
-    policy.write_bytes(b"retrained")
-    with pytest.raises(PolicyFileError, match="SHA-256 differs"):
-        recorded_policy_file(record, "run.json")
-    policy.unlink()
-    with pytest.raises(PolicyFileError, match="is missing"):
-        recorded_policy_file(record, "run.json", committed=tmp_path / "results")
-
-
-def test_a_missing_policy_file_is_found_by_its_hash_among_the_committed_ones(tmp_path):
-    """A fresh clone has no runs/: the recorded file's committed copy (same bytes) is used,
-    with a warning; a committed file with other bytes is not."""
-    committed = tmp_path / "results"
-    (committed / "sub").mkdir(parents=True)
-    (committed / "other.safetensors").write_bytes(b"another policy")
-    copy = committed / "sub" / "policy_seed0.safetensors"
-    copy.write_bytes(b"trained weights")
-    gone = tmp_path / "runs" / "train" / "policy.safetensors"
-    record = {"checkpoint": str(gone), "checkpoint_sha256": file_sha256(copy)}
-    with pytest.warns(UserWarning, match="recorded SHA-256"):
-        assert recorded_policy_file(record, "run.json", committed=committed) == copy
-    # only the recorded name while rebuilding a table (missing_ok): nothing is looked up
-    assert recorded_policy_file(record, "run.json", missing_ok=True, committed=committed) == gone
-    copy.write_bytes(b"retrained since")
-    with pytest.raises(PolicyFileError, match="no file under .* has its SHA-256"):
-        recorded_policy_file(record, "run.json", committed=committed)
-
-
 def test_atomic_write_keeps_the_old_file_when_writing_fails(tmp_path, monkeypatch):
     target = atomic_write_text(tmp_path / "r.json", "old")
 
