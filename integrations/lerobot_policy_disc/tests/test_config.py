@@ -159,3 +159,25 @@ def test_a_whole_library_config_is_the_model(tmp_path):
     assert release.library["hyper"]["rows_per_token"] == 4
     with pytest.raises(ValueError, match=r"drop --policy\.d_model"):
         tiny_config(library_config=str(path), **{**no_shortcuts, "d_model": 16})
+
+
+def test_the_refinement_default_is_the_librarys_rule(tmp_path):
+    """Unset, T is the library's one rule (WIN only at the CPU presets, the authors' T = 1
+    at paper), saved as a number; a checkpoint saved before the rule (``None``) still
+    builds the preset's T = 1 it trained."""
+    import json
+
+    from disc_modules.presets import PRESETS, default_num_steps
+
+    from lerobot_policy_disc.configuration_disc import LIBRARY_DEFAULT_NUM_STEPS
+    from lerobot_policy_disc.modeling_disc import library_config
+
+    assert DISCConfig().num_steps == default_num_steps("cpu") == 0
+    assert DISCConfig(preset="paper").num_steps == default_num_steps("paper") == 1
+    config = tiny_config(num_steps=LIBRARY_DEFAULT_NUM_STEPS)
+    assert config.num_steps == 0 and library_config(config).hyper.num_steps == 0
+    policy = DISCPolicy(config)
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["num_steps"] == 0
+    old = tiny_config(num_steps=None)  # how an unset field was saved before the rule
+    assert library_config(old).hyper.num_steps == PRESETS["cpu"].hyper.num_steps == 1

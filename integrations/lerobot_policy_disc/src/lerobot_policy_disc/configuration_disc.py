@@ -56,6 +56,11 @@ def camera_name(feature: str) -> str | None:
     return None
 
 
+#: ``num_steps``'s default: "the library's rule for this preset", resolved in
+#: ``__post_init__`` (a sentinel, because ``None`` already means the preset's own T = 1 in
+#: checkpoints saved before the rule)
+LIBRARY_DEFAULT_NUM_STEPS = -1
+
 #: The plugin fields a ``library_config`` decides instead (they must stay unset with it).
 _LIBRARY_SHORTCUTS = (
     "d_model", "num_heads", "win_layers", "num_steps", "win_self_attention",
@@ -79,8 +84,15 @@ class DISCConfig(PreTrainedConfig):
             (the authors' sizes).
         horizon: H, the action chunk each call predicts (the paper: 8). The
             dataset is asked for ``H`` future actions (``action_delta_indices``).
-        d_model, num_heads, win_layers, num_steps, win_self_attention: override
-            the preset's hypernetwork fields (``None`` = the preset's).
+        d_model, num_heads, win_layers, win_self_attention: override the preset's
+            hypernetwork fields (``None`` = the preset's).
+        num_steps: refinement steps T after the weight-initialisation network. The
+            default, :data:`LIBRARY_DEFAULT_NUM_STEPS`, is the library's one rule for every
+            entry point (:func:`disc_modules.presets.default_num_steps`: 0, WIN only, at
+            the CPU presets; the authors' 1 at ``paper``) and is resolved when the config is
+            made, so a checkpoint saves the number itself. ``None`` is the preset's own
+            T = 1: how checkpoints saved before the rule read their unset field, so they
+            keep loading as the model they trained.
         target_hidden, target_depth, target_activation: override the generated
             target MLP (``None`` = the preset's).
         text_encoder_path: a local Hugging Face encoder directory; ``None`` = the
@@ -125,7 +137,7 @@ class DISCConfig(PreTrainedConfig):
     d_model: int | None = None
     num_heads: int | None = None
     win_layers: int | None = None
-    num_steps: int | None = None
+    num_steps: int | None = LIBRARY_DEFAULT_NUM_STEPS
     win_self_attention: bool | None = None
 
     target_hidden: int | None = None
@@ -162,7 +174,7 @@ class DISCConfig(PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        from disc_modules.presets import PRESETS
+        from disc_modules.presets import PRESETS, default_num_steps
 
         if self.library_config is not None:
             self._read_library_config()
@@ -171,6 +183,9 @@ class DISCConfig(PreTrainedConfig):
             raise ValueError(
                 f"DISCConfig.preset must be one of {sorted(PRESETS)}, got {self.preset!r}."
             )
+        if self.num_steps == LIBRARY_DEFAULT_NUM_STEPS:
+            # a library config decides T itself; otherwise the library's rule, saved as a number
+            self.num_steps = None if self.library is not None else default_num_steps(self.preset)
         if not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(
                 f"DISCConfig.horizon must be a positive integer, got {self.horizon!r}."
@@ -200,7 +215,12 @@ class DISCConfig(PreTrainedConfig):
                 f"DISCConfig.library_config: {path} describes a {library.policy!r} policy; "
                 "give a DISC config (DISCConfig.to_json, or a save_pretrained directory)."
             )
-        shortcuts = [name for name in _LIBRARY_SHORTCUTS if getattr(self, name) is not None]
+        shortcuts = [
+            name
+            for name in _LIBRARY_SHORTCUTS
+            if getattr(self, name) is not None
+            and not (name == "num_steps" and self.num_steps == LIBRARY_DEFAULT_NUM_STEPS)
+        ]
         if shortcuts:
             raise ValueError(
                 f"DISCConfig.library_config gives the whole model; drop "
