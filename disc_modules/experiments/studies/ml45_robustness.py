@@ -39,6 +39,10 @@ OCTO = {
 }
 
 
+#: the control the word-dropout result needs: Octo-style trained with the same word dropout
+#: (declared; about 75 minutes a seed on this 2-core CPU, not run yet)
+OCTO_WD = {**OCTO, "word_dropout": 0.2}
+
 #: the DISC cell with word dropout (every training string plus 4 variants with each word
 #: dropped at 0.2: disc_modules/experiments/data/instruction_augment.py)
 WORD_DROPOUT = {**TRAIN, "word_dropout": 0.2}
@@ -60,11 +64,18 @@ def _cells():
     yield from _disc_cells()
     yield from _disc_cells("wd", WORD_DROPOUT, WD_SEEDS)
     yield from _disc_cells("wd20k", WD_EQUAL_TIME, WD_SEEDS)
+    for prefix, train in (("octo_pm", OCTO), ("octo_wd", OCTO_WD)):
+        yield from _octo_cells(prefix, train)
+
+
+def _octo_cells(prefix: str, train: dict):
     for seed in OCTO_SEEDS:
-        out = f"runs/ml45_robust/octo_pm_seed{seed}"
-        yield RunSpec(f"octo_pm_seed{seed}", "bc_metaworld", {**OCTO, "seed": seed, "out_dir": out})
+        out = f"runs/ml45_robust/{prefix}_seed{seed}"
         yield RunSpec(
-            f"octo_pm_novel_seed{seed}",
+            f"{prefix}_seed{seed}", "bc_metaworld", {**train, "seed": seed, "out_dir": out}
+        )
+        yield RunSpec(
+            f"{prefix}_novel_seed{seed}",
             "bc_metaworld",
             {
                 "eval_only": True,
@@ -75,7 +86,7 @@ def _cells():
                 "out_dir": f"{out}_novel",
                 "threads": 1,
             },
-            needs=(f"octo_pm_seed{seed}",),
+            needs=(f"{prefix}_seed{seed}",),
         )
 
 
@@ -128,6 +139,10 @@ def _octo_pm(wording: str, seeds=OCTO_SEEDS) -> tuple[str, ...]:
     return _pm(wording, seeds, "octo_pm")
 
 
+def _octo_wd(wording: str, seeds=OCTO_SEEDS) -> tuple[str, ...]:
+    return _pm(wording, seeds, "octo_wd")
+
+
 _WORDINGS = (("canonical", "canonical"), ("same-style held-out", "heldout"), ("novel", "novel"))
 
 STUDY = Study(
@@ -148,6 +163,12 @@ STUDY = Study(
         Comparison("wd20k_vs_octo_pooled_canonical", _wd20k("canonical"), _octo_pm("canonical"),
                    ("DISC + word dropout, 20,000 steps, canonical",
                     "Octo-style mean pooling, canonical")),
+        # the control: Octo-style with the same word dropout (not run yet)
+        Comparison("wd20k_vs_octo_wd_novel", _wd20k("novel"), _octo_wd("novel"),
+                   ("DISC + word dropout, 20,000 steps, novel",
+                    "Octo-style mean pooling + word dropout, novel")),
+        Comparison("octo_wd_vs_pm_novel", _octo_wd("novel"), _octo_pm("novel"),
+                   ("Octo-style + word dropout, novel", "Octo-style mean pooling, novel")),
         Comparison("wd20k_novel_vs_canonical", _wd20k("novel"), _wd20k("canonical"),
                    ("20,000 steps: novel wording", "canonical"), headline=True),
         Comparison("wd20k_vs_wd_novel", _wd20k("novel"), _wd("novel"),
