@@ -44,7 +44,7 @@ def _comparisons():
     for policy, steps in ML45_STEPS.items():
         yield Comparison(f"ml45_disc_vs_{policy}", ML45_DISC, _ml45(policy),
                          (f"ML45: {disc}", f"{LABELS[policy]}, {steps:,} steps"),
-                         headline=policy == "octo")  # fmt: skip
+                         headline=policy == "film")  # fmt: skip
     for heldout, where in ((False, "shared scene"), (True, "shared scene, held-out wording")):
         suffix = "_heldout" if heldout else ""
         for policy, steps in SHARED_STEPS.items():
