@@ -165,3 +165,10 @@ def test_the_page_checker_sees_a_long_page_a_long_cell_and_an_issue(tmp_path):
     assert problems[0].startswith(f"{len(bad.read_bytes())} bytes")
     assert problems[1].startswith(f"a {MAX_CELL_CHARS + 1}-character table cell")
     assert problems[2:] == ['names an issue: "Issue 12"', 'names an issue: "issue\'s"']
+
+
+def test_the_readme_stays_within_8_kb():
+    """The README is the front page: what DISC is, the verdict, the headline table and the
+    set-up commands; detail belongs on the pages it links."""
+    size = len((ROOT / "README.md").read_bytes())
+    assert size <= 8 * 1024, f"README.md is {size} bytes; move detail to docs/ (limit 8,192)"
