@@ -11,7 +11,7 @@ scene (``shared_scene``) is the benchmark where only the instruction tells the t
 The three policies are seed-0 ML45 policies of other studies, named by SHA-256 (policy
 files are not tracked): the first committed ML45 policy (T = 1, ``cpu``, canonical
 instructions, 10,000 steps) and two trained on 50 paraphrases per task (T = 1 at
-``cpu_g4``, and WIN only, ``ml45_paraphrases``'s ``win_only_paraphrases_seed0``).
+``cpu_g4``, and WIN only at ``cpu``, ``ml45_paraphrases``'s ``win_only_paraphrases_seed0``).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ POLICIES = {
         "40c4fce65cf3e5eddc952c790ee2c86648bfe9d7567c4e1e18200cfa13ad8d75",
     ),
     "win_only_trained_paraphrases": (
-        "DISC WIN only (cpu_g4), paraphrase-trained",
+        "DISC WIN only (cpu), paraphrase-trained",
         "results/metaworld_ml45_state_paraphrases/win_only_trained_paraphrases.safetensors",
         "d64fa92dd8e9612d845a10219482ee2695dbf84756bab154157aaa7cfc60b5df",
     ),
