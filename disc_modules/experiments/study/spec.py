@@ -1,6 +1,6 @@
 """A run as data: which recipe, with which settings, and which of them change its result.
 
-A :class:`RunSpec` is one cell of a study: a recipe (``bc_metaworld``, ``bc_shared_scene``)
+A :class:`RunSpec` is one cell of a study: a recipe (a key of :data:`RECIPES`)
 and the settings it runs with (the recipe's ``Args`` field names, e.g.
 ``{"steps": 10000, "seed": 0}``; everything else at the recipe's default). Whether an
 earlier results record is this cell is decided in one place, :meth:`RunSpec.matches`:
