@@ -20,7 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from disc_modules.experiments.provenance import provenance, provenance_line
-from disc_modules.experiments.report import success_curve_chart, write_json_and_markdown
+from disc_modules.experiments.report import (
+    plot_success_curves,
+    success_curve_chart,
+    write_json_and_markdown,
+)
 from disc_modules.experiments.stats import excludes_zero, paired_run_difference, run_interval
 from disc_modules.guards import UsageError
 
@@ -322,13 +326,8 @@ def overview_figure(record: dict, path: Path) -> Path:
     for ax, k in zip(list(getattr(axes, "flat", [axes])), shots, strict=True):
         at = [i for i, key in enumerate(record["keys"]) if key["shots"] == k]
         steps = [record["keys"][i]["step"] for i in at]
-        for entry in record["entries"]:
-            rows = [entry["rows"][i] for i in at]
-            ax.plot(steps, [100 * r["mean"] for r in rows], marker="o", ms=3, label=entry["label"])
-            lows, highs = ([100 * r["ci95"][j] for r in rows] for j in (0, 1))
-            ax.fill_between(steps, lows, highs, alpha=0.12)
-        if steps[0] == 0 and len(steps) > 2:
-            ax.set_xscale("symlog", linthresh=max(1, steps[1]))
+        curves = {e["label"]: [e["rows"][i] for i in at] for e in record["entries"]}
+        plot_success_curves(ax, steps, curves, ms=3, alpha=0.12)
         ax.set_title(f"K = {k}", fontsize=9)
         ax.set_xlabel("adaptation steps", fontsize=8)
         ax.set_ylim(-3, 103)

@@ -11,6 +11,7 @@ __all__ = [
     "write_report",
     "write_json_and_markdown",
     "markdown_table",
+    "plot_success_curves",
     "success_curve_chart",
     "train_minutes",
     "save_png",
@@ -122,6 +123,24 @@ def write_json_and_markdown(path: str | Path, record: dict, markdown: str) -> Pa
     return path
 
 
+def plot_success_curves(ax, steps: list[int], curves: dict[str, list[dict]], **line) -> None:
+    """Draw on ``ax`` a line and a 95% band per curve of success (%) against adaptation
+    steps, on a symlog axis when the steps start at 0 and there are more than two.
+
+    Args:
+        ax: a matplotlib axis.
+        steps, curves: as :func:`success_curve_chart`.
+        line: extra ``ax.plot`` arguments (e.g. ``ms=3``); ``alpha`` sets the band's.
+    """
+    alpha = line.pop("alpha", 0.15)
+    for label, rows in curves.items():
+        ax.plot(steps, [100 * r["mean"] for r in rows], marker="o", label=label, **line)
+        lows, highs = ([100 * r["ci95"][i] for r in rows] for i in (0, 1))
+        ax.fill_between(steps, lows, highs, alpha=alpha)
+    if steps[0] == 0 and len(steps) > 2:
+        ax.set_xscale("symlog", linthresh=max(1, steps[1]))
+
+
 def success_curve_chart(
     path: str | Path, steps: list[int], curves: dict[str, list[dict]], title: str
 ) -> Path:
@@ -144,12 +163,7 @@ def success_curve_chart(
 
     many = len(curves) > 4  # then the legend goes beside the axes, off the lines
     fig, ax = plt.subplots(figsize=(7.6 if many else 5.6, 3.6))
-    for label, rows in curves.items():
-        ax.plot(steps, [100 * r["mean"] for r in rows], marker="o", label=label)
-        lows, highs = ([100 * r["ci95"][i] for r in rows] for i in (0, 1))
-        ax.fill_between(steps, lows, highs, alpha=0.15)
-    if steps[0] == 0 and len(steps) > 2:
-        ax.set_xscale("symlog", linthresh=max(1, steps[1]))
+    plot_success_curves(ax, steps, curves)
     ax.set_xlabel("adaptation steps")
     ax.set_ylabel("success (%)")
     ax.set_ylim(-3, 103)  # lines at 0 and 100 % stay visible

@@ -252,7 +252,7 @@ class Study:
             lines, found = extra.render(self, write=write)
             page_tables += lines
             headline = headline or found
-            say(f"[{self.name}] {extra.name}: {'tabulated' if found or lines else 'not run yet'}")
+            say(f"[{self.name}] {extra.name}: section of {len(lines)} lines")
         comparisons = [
             "| runs | against | difference, points [95% CI] | train seeds | file |",
             "|---|---|---|---|---|",
