@@ -376,7 +376,9 @@ def run(args: Args, started: dict) -> dict | None:
         policy = load_any_policy(checkpoint, text).to(device)
     except PolicyFileError as err:
         raise SystemExit(f"error: {err}") from None
-    max_steps = 30 if args.smoke else LIBERO_MAX_STEPS[args.suite]
+    # smoke: 12 steps, past one 8-step chunk, so the ensemble runs; each step renders two
+    # cameras in software (~0.1 s a frame here)
+    max_steps = 12 if args.smoke else LIBERO_MAX_STEPS[args.suite]
     env_fns = [
         lambda t=t: make_libero_env(
             args.suite,
