@@ -21,6 +21,8 @@ one optimiser step per measurement (forward, backward, AdamW):
   block rules);
 * ``octo/padded``      - ``octo/full`` over the text encoder's full padded length (before
   unused padding columns were dropped: the same output, the cost before that);
+* ``NAME+compile`` (with ``--compile``) - each training configuration again with the
+  trainer's ``torch.compile`` of the policy's child modules (``TrainConfig.compile``);
 * ``target/functional_call`` and ``target/baddbmm`` - the generated target alone
   (K = 8 x 32, fwd + bwd, and forward without gradients), the two executors of
   :mod:`disc_modules.target.apply`.
@@ -169,6 +171,22 @@ def _timed(fn, steps: int, device: torch.device) -> float:
     return statistics.median(times)
 
 
+def _timed_pair(fn, other, steps: int, device: torch.device) -> tuple[float, float, float]:
+    """``fn`` and ``other`` timed alternately (which goes first alternates too): their median
+    seconds and the median of the per-pair ratios ``fn / other``."""
+    fn(), other()  # warm-up
+    times: tuple[list, list] = ([], [])
+    for i in range(steps):
+        for j in ((0, 1) if i % 2 else (1, 0)):
+            t0 = time.perf_counter()
+            (fn, other)[j]()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            times[j].append(time.perf_counter() - t0)
+    ratios = [a / b for a, b in zip(*times)]
+    return statistics.median(times[0]), statistics.median(times[1]), statistics.median(ratios)
+
+
 def step_ratios(rows: dict, reference: str) -> dict:
     """Each training row's step time over ``reference``'s: as measured, and with each
     step scaled by its process's matmul rate (``step_ms x matmul_gflops``: the work in
@@ -297,8 +315,29 @@ def measure_one(name: str, args) -> dict:
     counter = iter(range(10**9))
     step = lambda: trainer.train_step(batches[next(counter) % 2])  # noqa: E731
     steps = args.per_sample_steps if name == "disc/per_sample" else args.steps
-    step_s = _timed(step, steps, device)
-    flops, top_ops = step_flops(step, top=12 if args.profile else 0)
+    compile_s = eager = None
+    if args.compiled:  # FLOPs of the eager step (the same math), then the trainer's compile
+        import copy
+
+        from disc_modules.experiments.train.trainer import compile_policy
+
+        flops, _ = step_flops(step)
+        # an eager twin with the same weights, timed interleaved with the compiled step in
+        # this process: the ratio then holds under a shared machine's changing load
+        twin = copy.deepcopy(policy, memo={id(text): text})
+        twin_trainer = BCTrainer(twin, None, instructions=tasks, config=cfg, out_dir=args.scratch)
+        twin_counter = iter(range(10**9))
+        eager = lambda: twin_trainer.train_step(batches[next(twin_counter) % 2])  # noqa: E731
+        compile_policy(policy)
+        t0 = time.perf_counter()
+        for _ in range(3):  # the first calls compile (and may recompile once)
+            step()
+        compile_s = time.perf_counter() - t0
+        step_s, eager_s, over_eager = _timed_pair(step, eager, steps, device)
+        _, top_ops = step_flops(step, top=12 if args.profile else 0)
+    else:
+        step_s = _timed(step, steps, device)
+        flops, top_ops = step_flops(step, top=12 if args.profile else 0)
     saved = [0]
 
     def pack(t: torch.Tensor) -> torch.Tensor:  # bytes autograd keeps for backward
@@ -320,6 +359,12 @@ def measure_one(name: str, args) -> dict:
         "saved_for_backward_mb": saved[0] / 2**20,
         **({"width": width} if width is not None else {}),
         **({"tasks_per_batch": grouped_k} if grouped_k else {}),
+        **(
+            {"compiled": True, "compile_s": compile_s, "eager_step_ms": 1e3 * eager_s,
+             "over_eager": over_eager}
+            if args.compiled
+            else {}
+        ),  # fmt: skip
         **({"top_ops": top_ops} if top_ops else {}),
     }
 
@@ -458,6 +503,13 @@ def main(argv=None) -> dict:
         help="instruction features: the encoder's token features (the recipes' default) or "
         "one mean-pooled sentence vector (--text-pooling mean, as the robustness studies train)",
     )  # fmt: skip
+    parser.add_argument(
+        "--compile", action="store_true",
+        help="also measure each training configuration with the trainer's torch.compile "
+        "(TrainConfig.compile), as rows NAME+compile, timed alternately with an eager twin "
+        "in the same process; their FLOPs are the eager step's and the compile time (first "
+        "3 steps) is reported, not timed",
+    )  # fmt: skip
     parser.add_argument("--tiny", action="store_true", help="tiny models, batch 32 (tests)")
     parser.add_argument(
         "--results",
@@ -474,6 +526,7 @@ def main(argv=None) -> dict:
         help="torch CPU threads per configuration (default: all)",
     )
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--compiled", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--num-steps", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--widths-json", default=None, help=argparse.SUPPRESS)
     raw = list(sys.argv[1:] if argv is None else argv)
@@ -510,6 +563,9 @@ def main(argv=None) -> dict:
     for name in args.configs:
         print(f"[throughput] {name}", flush=True)
         rows[name] = run_child(name, args, child_argv)
+        if args.compile and not name.startswith("target/"):
+            print(f"[throughput] {name}, compiled", flush=True)
+            rows[f"{name}+compile"] = run_child(name, args, [*child_argv, "--compiled"])
 
     def with_preset(preset: str) -> list[str]:
         at = child_argv.index("--preset") + 1
@@ -524,13 +580,20 @@ def main(argv=None) -> dict:
     for preset in [args.preset, *args.compare_presets]:
         for steps in args.refinement_steps:
             print(f"[throughput] disc/grouped_k8 at preset {preset}, T = {steps}", flush=True)
-            rows[f"disc/grouped_k8[{preset},T={steps}]"] = {
-                **run_child(
-                    "disc/grouped_k8", args, [*with_preset(preset), "--num-steps", str(steps)]
-                ),
+            argv_t = [*with_preset(preset), "--num-steps", str(steps)]
+            name = f"disc/grouped_k8[{preset},T={steps}]"
+            rows[name] = {
+                **run_child("disc/grouped_k8", args, argv_t),
                 "preset": preset,
                 "num_steps": steps,
             }
+            if args.compile:
+                print(f"[throughput] {name}, compiled", flush=True)
+                rows[f"{name}+compile"] = {
+                    **run_child("disc/grouped_k8", args, [*argv_t, "--compiled"]),
+                    "preset": preset,
+                    "num_steps": steps,
+                }
     if args.baseline_rev:
         tree = baseline_checkout(args.baseline_rev)
         base_preset = args.baseline_preset or args.preset
@@ -552,6 +615,7 @@ def main(argv=None) -> dict:
         "batch_size": args.batch_size,
         "dtype": args.dtype,
         "text_pooling": args.text_pooling,
+        "compile": args.compile,
         "num_tasks": 45,
         "seed": 0,
         "rows": rows,
@@ -585,6 +649,19 @@ def main(argv=None) -> dict:
             "process's own matmul rate (the load of a shared machine differs between them): "
             + "; ".join(f"{n} {r['measured']:.2f}x ({r['rate_scaled']:.2f}x)"
                         for n, r in record["step_over_disc"].items())  # fmt: skip
+            + "."
+        )
+    compiled = {n.removesuffix("+compile"): r for n, r in rows.items() if n.endswith("+compile")}
+    if compiled:
+        record["compiled_over_eager"] = {
+            n: {"step": r["over_eager"], "compile_s": r["compile_s"]} for n, r in compiled.items()
+        }
+        notes.append(
+            "With the trainer's `torch.compile` (`TrainConfig.compile`), step time over the "
+            "eager step of the same configuration, timed alternately in the same process "
+            "(median of the per-pair ratios; the compile time of the first 3 steps): "
+            + "; ".join(f"{n} {c['step']:.2f}x ({c['compile_s']:.0f} s)"
+                        for n, c in record["compiled_over_eager"].items())  # fmt: skip
             + "."
         )
     if "grouped_over_per_sample" in record:

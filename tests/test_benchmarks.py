@@ -458,3 +458,19 @@ def test_lora_eval_times_the_three_variants_and_refuses_differing_actions(tmp_pa
     monkeypatch.setattr(bench, "act", off_when_cached)
     with pytest.raises(SystemExit, match="cached LoRA weights gave other actions"):
         bench.main([*argv, "--results", str(tmp_path / "c.json")])
+
+
+def test_a_compiled_row_is_timed_alternately_with_its_eager_twin():
+    """``_timed_pair`` (the ``--compile`` rows): one warm-up each, then ``steps`` pairs whose
+    order alternates, and the ratio is the median of the per-pair ratios."""
+    import torch
+
+    module = _throughput_module()
+    calls = []
+    fast = lambda: calls.append("fast")  # noqa: E731
+    slow = lambda: calls.append("slow") or sum(range(300_000))  # noqa: E731
+    fn_s, other_s, ratio = module._timed_pair(fast, slow, 6, torch.device("cpu"))
+    assert calls[:2] == ["fast", "slow"]  # the warm-up
+    pairs = [tuple(calls[i : i + 2]) for i in range(2, len(calls), 2)]
+    assert pairs == [("slow", "fast"), ("fast", "slow")] * 3
+    assert 0 < fn_s < other_s and 0 < ratio < 1

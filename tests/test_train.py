@@ -113,6 +113,26 @@ def test_diagnostics_and_training_time_carry_over_a_resume(text_encoder, tmp_pat
     assert finished.progress.seconds == pytest.approx(resumed.progress.seconds)
 
 
+@pytest.mark.slow
+def test_a_compiled_policy_trains_like_the_eager_one(text_encoder, tmp_path):
+    """``TrainConfig(compile=True)`` (``compile_policy``: each child module compiled, tens
+    of seconds on a CPU): the same losses and parameters as the eager policy over three
+    steps on the same batches, within float tolerance, and the same state-dict keys."""
+    eager = make_trainer(text_encoder, tmp_path / "eager", steps=3)
+    compiled = make_trainer(text_encoder, tmp_path / "compiled", steps=3, compile=True)
+    assert compiled.policy.state_dict().keys() == eager.policy.state_dict().keys()
+    torch.manual_seed(1)
+    batches = [eager.sample() for _ in range(3)]
+    for batch in batches:
+        want = eager.train_step(batch.clone())
+        got = compiled.train_step(batch.clone())
+        assert torch.allclose(got, want, rtol=1e-4, atol=1e-6), (got, want)
+    for (name, a), b in zip(
+        eager.policy.named_parameters(), compiled.policy.parameters(), strict=True
+    ):
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-5), name
+
+
 def test_training_updates_the_policy_module_itself(text_encoder, tmp_path):
     trainer = make_trainer(text_encoder, tmp_path, steps=2)
     before = trainer.policy.hyper.win.base[0].detach().clone()

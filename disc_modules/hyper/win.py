@@ -131,16 +131,33 @@ class WeightInitNetwork(TensorDictModuleBase):
         )
 
     def _param_keys(self) -> list[tuple[str, ...]]:
-        keys = []
-        for lay in self.spec.layers:
-            keys.append((*lay.key, "weight"))
-            if lay.bias:
-                keys.append((*lay.key, "bias"))
-        return keys
+        return self.spec.param_keys()
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        embed = tensordict.get(self.in_keys[0])  # (B, L, d)
-        mask = tensordict.get(self.in_keys[1])  # (B, L)
+    def compile_core(self, **kwargs) -> None:
+        """``torch.compile`` :meth:`param_values`, the tensor-only part of the forward
+        (``TrainConfig.compile``, :func:`~disc_modules.experiments.train.trainer.compile_policy`).
+
+        Its graph fuses the element-wise passes over the generated rows (the decode scale,
+        the slices, ``base * (1 + delta)`` and their backward) around the matmuls; the
+        TensorDict around it stays eager, as compiling through TensorDict ops cost minutes
+        of tracing here. The unbound method is compiled, so a copy of the module runs its
+        own weights (the graph guards on the module and recompiles for a copy).
+
+        Args:
+            **kwargs: passed to ``torch.compile``.
+        """
+        self._compiled_values = torch.compile(type(self).param_values, **kwargs)
+
+    def param_values(self, embed: torch.Tensor, mask: torch.Tensor) -> list[torch.Tensor]:
+        """The generated parameters as tensors, in ``spec.param_keys()`` order.
+
+        Args:
+            embed: ``(B, L, d)`` task tokens.
+            mask: ``(B, L)`` bool, ``True`` = real token.
+
+        Returns:
+            ``(B, out, in)`` weights and ``(B, out)`` biases, fp32.
+        """
         batch = embed.shape[0]
         queries = torch.cat(
             [q + self.layer_embed[i] for i, q in enumerate(self.row_queries)], 0
@@ -157,10 +174,15 @@ class WeightInitNetwork(TensorDictModuleBase):
         # Parameter arithmetic in fp32 whatever the autocast context: in bf16,
         # 1 + delta rounds to 1 for |delta| < 2^-8 and every task would start alike.
         with torch.autocast(embed.device.type, enabled=False):
-            delta = self.spec.from_rows([r.float() for r in rows])  # TensorDict [B]
-            for key, base in zip(self._param_keys(), self.base):
-                delta.set(key, base * (1.0 + delta.get(key)))
-        tensordict.set(self.out_keys[0], delta)
+            delta = self.spec.row_values([r.float() for r in rows])
+            return [base * (1.0 + d) for base, d in zip(self.base, delta)]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        embed = tensordict.get(self.in_keys[0])  # (B, L, d)
+        mask = tensordict.get(self.in_keys[1])  # (B, L)
+        compiled = getattr(self, "_compiled_values", None)
+        values = compiled(self, embed, mask) if compiled else self.param_values(embed, mask)
+        tensordict.set(self.out_keys[0], self.spec.params_from_values(values))
         return tensordict
 
 

@@ -216,17 +216,54 @@ class TargetSpec:
             rows.append(row.unflatten(-1, (lay.num_chunks, lay.chunk_size)))
         return rows
 
+    def param_keys(self) -> list[tuple[str, ...]]:
+        """The parameter keys in layer order: each layer's weight, then its bias."""
+        keys = []
+        for lay in self.layers:
+            keys.append((*lay.key, "weight"))
+            if lay.bias:
+                keys.append((*lay.key, "bias"))
+        return keys
+
+    def row_values(self, rows: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Chunked rows to the parameter tensors, in :meth:`param_keys` order (tensors only,
+        so a compiled graph can hold it: :meth:`WeightInitNetwork.compile_core`).
+
+        Args:
+            rows: one ``(K, out_i, num_chunks_i, chunk_size_i)`` tensor per layer.
+
+        Returns:
+            ``(K, out, in)`` weights and ``(K, out)`` biases.
+        """
+        if len(rows) != len(self.layers):
+            raise ValueError(f"Expected {len(self.layers)} row tensors, got {len(rows)}.")
+        values = []
+        for lay, row in zip(self.layers, rows):
+            flat = row.flatten(-2)[..., : lay.row_len]  # (K, out, row_len)
+            values.append(flat[..., : lay.in_features])
+            if lay.bias:
+                values.append(flat[..., lay.in_features])
+        return values
+
+    def params_from_values(self, values: list[torch.Tensor]) -> TensorDict:
+        """:meth:`row_values`' tensors (or any in :meth:`param_keys` order) as a parameter
+        TensorDict with batch ``[K]``."""
+        keys = self.param_keys()
+        if len(values) != len(keys):
+            raise ValueError(f"Expected {len(keys)} parameter tensors, got {len(values)}.")
+        out = TensorDict({}, batch_size=values[0].shape[:1], device=values[0].device)
+        for key, value in zip(keys, values):
+            out.set(key, value)
+        return out
+
     def from_rows(self, rows: list[torch.Tensor]) -> TensorDict:
         """Inverse of :meth:`to_rows`: chunked rows back to a parameter TensorDict."""
         if len(rows) != len(self.layers):
             raise ValueError(f"Expected {len(self.layers)} row tensors, got {len(rows)}.")
         batch = rows[0].shape[:-3]
         out = TensorDict({}, batch_size=batch, device=rows[0].device)
-        for lay, row in zip(self.layers, rows):
-            flat = row.flatten(-2)[..., : lay.row_len]  # (K, out, row_len)
-            out.set((*lay.key, "weight"), flat[..., : lay.in_features])
-            if lay.bias:
-                out.set((*lay.key, "bias"), flat[..., lay.in_features])
+        for key, value in zip(self.param_keys(), self.row_values(rows)):
+            out.set(key, value)
         return out
 
     # ------------------------------------------------------------ apply

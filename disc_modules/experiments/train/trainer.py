@@ -55,6 +55,7 @@ __all__ = [
     "make_replay_buffer",
     "resolve_device",
     "make_loss_module",
+    "compile_policy",
     "train_config_from",
     "fit_and_save",
     "capped_warmup",
@@ -142,6 +143,29 @@ class TrainConfig:
                 stacklevel=3,
             )
             self.warmup_steps = warmup
+
+
+def compile_policy(policy: nn.Module) -> nn.Module:
+    """``torch.compile`` a policy in place for training (``TrainConfig.compile``).
+
+    A child module that holds modules with a ``compile_core()`` method (DISC's hypernetwork:
+    :meth:`~disc_modules.hyper.WeightInitNetwork.compile_core`) gets those compiled, its
+    tensor-only cores; every other child is compiled whole (``nn.Module.compile``). Not the
+    whole model: the instruction strings and the TensorDict plumbing break its graph, and
+    tracing DISC's TensorDict modules took minutes here for no gain over the cores
+    (docs/benchmarks.md). The first steps compile (tens of seconds on a CPU); parameters,
+    state-dict keys and checkpoints are unchanged.
+
+    Returns:
+        ``policy``.
+    """
+    for child in policy.children():
+        cores = [m for m in child.modules() if callable(getattr(m, "compile_core", None))]
+        for module in cores:
+            module.compile_core()
+        if not cores:
+            child.compile()
+    return policy
 
 
 def train_config_from(args, device: torch.device | str) -> TrainConfig:
@@ -320,8 +344,7 @@ class BCTrainer:
                 policy.text_encoder.encode(pool[i : i + 256])
         self.loss_module = make_loss_module(self.policy)
         if config.compile:
-            for child in self.policy.children():
-                child.compile()
+            compile_policy(self.policy)
         self.model = self.loss_module
         if self.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None
