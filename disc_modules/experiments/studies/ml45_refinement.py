@@ -1,6 +1,7 @@
 """Does DISC's refinement earn its cost? WIN only (T = 0) against T refinement steps on
 ML45 (state), at equal steps and at a budget of WIN-only steps that trains in no more
-minutes than T = 1's.
+minutes than T = 1's; and whether the WIN-only cell trained with ``--compile``
+(:func:`~disc_modules.experiments.train.trainer.compile_policy`) succeeds as often.
 
 The 30,000-step WIN-only budget is 3x T = 1's 10,000 steps: a T = 1 step costs 4.4x a
 WIN-only one in one run of ``benchmarks/throughput.py`` (cpu preset, pooled features,
@@ -51,6 +52,10 @@ def _cells():
         name = f"win_only_30k_seed{seed}"
         yield RunSpec(name, "bc_metaworld", {**G4, "num_steps": 0, "steps": 30000, "seed": seed,
                                              "out_dir": f"runs/ml45_refinement/{name}"})  # fmt: skip
+    for seed in SEEDS:  # the same WIN-only cell trained with TrainConfig.compile
+        name = f"win_only_compiled_seed{seed}"
+        yield RunSpec(name, "bc_metaworld", {**G4, "num_steps": 0, "compile": True, "seed": seed,
+                                             "out_dir": f"runs/ml45_refinement/{name}"})  # fmt: skip
     # the cpu preset, seed 0: WIN only and T = 1 with the uncapped exp gate
     cpu = {**G4, "preset": "cpu"}
     yield RunSpec("cpu_win_only_seed0", "bc_metaworld",
@@ -69,6 +74,11 @@ def _cells():
 
 def _win(steps: int = 10000) -> tuple[str, ...]:
     return tuple(f"win_only{'_30k' if steps == 30000 else ''}_seed{s}" for s in SEEDS)
+
+
+#: WIN only with ``--compile`` (the trainer's torch.compile of the hypernetwork's tensor
+#: core): does the faster step (python benchmarks/throughput.py --compile) train as well?
+COMPILED = tuple(f"win_only_compiled_seed{s}" for s in SEEDS)
 
 
 STUDY = Study(
@@ -93,6 +103,8 @@ STUDY = Study(
                    ("cpu preset: T = 1", "WIN only")),
         Comparison("cpu_t1_exp_vs_win_only", ("cpu_t1_exp_seed0",), ("cpu_win_only_seed0",),
                    ("cpu preset: T = 1, exp gate", "WIN only")),
+        Comparison("win_only_compiled_vs_eager", COMPILED, _win(),
+                   ("WIN only, compiled", "WIN only, eager")),
         Comparison("cpu_win_only_decay001_vs_default", ("cpu_win_only_decay001_seed0",),
                    ("cpu_win_only_seed0",),
                    ("WIN only, ensemble decay 0.01", "decay -0.5 (the default)")),
