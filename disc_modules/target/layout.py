@@ -247,24 +247,18 @@ class TargetSpec:
 
     def params_from_values(self, values: list[torch.Tensor]) -> TensorDict:
         """:meth:`row_values`' tensors (or any in :meth:`param_keys` order) as a parameter
-        TensorDict with batch ``[K]``."""
+        TensorDict whose batch is the first weight's leading dims (``[K]``)."""
         keys = self.param_keys()
         if len(values) != len(keys):
             raise ValueError(f"Expected {len(keys)} parameter tensors, got {len(values)}.")
-        out = TensorDict({}, batch_size=values[0].shape[:1], device=values[0].device)
+        out = TensorDict({}, batch_size=values[0].shape[:-2], device=values[0].device)
         for key, value in zip(keys, values):
             out.set(key, value)
         return out
 
     def from_rows(self, rows: list[torch.Tensor]) -> TensorDict:
         """Inverse of :meth:`to_rows`: chunked rows back to a parameter TensorDict."""
-        if len(rows) != len(self.layers):
-            raise ValueError(f"Expected {len(self.layers)} row tensors, got {len(rows)}.")
-        batch = rows[0].shape[:-3]
-        out = TensorDict({}, batch_size=batch, device=rows[0].device)
-        for key, value in zip(self.param_keys(), self.row_values(rows)):
-            out.set(key, value)
-        return out
+        return self.params_from_values(self.row_values(rows))
 
     # ------------------------------------------------------------ apply
     def apply(
